@@ -1,0 +1,35 @@
+"""Shared test set-up: Warp on every available device, strict launch checks, the kernel cache kept warm."""
+
+import os
+import zlib
+
+import numpy as np
+import pytest
+import warp as wp
+
+wp.config.log_level = 30  # warnings and errors only
+wp.config.launch_array_access_mode = wp.config.LaunchArrayAccessMode.CHECKED
+wp.init()
+
+DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+SHARED_DATA = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data")
+
+
+def pytest_collection_modifyitems(config, items):
+    # Tests parametrised on a CUDA device carry the "cuda" marker, so `pytest -m cuda` selects them.
+    for item in items:
+        callspec = getattr(item, "callspec", None)
+        if callspec and str(callspec.params.get("device", "")).startswith("cuda"):
+            item.add_marker(pytest.mark.cuda)
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    return request.param
+
+
+@pytest.fixture
+def rng(request):
+    """A generator seeded from the test's name: fresh inputs per test, reproducible per test."""
+    seed = zlib.crc32(request.node.nodeid.encode())
+    return np.random.default_rng(seed)

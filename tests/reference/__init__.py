@@ -1,0 +1,1 @@
+"""Independent float64 NumPy reference implementations used by the tests."""

@@ -72,6 +72,13 @@ def _make_kernels(lens_name: str, shape: str) -> dict:
         o, w, ok2 = wp.static(to_water)(h, d_air)
         return o, w, ok and ok2
 
+    @wp.func
+    def project_point(k: Any, h: Any, X: Any, cos_half_fov: Any):
+        d_air, ok = wp.static(from_water)(h, X)
+        ok = ok and d_air[2] >= cos_half_fov
+        p, ok2 = wp.static(lens.project)(k, d_air)
+        return p, ok and ok2
+
     @wp.kernel(enable_backward=False, module="unique")
     def ray_table(k: Any, h: Any, cos_half_fov: Any, mask: wp.array2d(dtype=wp.uint8), use_mask: int,
                   origin: wp.array2d(dtype=Any), direction: wp.array2d(dtype=Any),
@@ -102,15 +109,13 @@ def _make_kernels(lens_name: str, shape: str) -> dict:
                        mask: wp.array2d(dtype=wp.uint8), use_mask: int, points: wp.array(dtype=Any),
                        uv: wp.array(dtype=Any), valid: wp.array(dtype=wp.uint8)):
         i = wp.tid()
-        X = points[i]
-        d_air, ok = wp.static(from_water)(h, X)
-        ok = ok and d_air[2] >= cos_half_fov
-        p, ok2 = wp.static(lens.project)(k, d_air)
-        ok = ok and ok2 and in_image(p, width, height) and mask_ok(mask, p, use_mask)
+        p, ok = project_point(k, h, points[i], cos_half_fov)
+        ok = ok and in_image(p, width, height) and mask_ok(mask, p, use_mask)
         uv[i] = p
         valid[i] = wp.uint8(1) if ok else wp.uint8(0)
 
-    return dict(ray_table=ray_table, unproject_points=unproject_points, project_points=project_points)
+    return dict(ray_table=ray_table, unproject_points=unproject_points, project_points=project_points,
+                unproject_pixel=unproject_pixel, project_point=project_point)
 
 
 def _make_lens_kernels(lens_name: str) -> dict:
@@ -145,11 +150,19 @@ def _make_lens_kernels(lens_name: str) -> dict:
     return dict(project_jacobians=project_jacobians, unproject_jacobian=unproject_jacobian)
 
 
+# KERNELS[(lens, housing)] holds the kernels above and, for other device modules (renderer, sweep), the
+# composed device functions unproject_pixel(k, h, uv, cos_half_fov) -> (origin, direction, valid) and
+# project_point(k, h, X, cos_half_fov) -> (pixel, valid) (no image-bound or mask test).
 KERNELS = {(ln, sh): _make_kernels(ln, sh) for ln in lens_mod.MODELS for sh in (housing_mod.NONE, *housing_mod.SHAPES)}
 LENS_KERNELS = {ln: _make_lens_kernels(ln) for ln in lens_mod.MODELS}
 
 
 # ----------------------------------------------------------------------------------------- launch functions
+
+
+def device_params(cam: KernelCamera, dtype="float32"):
+    """The camera's packed lens and housing vectors as Warp values of the given precision."""
+    return _params(cam, float_types(dtype))
 
 
 def _params(cam: KernelCamera, ft: dict):

@@ -281,7 +281,7 @@ def _lens():
 
 _NATIVE_TOP_KEYS = {"uw360_rig", "name", "cameras"}
 _NATIVE_CAMERA_KEYS = {"name", "model", "params", "resolution", "T_rig_cam", "housing", "mask", "fov_deg"}
-_HOUSING_NUMBERS = ("thickness", "distance", "inner_radius", "n_air", "n_housing", "n_water")
+_HOUSING_NUMBERS = ("thickness", "distance", "inner_radius", "half_length", "n_air", "n_housing", "n_water")
 
 
 def _load_native(path, doc) -> Rig:

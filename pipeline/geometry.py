@@ -25,7 +25,7 @@ def kernel_camera(cam):
         return KernelCamera(cam.model, k, cam.width, cam.height, cos_half_fov=cos_half_fov)
     h = cam.housing
     hp = housing_mod.pack(h.T_housing_cam[:3, :3], h.T_housing_cam[:3, 3], h.n_air, h.n_housing, h.n_water,
-                          h.size, h.thickness)
+                          h.size, h.thickness, h.half_length or 0.0)
     return KernelCamera(cam.model, k, cam.width, cam.height, h.shape, hp, cos_half_fov)
 
 

@@ -49,7 +49,15 @@ UWA360_EDGE_RADIUS_PX = 740.0
 UWA360_LEVEL_OFFSET_M = 0.03
 UWA360_AXIS_OFFSET_M = 0.04
 UWA360_TUBE_INNER_RADIUS_M = 0.075  # cast-acrylic tube, inner radius 75 mm
-UWA360_TUBE_THICKNESS_M = 0.008  # 8 mm wall
+UWA360_TUBE_THICKNESS_M = 0.008  # 8 mm wall and end caps
+# The tube is closed by flat acrylic end-cap plugs whose inner faces are 35 mm above and below the rig
+# origin (5 mm beyond the cameras). Through the wall alone no water ray rises more than asin(1/1.333) =
+# 48.6 deg above the horizon, so the caps are what the cameras see the zenith and nadir through. A flat cap
+# and a wall can never together cover every elevation from one camera (each compresses its view to 48.6
+# deg about its normal); with caps this close, the top cameras see down to about 42 deg elevation through
+# the cap and the bottom cameras up to about 41 deg through the wall, leaving a band about a degree wide
+# that no camera sees.
+UWA360_TUBE_HALF_LENGTH_M = 0.035
 
 
 def make(name: str) -> Rig:
@@ -153,7 +161,7 @@ def _uwa360() -> Rig:
         T_rig_cam = _pose(np.column_stack([right, down, forward]), centre)
         housing = Housing(
             shape="cylinder", thickness=UWA360_TUBE_THICKNESS_M, inner_radius=UWA360_TUBE_INNER_RADIUS_M,
-            T_housing_cam=T_housing_rig @ T_rig_cam, n_air=N_AIR, n_housing=N_ACRYLIC, n_water=N_FRESH_WATER,
+            half_length=UWA360_TUBE_HALF_LENGTH_M, T_housing_cam=T_housing_rig @ T_rig_cam, n_air=N_AIR, n_housing=N_ACRYLIC, n_water=N_FRESH_WATER,
         )
         cameras.append(Camera(model="ts", params=params.copy(), width=UWA360_WIDTH_PX, height=UWA360_HEIGHT_PX,
                               T_rig_cam=T_rig_cam, housing=housing, name=name, fov_deg=UWA360_FOV_DEG))

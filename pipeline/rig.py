@@ -55,7 +55,8 @@ class Housing:
     """A refractive housing around one camera (surfaces in the housing frame H; see README).
 
     shape: "flat" (inner plane z = distance), "dome" (inner sphere of radius inner_radius about H's
-    origin) or "cylinder" (axis = H's x axis, inner radius inner_radius). thickness: wall thickness (m).
+    origin) or "cylinder" (axis = H's x axis, inner radius inner_radius; open, or closed by flat end caps
+    with inner faces at x = +-half_length). thickness: wall thickness (m).
     T_housing_cam: 4x4 mapping camera coordinates into H.
     """
 
@@ -67,6 +68,7 @@ class Housing:
     n_air: float = N_AIR
     n_housing: float = N_ACRYLIC
     n_water: float = N_FRESH_WATER
+    half_length: float | None = None  # cylinder only: inner half length of a closed tube (None = open)
 
     def __post_init__(self):
         if self.shape not in HOUSING_SHAPES:
@@ -92,6 +94,15 @@ class Housing:
                 off = float(np.linalg.norm(centre))
             else:
                 off = float(np.hypot(centre[1], centre[2]))
+            if self.half_length is not None:
+                if self.shape != "cylinder":
+                    raise CalibrationError(f"{self.shape} housing: half_length applies to cylinders only")
+                self.half_length = self._positive("half_length", self.half_length)
+                if abs(centre[0]) >= self.half_length:
+                    raise CalibrationError(
+                        f"cylinder housing: camera centre lies {abs(centre[0]):.4f} m along the axis, outside the "
+                        f"end caps at +-{self.half_length:.4f} m"
+                    )
             if off >= self.inner_radius:
                 raise CalibrationError(
                     f"{self.shape} housing: camera centre lies {off:.4f} m from the "
@@ -120,13 +131,16 @@ class Housing:
             d["distance"] = self.distance
         else:
             d["inner_radius"] = self.inner_radius
+        if self.half_length is not None:
+            d["half_length"] = self.half_length
         d.update(n_air=self.n_air, n_housing=self.n_housing, n_water=self.n_water,
                  T_housing_cam=self.T_housing_cam.tolist())
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Housing":
-        known = {"shape", "thickness", "distance", "inner_radius", "n_air", "n_housing", "n_water", "T_housing_cam"}
+        known = {"shape", "thickness", "distance", "inner_radius", "half_length", "n_air", "n_housing", "n_water",
+                 "T_housing_cam"}
         unknown = set(d) - known
         if unknown:
             raise CalibrationError(f"housing: unknown keys {sorted(unknown)}; known keys: {sorted(known)}")

@@ -6,9 +6,10 @@ import warp as wp
 # A lens model's parameters followed by its derived constants (see each model's ``pack``).
 LENS_SLOTS = 12
 # Housing layout (see uwkernels.housing): R_housing_cam row-major (0-8), t_housing_cam (9-11),
-# n_air (12), n_housing (13), n_water (14), shape size (15: port distance or inner radius), thickness (16).
+# n_air (12), n_housing (13), n_water (14), shape size (15: port distance or inner radius), thickness (16),
+# half length of a closed tube (17; 0 = open, infinitely long).
 HOUSING_SLOTS = 20
-H_R, H_T, H_N_AIR, H_N_HOUSING, H_N_WATER, H_SIZE, H_THICKNESS = 0, 9, 12, 13, 14, 15, 16
+H_R, H_T, H_N_AIR, H_N_HOUSING, H_N_WATER, H_SIZE, H_THICKNESS, H_HALF_LENGTH = 0, 9, 12, 13, 14, 15, 16, 17
 
 lens_params32 = wp.types.vector(LENS_SLOTS, wp.float32)
 lens_params64 = wp.types.vector(LENS_SLOTS, wp.float64)

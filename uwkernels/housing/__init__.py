@@ -20,7 +20,7 @@ import numpy as np
 import warp as wp
 
 from ..mathutil import is_float64, orthonormal_basis
-from ..types import H_N_AIR, H_N_HOUSING, H_N_WATER, H_R, H_SIZE, H_T, H_THICKNESS, HOUSING_SLOTS
+from ..types import H_HALF_LENGTH, H_N_AIR, H_N_HOUSING, H_N_WATER, H_R, H_SIZE, H_T, H_THICKNESS, HOUSING_SLOTS
 from . import cylinder, dome, flat
 from .snell import refract
 
@@ -29,13 +29,13 @@ NONE = "none"
 NEWTON_ITERATIONS = 40
 
 
-def pack(R_housing_cam, t_housing_cam, n_air, n_housing, n_water, size, thickness) -> np.ndarray:
-    """The 20-slot float64 housing vector (layout in uwkernels.types)."""
+def pack(R_housing_cam, t_housing_cam, n_air, n_housing, n_water, size, thickness, half_length=0.0) -> np.ndarray:
+    """The 20-slot float64 housing vector (layout in uwkernels.types); half_length only for closed tubes."""
     h = np.zeros(HOUSING_SLOTS)
     h[H_R:H_R + 9] = np.asarray(R_housing_cam, dtype=np.float64).reshape(9)
     h[H_T:H_T + 3] = np.asarray(t_housing_cam, dtype=np.float64).reshape(3)
     h[H_N_AIR], h[H_N_HOUSING], h[H_N_WATER] = n_air, n_housing, n_water
-    h[H_SIZE], h[H_THICKNESS] = size, thickness
+    h[H_SIZE], h[H_THICKNESS], h[H_HALF_LENGTH] = size, thickness, half_length
     return h
 
 

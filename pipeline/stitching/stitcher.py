@@ -1,0 +1,250 @@
+"""The stitcher: a stage object (configuration -> build the plan -> per-frame kernel launches)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import warp as wp
+
+from ..errors import CalibrationError, Uw360Error
+from ..geometry import kernel_camera, load_mask
+from uwkernels import aggregate, depth, sample, stitch, sweep
+from uwkernels.camera import device_params
+
+
+@dataclasses.dataclass
+class StitchConfig:
+    """Stitching settings; defaults are the published ones (REFERENCE.md section 4)."""
+
+    references: tuple = (0, 1)         # the two top cameras of the uwa360 rig, facing opposite ways
+    candidates: int = 32               # distance candidates, uniform in inverse distance
+    min_dist: float = 0.55             # metres
+    max_dist: float = 100.0            # metres
+    matching_size: int = 1024          # reference grid is matching_size x matching_size
+    pano_width: int = 2048
+    pano_height: int = 1024
+    sigma_i: float = aggregate.SIGMA_I
+    sigma_s: float = aggregate.SIGMA_S
+    pyramid_min_size: int = 4
+    max_depth_ratio: float = 1.25      # quads whose corner distances differ more are disocclusions
+    max_quad_span_px: float = 32.0
+    inpaint_steps: int = 64            # how far (panorama pixels) the parallax inpainting searches
+    motion_px: float = 4.0             # blend weight 1 / (1 + motion / motion_px)^2
+    feather_deg: float = 10.0          # blend feather at the edge of each lens's field of view
+    gains: tuple | None = None         # per-camera RGB gains (divided out), or None
+    vignetting: tuple | None = None    # per-camera (v1, v2, v3) radial vignetting, or None
+
+    def validate(self, ncam: int):
+        problems = []
+        if len(self.references) < 1 or any(not 0 <= r < ncam for r in self.references):
+            problems.append(f"references {self.references} must index the rig's {ncam} cameras")
+        if len(set(self.references)) != len(self.references):
+            problems.append("references must be distinct cameras")
+        if self.candidates < 3:
+            problems.append(f"candidates must be >= 3, got {self.candidates}")
+        if not 0 < self.min_dist < self.max_dist:
+            problems.append(f"need 0 < min_dist < max_dist, got {self.min_dist}, {self.max_dist}")
+        if self.matching_size < 8:
+            problems.append(f"matching_size must be >= 8, got {self.matching_size}")
+        if self.pano_width < 8 or self.pano_height < 4:
+            problems.append(f"panorama size {self.pano_width}x{self.pano_height} is too small")
+        if ncam < 2:
+            problems.append("stitching needs at least two cameras")
+        if problems:
+            raise Uw360Error("stitch configuration: " + "; ".join(problems))
+
+
+@dataclasses.dataclass
+class StitchOutput:
+    """Per-frame results on the device (views into the stitcher's buffers: copy before the next call).
+
+    rgb (H, W, 3) uint8 equirectangular panorama; distance (H, W) float32 metres from the panorama centre
+    (0 = unknown); points (H, W) vec3 rig-frame points; reference_distance[r] (M, M) float32 distance along
+    each reference grid cell's water ray (0 = unknown)."""
+
+    rgb: wp.array
+    distance: wp.array
+    points: wp.array
+    reference_distance: list
+
+
+def _mat33(R):
+    return wp.mat33(*np.asarray(R, dtype=np.float32).reshape(9))
+
+
+def _vec3(t):
+    return wp.vec3(*np.asarray(t, dtype=np.float32).reshape(3))
+
+
+class Stitcher:
+    """Build once per rig (``build``), then call once per frame with (ncam, H, W, 3) uint8 BGR frames."""
+
+    def __init__(self, rig, config: StitchConfig | None = None, device: str = "cpu"):
+        self.rig = rig
+        self.config = config or StitchConfig()
+        self.device = device
+        self.config.validate(len(rig.cameras))
+        sizes = {(c.width, c.height) for c in rig.cameras}
+        if len(sizes) != 1:
+            raise CalibrationError(f"stitching needs cameras of one image size, the rig has {sorted(sizes)}")
+        self.width, self.height = sizes.pop()
+        self.built = False
+
+    # ------------------------------------------------------------------------------------------- plan
+    def build(self) -> "Stitcher":
+        cfg = self.config
+        dev = self.device
+        rig = self.rig
+        ncam = len(rig.cameras)
+        self.kcams = [kernel_camera(c) for c in rig.cameras]
+        self.params = [device_params(k, "float32") for k in self.kcams]
+        masks = np.ones((ncam, self.height, self.width), dtype=np.uint8)
+        for i, cam in enumerate(rig.cameras):
+            m = load_mask(cam)
+            if m is not None:
+                masks[i] = m
+        if not masks.reshape(ncam, -1).any(axis=1).all():
+            empty = [rig.cameras[i].name for i in range(ncam) if not masks[i].any()]
+            raise CalibrationError(f"the mask of camera(s) {', '.join(empty)} excludes every pixel")
+        self.masks = wp.array(masks, dtype=wp.uint8, device=dev)
+        T = [c.T_rig_cam for c in rig.cameras]
+        self.inv_near = 1.0 / cfg.min_dist
+        self.inv_far = 1.0 / cfg.max_dist
+        M = cfg.matching_size
+        n = cfg.candidates
+        self.refs = []
+        for r in cfg.references:
+            ref = dict(index=r)
+            kc = self.kcams[r]
+            k, h = self.params[r]
+            ref["grid_uv"] = wp.empty((M, M), dtype=wp.vec2, device=dev)
+            ref["origin"] = wp.empty((M, M), dtype=wp.vec3, device=dev)
+            ref["direction"] = wp.empty((M, M), dtype=wp.vec3, device=dev)
+            ref["valid"] = wp.empty((M, M), dtype=wp.uint8, device=dev)
+            half_fov = sweep.half_fov_radians(rig.cameras[r].fov_deg)
+            wp.launch(sweep.PLAN_KERNELS[(kc.lens, kc.housing)]["reference_grid"], dim=(M, M), device=dev,
+                      inputs=[k, h, float(kc.cos_half_fov), half_fov, cfg.max_dist, r, self.masks],
+                      outputs=[ref["grid_uv"], ref["origin"], ref["direction"], ref["valid"]])
+            score = wp.full((M, M), -1.0, dtype=wp.float32, device=dev)
+            selected = wp.full((M, M), -1, dtype=wp.int32, device=dev)
+            for c in range(ncam):
+                if c == r:
+                    continue
+                T_c_ref = np.linalg.inv(T[c]) @ T[r]
+                kk, hh = self.params[c]
+                kcc = self.kcams[c]
+                wp.launch(sweep.PLAN_KERNELS[(kcc.lens, kcc.housing)]["selection_score"], dim=(M, M), device=dev,
+                          inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_ref[:3, :3]), _vec3(T_c_ref[:3, 3]),
+                                  self.inv_near, self.inv_far, n, max(2, (n + 1) // 2), self.masks, ref["origin"],
+                                  ref["direction"], ref["valid"]],
+                          outputs=[score, selected])
+            ref["selected"] = selected
+            ref["sweep_uv"] = wp.full((n, M, M), wp.vec2(-1.0e9, -1.0e9), dtype=wp.vec2, device=dev)
+            for c in range(ncam):
+                if c == r:
+                    continue
+                T_c_ref = np.linalg.inv(T[c]) @ T[r]
+                kk, hh = self.params[c]
+                kcc = self.kcams[c]
+                wp.launch(sweep.PLAN_KERNELS[(kcc.lens, kcc.housing)]["sweep_grid"], dim=(n, M, M), device=dev,
+                          inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_ref[:3, :3]), _vec3(T_c_ref[:3, 3]),
+                                  self.inv_near, self.inv_far, self.masks, ref["origin"], ref["direction"], selected],
+                          outputs=[ref["sweep_uv"]])
+            ref["guide"] = wp.empty((M, M), dtype=wp.vec3, device=dev)
+            ref["cost"] = wp.empty((n, M, M), dtype=wp.float32, device=dev)
+            ref["distance"] = wp.empty((M, M), dtype=wp.float32, device=dev)
+            ref["T_rig_ref"] = T[r]
+            self.refs.append(ref)
+        self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size)
+
+        # Panorama: centre = mean of the reference camera centres (REFERENCE.md section 4).
+        self.centre = np.mean([T[r][:3, 3] for r in cfg.references], axis=0)
+        H, W = cfg.pano_height, cfg.pano_width
+        self.weights = wp.zeros((ncam, H, W), dtype=wp.float32, device=dev)
+        for c in range(ncam):
+            T_c_rig = np.linalg.inv(T[c])
+            kk, hh = self.params[c]
+            kcc = self.kcams[c]
+            wp.launch(stitch.BLEND_KERNELS[(kcc.lens, kcc.housing)]["blend_weights"], dim=(H, W), device=dev,
+                      inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]), _vec3(T_c_rig[:3, 3]),
+                              _vec3(self.centre), cfg.min_dist, cfg.max_dist, cfg.motion_px, math.radians(cfg.feather_deg),
+                              self.masks], outputs=[self.weights])
+        baselines = np.array([T[r][:3, 3] - self.centre for r in cfg.references])
+        axes = np.array([T[r][:3, 2] for r in cfg.references])
+        self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
+        self.axes = wp.array(axes.astype(np.float32), dtype=wp.vec3, device=dev)
+        self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
+        self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
+        self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)
+        self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
+        self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
+        self.images = wp.empty((ncam, self.height, self.width), dtype=wp.vec3, device=dev)
+        gains = np.ones((ncam, 3), dtype=np.float32) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
+        self.gains = wp.array(gains, dtype=wp.vec3, device=dev)
+        vig = np.zeros((ncam, 5), dtype=np.float32)
+        vig[:, 3] = (self.width - 1) / 2.0
+        vig[:, 4] = (self.height - 1) / 2.0
+        if self.config.vignetting is not None:
+            vig[:, :3] = np.asarray(self.config.vignetting, dtype=np.float32)
+        self.vignetting = wp.array(vig, dtype=wp.float32, device=dev)
+        self.built = True
+        return self
+
+    # -------------------------------------------------------------------------------------- per frame
+    def check_frames(self, frames) -> None:
+        shape = (len(self.rig.cameras), self.height, self.width, 3)
+        if tuple(frames.shape) != shape or frames.dtype not in (wp.uint8, np.uint8):
+            raise Uw360Error(f"frames must be uint8 of shape {shape} (cameras, rows, columns, BGR), got "
+                             f"{getattr(frames, 'dtype', '?')} {tuple(frames.shape)}")
+
+    def __call__(self, frames: wp.array) -> StitchOutput:
+        """frames: (ncam, H, W, 3) uint8 BGR on the stitcher's device. Only kernel launches (capturable)."""
+        cfg = self.config
+        dev = self.device
+        M = cfg.matching_size
+        n = cfg.candidates
+        wp.launch(sample.prepare_images, dim=self.images.shape, device=dev,
+                  inputs=[frames, self.gains, self.vignetting, 1 if cfg.vignetting is not None else 0], outputs=[self.images])
+        for ref in self.refs:
+            wp.launch(sweep.reference_colours, dim=(M, M), device=dev,
+                      inputs=[self.images, ref["index"], ref["grid_uv"], ref["valid"]], outputs=[ref["guide"]])
+            wp.launch(sweep.matching_cost, dim=(n, M, M), device=dev,
+                      inputs=[self.images, ref["guide"], ref["selected"], ref["sweep_uv"]], outputs=[ref["cost"]])
+            aggregated = self.pyramid.run(ref["cost"], ref["guide"])
+            wp.launch(depth.winner_takes_all, dim=(M, M), device=dev,
+                      inputs=[aggregated, ref["selected"], ref["valid"], self.inv_near, self.inv_far],
+                      outputs=[ref["distance"]])
+        H, W = cfg.pano_height, cfg.pano_width
+        wp.launch(stitch.clear_depth, dim=(H, W), device=dev, outputs=[self.depth_buffer])
+        centre = _vec3(self.centre)
+        for ref in self.refs:
+            T = ref["T_rig_ref"]
+            wp.launch(stitch.rasterise_reference, dim=(M, M), device=dev,
+                      inputs=[ref["distance"], ref["origin"], ref["direction"], _mat33(T[:3, :3]), _vec3(T[:3, 3]),
+                              centre, cfg.max_depth_ratio, cfg.max_quad_span_px], outputs=[self.depth_buffer])
+        wp.launch(stitch.inpaint_parallax, dim=(H, W), device=dev,
+                  inputs=[self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps], outputs=[self.pano_distance])
+        wp.launch(stitch.clear_accumulator, dim=(H, W), device=dev, outputs=[self.acc])
+        for c, cam in enumerate(self.rig.cameras):
+            T_c_rig = np.linalg.inv(cam.T_rig_cam)
+            kk, hh = self.params[c]
+            kcc = self.kcams[c]
+            wp.launch(stitch.BLEND_KERNELS[(kcc.lens, kcc.housing)]["accumulate_colour"], dim=(H, W), device=dev,
+                      inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]), _vec3(T_c_rig[:3, 3]),
+                              centre, cfg.max_dist, self.pano_distance, self.images, self.masks, self.weights],
+                      outputs=[self.acc])
+        wp.launch(stitch.finish_panorama, dim=(H, W), device=dev, inputs=[self.acc, self.pano_distance, centre],
+                  outputs=[self.rgb, self.points])
+        return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs])
+
+    def stitch_numpy(self, frames: list) -> dict:
+        """Convenience for files and tests: a list of (H, W, 3) uint8 BGR images -> NumPy outputs."""
+        if not self.built:
+            self.build()
+        stack = np.stack([np.asarray(f) for f in frames])
+        self.check_frames(stack)
+        out = self(wp.array(stack, dtype=wp.uint8, device=self.device))
+        return dict(rgb=out.rgb.numpy()[..., ::-1].copy(), distance=out.distance.numpy().copy(),
+                    points=out.points.numpy().copy(), reference_distance=[d.numpy().copy() for d in out.reference_distance])

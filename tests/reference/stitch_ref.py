@@ -1,0 +1,51 @@
+"""Independent float64 NumPy references for the stitching kernels (UWA360CAM IV.C as uw360 reads it)."""
+
+import numpy as np
+
+SPATIAL = {0: 1.0, 1: 0.5, 2: 0.25}
+
+
+def bilinear(img, u, v):
+    """img (H, W, C); (u, v) pixel coordinates with centres at integers; NaN outside [0, W-1] x [0, H-1]."""
+    h, w = img.shape[:2]
+    u = np.asarray(u, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    inside = (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
+    uc = np.clip(u, 0, w - 1)
+    vc = np.clip(v, 0, h - 1)
+    x0 = np.clip(np.floor(uc).astype(int), 0, w - 2)
+    y0 = np.clip(np.floor(vc).astype(int), 0, h - 2)
+    fx = (uc - x0)[..., None]
+    fy = (vc - y0)[..., None]
+    top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
+    bot = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
+    out = top * (1 - fy) + bot * fy
+    out[~inside] = np.nan
+    return out
+
+
+def downsample(values, guide, sigma_i):
+    """eq. 19 with eq. 18 weights: values (..., h, w) with guide (h, w, 3) -> (..., ceil(h/2), ceil(w/2))."""
+    h, w = guide.shape[:2]
+    hc, wc = (h + 1) // 2, (w + 1) // 2
+    out = np.zeros(values.shape[:-2] + (hc, wc))
+    for y in range(hc):
+        for x in range(wc):
+            cy, cx = min(2 * y, h - 1), min(2 * x, w - 1)
+            acc = 0.0
+            tau = 0.0
+            for n in (-1, 0, 1):
+                for m in (-1, 0, 1):
+                    yy, xx = cy + n, cx + m
+                    if 0 <= yy < h and 0 <= xx < w:
+                        d = guide[cy, cx] - guide[yy, xx]
+                        wgt = SPATIAL[abs(m) + abs(n)] * np.exp(-(d @ d) / (2 * sigma_i**2))
+                        acc = acc + wgt * values[..., yy, xx]
+                        tau += wgt
+            out[..., y, x] = acc / tau
+    return out
+
+
+def parabola_offset(cm, c0, cp):
+    den = cm - 2 * c0 + cp
+    return 0.0 if den <= 0 else float(np.clip(0.5 * (cm - cp) / den, -0.5, 0.5))

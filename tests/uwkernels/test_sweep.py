@@ -1,0 +1,172 @@
+"""Stitching kernels against small float64 NumPy references: cost, pyramid, winner-takes-all, blending."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from tests.reference import stitch_ref
+from uwkernels import aggregate, depth, equirect, sample, sweep
+
+
+def _stack(images):
+    return wp.array(np.ascontiguousarray(np.stack(images)).astype(np.float32), dtype=wp.vec3)
+
+
+def test_bilinear_matches_reference(device, rng):
+    img = rng.uniform(0, 255, size=(37, 53, 3))
+    uv = np.column_stack([rng.uniform(-2, 55, 3000), rng.uniform(-2, 39, 3000)])
+
+    @wp.kernel
+    def k(images: wp.array3d(dtype=wp.vec3), uv: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec3),
+          ok: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        c, v = sample.bilinear(images, 0, uv[i])
+        out[i] = c
+        ok[i] = wp.where(v, 1, 0)
+
+    out = wp.zeros(len(uv), dtype=wp.vec3, device=device)
+    ok = wp.zeros(len(uv), dtype=wp.int32, device=device)
+    wp.launch(k, dim=len(uv), inputs=[_stack([img]).to(device), wp.array(uv.astype(np.float32), dtype=wp.vec2, device=device), out, ok],
+              device=device)
+    ref = stitch_ref.bilinear(img, uv[:, 0], uv[:, 1])
+    inside = ~np.isnan(ref[:, 0])
+    assert (ok.numpy().astype(bool) == inside).all()
+    np.testing.assert_allclose(out.numpy()[inside], ref[inside], atol=2e-3)
+
+
+def test_matching_cost_of_a_known_shift(device, rng):
+    """A second camera that sees the reference shifted by 3 px: the candidate whose sweep pixel carries that
+    shift has zero cost, the others the reference's mean absolute difference (eq. 17)."""
+    h, w, n = 24, 40, 5
+    ref_img = rng.uniform(0, 255, size=(h, w + 8, 3))
+    shifted = np.roll(ref_img, 3, axis=1)
+    images = _stack([ref_img[:, :w], shifted[:, :w]])
+    guide = ref_img[:, :w].astype(np.float32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    shifts = np.array([0, 1, 3, 5, -2], dtype=np.float64)
+    uv = np.zeros((n, h, w, 2), dtype=np.float32)
+    for i, s in enumerate(shifts):
+        uv[i, ..., 0] = xx + s
+        uv[i, ..., 1] = yy
+    selected = np.ones((h, w), dtype=np.int32)
+    selected[0, 0] = -1
+    cost = wp.zeros((n, h, w), dtype=wp.float32, device=device)
+    wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,
+              inputs=[images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
+                      wp.array(selected, dtype=wp.int32, device=device), wp.array(uv, dtype=wp.vec2, device=device)],
+              outputs=[cost])
+    c = cost.numpy()
+    samp = np.stack([stitch_ref.bilinear(shifted[:, :w], uv[i, ..., 0], uv[i, ..., 1]) for i in range(n)])
+    ref = np.abs(samp - ref_img[None, :, :w]).mean(axis=-1)
+    ref[np.isnan(ref)] = float(sweep.INVALID_COST)
+    ref[:, 0, 0] = float(sweep.INVALID_COST)
+    np.testing.assert_allclose(c, ref, rtol=1e-5, atol=1e-3)
+    interior = (slice(1, None), slice(4, w - 6))
+    assert np.abs(c[2][interior]).max() < 1e-3  # the true shift matches exactly
+
+
+def test_pyramid_downsample_matches_reference(device, rng):
+    h, w, n = 13, 18, 3
+    guide = rng.uniform(0, 255, size=(h, w, 3))
+    cost = rng.uniform(0, 50, size=(n, h, w))
+    out = wp.zeros((n, (h + 1) // 2, (w + 1) // 2), dtype=wp.float32, device=device)
+    inv = 1.0 / (2 * 10.0**2)
+    wp.launch(aggregate.downsample_cost, dim=out.shape, device=device,
+              inputs=[wp.array(cost.astype(np.float32), device=device), wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device), inv],
+              outputs=[out])
+    np.testing.assert_allclose(out.numpy(), stitch_ref.downsample(cost, guide, 10.0), rtol=1e-4, atol=1e-4)
+    g = wp.zeros(((h + 1) // 2, (w + 1) // 2), dtype=wp.vec3, device=device)
+    wp.launch(aggregate.downsample_guide, dim=g.shape, device=device,
+              inputs=[wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device), inv], outputs=[g])
+    ref = np.moveaxis(stitch_ref.downsample(np.moveaxis(guide, -1, 0), guide, 10.0), 0, -1)
+    np.testing.assert_allclose(g.numpy(), ref, rtol=1e-4, atol=1e-3)
+
+
+def test_pyramid_preserves_a_step_edge_and_smooths_flat_regions(device, rng):
+    """Guide with a step edge (dark | bright); cost noisy around a different level on each side."""
+    n, m = 2, 64
+    guide = np.zeros((m, m, 3))
+    guide[:, m // 2:] = 200.0
+    level = np.where(np.arange(m)[None, :] < m // 2, 10.0, 40.0) * np.ones((m, 1))
+    noisy = level + rng.normal(0, 5.0, size=(n, m, m))
+    pyr = aggregate.Pyramid(n, m, m, device)
+    out = pyr.run(wp.array(noisy.astype(np.float32), device=device), wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device))
+    agg = out.numpy()
+    assert pyr.levels > 3
+    # Flat regions: noise reduced well below the input's.
+    for side in (slice(4, m // 2 - 4), slice(m // 2 + 4, m - 4)):
+        assert agg[:, :, side].std(axis=(1, 2)).max() < 0.5 * noisy[:, :, side].std(axis=(1, 2)).min()
+    # The edge: columns next to it keep their own side's level (no bleeding across the step).
+    left = agg[:, :, m // 2 - 1].mean()
+    right = agg[:, :, m // 2].mean()
+    assert abs(left - 10.0) < 2.0 and abs(right - 40.0) < 2.0
+    # Without edge-preserving weights the same filter would bleed: check the step survives sharply.
+    assert right - left > 25.0
+
+
+def test_parabola_fit_and_winner_takes_all(device, rng):
+    """Costs sampled from a parabola in candidate index with a known vertex: the kernel recovers the vertex
+    and converts it to distance through inverse distance."""
+    n, h, w = 16, 6, 7
+    inv_near, inv_far = 1 / 0.5, 1 / 50.0
+    vertex = rng.uniform(1.2, n - 2.2, size=(h, w))
+    i = np.arange(n)[:, None, None]
+    cost = 3.0 * (i - vertex[None]) ** 2 + 7.0
+    selected = np.zeros((h, w), dtype=np.int32)
+    valid = np.ones((h, w), dtype=np.uint8)
+    selected[0, 0] = -1
+    valid[1, 1] = 0
+    out = wp.zeros((h, w), dtype=wp.float32, device=device)
+    wp.launch(depth.winner_takes_all, dim=(h, w), device=device,
+              inputs=[wp.array(cost.astype(np.float32), device=device), wp.array(selected, device=device),
+                      wp.array(valid, device=device), inv_near, inv_far], outputs=[out])
+    d = out.numpy()
+    best = np.argmin(cost, axis=0)
+    ref = np.zeros((h, w))
+    for y in range(h):
+        for x in range(w):
+            b = best[y, x]
+            delta = stitch_ref.parabola_offset(cost[b - 1, y, x], cost[b, y, x], cost[b + 1, y, x])
+            ref[y, x] = 1.0 / (inv_near + (b + delta) / (n - 1) * (inv_far - inv_near))
+    expected_exact = 1.0 / (inv_near + vertex / (n - 1) * (inv_far - inv_near))
+    ref[0, 0] = ref[1, 1] = 0.0
+    expected_exact[0, 0] = expected_exact[1, 1] = 0.0
+    np.testing.assert_allclose(d, ref, rtol=1e-5)
+    np.testing.assert_allclose(d, expected_exact, rtol=1e-4)
+
+
+def test_candidates_uniform_in_inverse_distance(device):
+    n = 32
+    out = wp.zeros(n, dtype=wp.float32, device=device)
+
+    @wp.kernel
+    def k(out: wp.array(dtype=wp.float32), inv_near: float, inv_far: float):
+        i = wp.tid()
+        out[i] = sweep.candidate_distance(i, out.shape[0], inv_near, inv_far)
+
+    wp.launch(k, dim=n, inputs=[out, 1 / 0.55, 1 / 100.0], device=device)
+    d = out.numpy().astype(np.float64)
+    assert abs(d[0] - 0.55) < 1e-6 and abs(d[-1] - 100.0) < 1e-3
+    np.testing.assert_allclose(np.diff(1 / d), np.full(n - 1, (1 / 100 - 1 / 0.55) / (n - 1)), rtol=1e-4)
+
+
+def test_equirect_round_trip(device, rng):
+    w, h = 96, 48
+
+    @wp.kernel
+    def k(dirs: wp.array2d(dtype=wp.vec3), px: wp.array2d(dtype=wp.vec2), width: int, height: int):
+        y, x = wp.tid()
+        d = equirect.pixel_to_dir(float(x), float(y), width, height)
+        dirs[y, x] = d
+        px[y, x] = equirect.dir_to_pixel(d * 3.7, width, height)
+
+    dirs = wp.zeros((h, w), dtype=wp.vec3, device=device)
+    px = wp.zeros((h, w), dtype=wp.vec2, device=device)
+    wp.launch(k, dim=(h, w), inputs=[dirs, px, w, h], device=device)
+    np.testing.assert_allclose(dirs.numpy(), equirect.directions(w, h), atol=1e-6)
+    col, row = np.meshgrid(np.arange(w), np.arange(h))
+    np.testing.assert_allclose(px.numpy()[..., 0], col, atol=1e-3)
+    np.testing.assert_allclose(px.numpy()[..., 1], row, atol=1e-3)
+    # Row 0 looks up (-y), the centre column looks forward (+z).
+    assert equirect.directions(w, h)[0, w // 2, 1] < -0.99
+    np.testing.assert_allclose(equirect.directions(w, h)[h // 2, w // 2], [0, 0, 1], atol=0.07)

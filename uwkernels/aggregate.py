@@ -1,0 +1,173 @@
+"""Edge-preserving pyramid cost aggregation (UWA360CAM eqs. 18-19, after Meuleman et al., CVPR 2021).
+
+Down (eq. 19): every level halves the grid; a coarse cell is the normalised sum over the 3x3 fine cells
+around (2x, 2y) with weight s(m, n) * w_mn, s = 1 (centre), 0.5 (edge), 0.25 (corner), and the bilateral
+weight of eq. 18, w_mn = exp(-|I(2x, 2y) - I(2x+m, 2y+n)|^2 / (2 sigma_i^2)) (the paper prints the exponent
+without its minus sign; the decaying form is the bilateral weight it names). The guidance image is
+downsampled by the same filter, so every level has its own guidance.
+
+Up: each fine cell gathers the 2x2 nearest coarse cells with bilinear weights times the guidance weight
+exp(-|I_fine(p) - I_coarse(q)|^2 / (2 sigma_i^2)) ("minimal pixel support"), and mixes the result with its
+own cost by the scale weight lambda = exp(-|I_fine(p) - I_up(p)|^2 / (2 sigma_s^2)):
+C'(p) = (1 - lambda) * C(p) + lambda * U(p), so flat regions (where the pixel looks like its coarse
+neighbourhood) take the coarse scales' aggregated cost and edges and fine texture keep their own evidence. The UWA360CAM text names the scale weight (sigma_s = 25) without its formula;
+this is uw360's reading, documented here and in the README.
+"""
+
+import warp as wp
+
+SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
+SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
+
+
+@wp.func
+def _colour_weight(a: wp.vec3, b: wp.vec3, inv_two_sigma2: float):
+    d = a - b
+    return wp.exp(-wp.dot(d, d) * inv_two_sigma2)
+
+
+@wp.func
+def _spatial(m: int, n: int):
+    k = wp.abs(m) + wp.abs(n)
+    if k == 0:
+        return 1.0
+    if k == 1:
+        return 0.5
+    return 0.25
+
+
+@wp.kernel(enable_backward=False)
+def downsample_guide(fine: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float, coarse: wp.array2d(dtype=wp.vec3)):
+    y, x = wp.tid()
+    hf = fine.shape[0]
+    wf = fine.shape[1]
+    cy = wp.min(2 * y, hf - 1)
+    cx = wp.min(2 * x, wf - 1)
+    centre = fine[cy, cx]
+    acc = wp.vec3(0.0)
+    tau = float(0.0)
+    for n in range(-1, 2):
+        for m in range(-1, 2):
+            yy = cy + n
+            xx = cx + m
+            if yy >= 0 and yy < hf and xx >= 0 and xx < wf:
+                c = fine[yy, xx]
+                wgt = _spatial(m, n) * _colour_weight(centre, c, inv_two_sigma2)
+                acc = acc + wgt * c
+                tau = tau + wgt
+    coarse[y, x] = acc / tau
+
+
+@wp.kernel(enable_backward=False)
+def downsample_cost(fine: wp.array3d(dtype=wp.float32), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
+                    coarse: wp.array3d(dtype=wp.float32)):
+    """eq. 19 on every cost slice at once: (N, h, w) -> (N, ceil(h/2), ceil(w/2))."""
+    i, y, x = wp.tid()
+    hf = fine.shape[1]
+    wf = fine.shape[2]
+    cy = wp.min(2 * y, hf - 1)
+    cx = wp.min(2 * x, wf - 1)
+    centre = guide[cy, cx]
+    acc = float(0.0)
+    tau = float(0.0)
+    for n in range(-1, 2):
+        for m in range(-1, 2):
+            yy = cy + n
+            xx = cx + m
+            if yy >= 0 and yy < hf and xx >= 0 and xx < wf:
+                wgt = _spatial(m, n) * _colour_weight(centre, guide[yy, xx], inv_two_sigma2)
+                acc = acc + wgt * fine[i, yy, xx]
+                tau = tau + wgt
+    coarse[i, y, x] = acc / tau
+
+
+@wp.kernel(enable_backward=False)
+def upsample_mix(fine: wp.array3d(dtype=wp.float32), fine_guide: wp.array2d(dtype=wp.vec3),
+                 coarse: wp.array3d(dtype=wp.float32), coarse_guide: wp.array2d(dtype=wp.vec3),
+                 inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=wp.float32)):
+    """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost."""
+    i, y, x = wp.tid()
+    hc = coarse.shape[1]
+    wc = coarse.shape[2]
+    # Fine cell centre in coarse coordinates (coarse cell j covers fine 2j).
+    fy = float(y) * 0.5
+    fx = float(x) * 0.5
+    y0 = wp.min(int(fy), hc - 1)
+    x0 = wp.min(int(fx), wc - 1)
+    y1 = wp.min(y0 + 1, hc - 1)
+    x1 = wp.min(x0 + 1, wc - 1)
+    ay = fy - float(y0)
+    ax = fx - float(x0)
+    g = fine_guide[y, x]
+    acc = float(0.0)
+    tau = float(0.0)
+    gup = wp.vec3(0.0)
+    bsum = float(0.0)
+    for n in range(2):
+        for m in range(2):
+            yy = y0
+            by = 1.0 - ay
+            if n == 1:
+                yy = y1
+                by = ay
+            xx = x0
+            bx = 1.0 - ax
+            if m == 1:
+                xx = x1
+                bx = ax
+            b = by * bx
+            cg = coarse_guide[yy, xx]
+            wgt = b * _colour_weight(g, cg, inv_two_sigma_i2)
+            acc = acc + wgt * coarse[i, yy, xx]
+            tau = tau + wgt
+            gup = gup + b * cg
+            bsum = bsum + b
+    up = fine[i, y, x]
+    if tau > 1.0e-12:
+        up = acc / tau
+    lam = _colour_weight(g, gup / bsum, inv_two_sigma_s2)
+    out[i, y, x] = (1.0 - lam) * fine[i, y, x] + lam * up
+
+
+class Pyramid:
+    """Preallocated levels for an (N, M, M) cost volume; ``run`` launches the fixed kernel sequence.
+
+    Levels halve down to ``min_size`` (a few pixels, as published). Constructor allocates only; no
+    compute. ``run(cost, guide)`` returns the aggregated (N, M, M) volume (an internal buffer).
+    """
+
+    def __init__(self, n: int, height: int, width: int, device, sigma_i: float = SIGMA_I, sigma_s: float = SIGMA_S,
+                 min_size: int = 4):
+        self.device = device
+        self.inv_i = 1.0 / (2.0 * sigma_i * sigma_i)
+        self.inv_s = 1.0 / (2.0 * sigma_s * sigma_s)
+        self.shapes = [(height, width)]
+        while min(self.shapes[-1]) > min_size:
+            h, w = self.shapes[-1]
+            self.shapes.append(((h + 1) // 2, (w + 1) // 2))
+        self.guides = [None] + [wp.empty(s, dtype=wp.vec3, device=device) for s in self.shapes[1:]]
+        self.costs = [None] + [wp.empty((n,) + s, dtype=wp.float32, device=device) for s in self.shapes[1:]]
+        self.mixed = [wp.empty((n,) + s, dtype=wp.float32, device=device) for s in self.shapes[:-1]]
+        self.n = n
+
+    @property
+    def levels(self) -> int:
+        return len(self.shapes)
+
+    def run(self, cost: wp.array, guide: wp.array) -> wp.array:
+        if len(self.shapes) == 1:
+            return cost
+        self.guides[0] = guide
+        self.costs[0] = cost
+        for l in range(1, len(self.shapes)):
+            wp.launch(downsample_guide, dim=self.shapes[l], inputs=[self.guides[l - 1], self.inv_i],
+                      outputs=[self.guides[l]], device=self.device)
+            wp.launch(downsample_cost, dim=(self.n,) + self.shapes[l],
+                      inputs=[self.costs[l - 1], self.guides[l - 1], self.inv_i], outputs=[self.costs[l]], device=self.device)
+        upper = self.costs[-1]
+        for l in range(len(self.shapes) - 2, -1, -1):
+            wp.launch(upsample_mix, dim=(self.n,) + self.shapes[l],
+                      inputs=[self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s],
+                      outputs=[self.mixed[l]], device=self.device)
+            upper = self.mixed[l]
+        return upper

@@ -1,0 +1,52 @@
+"""Image sampling on the device: bilinear lookups of float RGB images and image preparation."""
+
+from typing import Any
+
+import warp as wp
+
+
+@wp.func
+def bilinear(img: wp.array3d(dtype=wp.vec3), cam: int, uv: wp.vec2):
+    """Bilinear sample of camera ``cam`` of a stacked (ncam, H, W) vec3 image at pixel uv (centres at
+    integers). Returns (colour, valid); valid is False outside [0, W-1] x [0, H-1]."""
+    h = img.shape[1]
+    w = img.shape[2]
+    x = uv[0]
+    y = uv[1]
+    if not (x >= 0.0 and y >= 0.0 and x <= float(w - 1) and y <= float(h - 1)):
+        return wp.vec3(0.0), False
+    x0 = wp.min(int(x), w - 2)
+    y0 = wp.min(int(y), h - 2)
+    x0 = wp.max(x0, 0)
+    y0 = wp.max(y0, 0)
+    fx = x - float(x0)
+    fy = y - float(y0)
+    c00 = img[cam, y0, x0]
+    c01 = img[cam, y0, x0 + 1]
+    c10 = img[cam, y0 + 1, x0]
+    c11 = img[cam, y0 + 1, x0 + 1]
+    top = c00 + fx * (c01 - c00)
+    bot = c10 + fx * (c11 - c10)
+    return top + fy * (bot - top), True
+
+
+@wp.kernel(enable_backward=False)
+def prepare_images(raw: wp.array4d(dtype=wp.uint8), gain: wp.array(dtype=wp.vec3),
+                   vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int,
+                   out: wp.array3d(dtype=wp.vec3)):
+    """uint8 (ncam, H, W, 3) BGR frames -> float RGB on 0-255, divided by the per-camera colour gain and,
+    when use_vignetting, by the per-camera radial vignetting polynomial 1 + v1 r^2 + v2 r^4 + v3 r^6
+    (r normalised by the half-diagonal; coefficients in vignetting[cam, 0:3], centre in [3:5])."""
+    c, y, x = wp.tid()
+    rgb = wp.vec3(float(raw[c, y, x, 2]), float(raw[c, y, x, 1]), float(raw[c, y, x, 0]))
+    g = gain[c]
+    rgb = wp.cw_div(rgb, g)
+    if use_vignetting != 0:
+        h = float(raw.shape[1])
+        w = float(raw.shape[2])
+        dx = float(x) - vignetting[c, 3]
+        dy = float(y) - vignetting[c, 4]
+        r2 = (dx * dx + dy * dy) / (0.25 * (w * w + h * h))
+        v = 1.0 + r2 * (vignetting[c, 0] + r2 * (vignetting[c, 1] + r2 * vignetting[c, 2]))
+        rgb = rgb / wp.max(v, 1.0e-3)
+    out[c, y, x] = rgb

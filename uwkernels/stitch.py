@@ -1,0 +1,245 @@
+"""Distance-aware stitching of reference distance maps into an equirectangular RGB-D panorama.
+
+1. Rasterise each reference's distance map into the panorama as a mesh of grid quads (two triangles each),
+   distances measured from the panorama centre, with a depth test (atomic min). Quads that straddle a
+   depth discontinuity (corner distances differing by more than ``max_ratio``) are not drawn: those
+   are the disocclusions.
+2. Inpaint the holes along the parallax direction: the great circle through the pixel's direction and the
+   baseline from the panorama centre to the reference, taking the farther (background) of the first valid
+   distances found on either side.
+3. Colours from every camera: the panorama point at its distance is projected through each camera's exact
+   model; the colours are blended with plan weights that prefer cameras whose pixels move least with
+   distance (the smallest parallax) and feather towards the edge of each lens's field of view.
+Panorama pixels no distance reaches keep distance 0 (invalid) and take colours at the farthest candidate.
+"""
+
+from typing import Any
+
+import warp as wp
+
+from . import camera as camera_mod
+from .equirect import dir_to_pixel, pixel_to_dir
+from .sample import bilinear
+from .sweep import in_image_mask
+
+FAR_SENTINEL = wp.constant(3.0e38)  # "no distance yet" in the depth buffer (atomic min)
+
+
+@wp.kernel(enable_backward=False)
+def clear_depth(depth: wp.array2d(dtype=wp.float32)):
+    y, x = wp.tid()
+    depth[y, x] = FAR_SENTINEL
+
+
+@wp.func
+def _pano_point(o: wp.vec3, w: wp.vec3, d: float, R_rig_ref: wp.mat33, t_rig_ref: wp.vec3, centre: wp.vec3):
+    return R_rig_ref * (o + d * w) + t_rig_ref - centre
+
+
+@wp.func
+def _edge(a: wp.vec2, b: wp.vec2, p: wp.vec2):
+    return (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])
+
+
+@wp.func
+def _raster_triangle(depth: wp.array2d(dtype=wp.float32), a: wp.vec2, b: wp.vec2, c: wp.vec2,
+                     da: float, db: float, dc: float, width: int, height: int):
+    area = _edge(a, b, c)
+    if wp.abs(area) < 1.0e-12:
+        return
+    x0 = int(wp.ceil(wp.min(a[0], wp.min(b[0], c[0]))))
+    x1 = int(wp.floor(wp.max(a[0], wp.max(b[0], c[0]))))
+    y0 = int(wp.ceil(wp.min(a[1], wp.min(b[1], c[1]))))
+    y1 = int(wp.floor(wp.max(a[1], wp.max(b[1], c[1]))))
+    y0 = wp.max(y0, 0)
+    y1 = wp.min(y1, height - 1)
+    for yy in range(y0, y1 + 1):
+        for xx in range(x0, x1 + 1):
+            p = wp.vec2(float(xx), float(yy))
+            w0 = _edge(b, c, p) / area
+            w1 = _edge(c, a, p) / area
+            w2 = _edge(a, b, p) / area
+            if w0 >= -1.0e-6 and w1 >= -1.0e-6 and w2 >= -1.0e-6:
+                # Interpolate inverse distance (perspective-correct along the surface) and wrap longitude.
+                inv = w0 / da + w1 / db + w2 / dc
+                col = xx % width
+                if col < 0:
+                    col = col + width
+                wp.atomic_min(depth, yy, col, 1.0 / inv)
+
+
+@wp.kernel(enable_backward=False)
+def rasterise_reference(distance: wp.array2d(dtype=wp.float32), origin: wp.array2d(dtype=wp.vec3),
+                        direction: wp.array2d(dtype=wp.vec3), R_rig_ref: wp.mat33, t_rig_ref: wp.vec3,
+                        centre: wp.vec3, max_ratio: float, max_span: float, depth: wp.array2d(dtype=wp.float32)):
+    y, x = wp.tid()
+    m = distance.shape[0]
+    if x + 1 >= distance.shape[1] or y + 1 >= m:
+        return
+    d00 = distance[y, x]
+    d01 = distance[y, x + 1]
+    d10 = distance[y + 1, x]
+    d11 = distance[y + 1, x + 1]
+    if d00 <= 0.0 or d01 <= 0.0 or d10 <= 0.0 or d11 <= 0.0:
+        return
+    p00 = _pano_point(origin[y, x], direction[y, x], d00, R_rig_ref, t_rig_ref, centre)
+    p01 = _pano_point(origin[y, x + 1], direction[y, x + 1], d01, R_rig_ref, t_rig_ref, centre)
+    p10 = _pano_point(origin[y + 1, x], direction[y + 1, x], d10, R_rig_ref, t_rig_ref, centre)
+    p11 = _pano_point(origin[y + 1, x + 1], direction[y + 1, x + 1], d11, R_rig_ref, t_rig_ref, centre)
+    r00 = wp.length(p00)
+    r01 = wp.length(p01)
+    r10 = wp.length(p10)
+    r11 = wp.length(p11)
+    rmax = wp.max(wp.max(r00, r01), wp.max(r10, r11))
+    rmin = wp.min(wp.min(r00, r01), wp.min(r10, r11))
+    if rmax > max_ratio * rmin:
+        return  # a depth discontinuity: left as a hole for the parallax inpainting
+    width = depth.shape[1]
+    height = depth.shape[0]
+    a = dir_to_pixel(p00, width, height)
+    b = dir_to_pixel(p01, width, height)
+    c = dir_to_pixel(p10, width, height)
+    d = dir_to_pixel(p11, width, height)
+    # Keep the quad on one side of the longitude seam.
+    half = 0.5 * float(width)
+    b = wp.vec2(b[0] + float(width) * wp.round((a[0] - b[0]) / float(width)), b[1])
+    c = wp.vec2(c[0] + float(width) * wp.round((a[0] - c[0]) / float(width)), c[1])
+    d = wp.vec2(d[0] + float(width) * wp.round((a[0] - d[0]) / float(width)), d[1])
+    span = wp.max(wp.max(wp.abs(a[0] - b[0]), wp.abs(a[0] - c[0])), wp.abs(a[0] - d[0]))
+    span = wp.max(span, wp.max(wp.max(wp.abs(a[1] - b[1]), wp.abs(a[1] - c[1])), wp.abs(a[1] - d[1])))
+    if span > max_span or span > half:
+        return  # degenerate near the poles or a stretched quad
+    _raster_triangle(depth, a, b, d, r00, r01, r11, width, height)
+    _raster_triangle(depth, a, d, c, r00, r11, r10, width, height)
+
+
+@wp.kernel(enable_backward=False)
+def inpaint_parallax(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
+                     axes: wp.array(dtype=wp.vec3), max_steps: int, out: wp.array2d(dtype=wp.float32)):
+    """Fill holes along the parallax direction of the reference facing the pixel; 0 where none found."""
+    y, x = wp.tid()
+    height = depth.shape[0]
+    width = depth.shape[1]
+    d0 = depth[y, x]
+    if d0 < FAR_SENTINEL:
+        out[y, x] = d0
+        return
+    g = pixel_to_dir(float(x), float(y), width, height)
+    best = int(0)
+    best_dot = float(-2.0)
+    for r in range(baselines.shape[0]):
+        a = wp.dot(axes[r], g)
+        if a > best_dot:
+            best_dot = a
+            best = r
+    b = baselines[best]
+    t = b - wp.dot(b, g) * g
+    if wp.length(t) < 1.0e-9:
+        out[y, x] = 0.0
+        return
+    t = wp.normalize(t)
+    step = 3.14159265 / float(height)  # about one panorama pixel of arc
+    found_pos = float(0.0)
+    found_neg = float(0.0)
+    for k in range(1, max_steps + 1):
+        if found_pos == 0.0:
+            p = dir_to_pixel(wp.normalize(g + float(k) * step * t), width, height)
+            col = int(wp.round(p[0])) % width
+            row = wp.clamp(int(wp.round(p[1])), 0, height - 1)
+            if col < 0:
+                col = col + width
+            v = depth[row, col]
+            if v < FAR_SENTINEL:
+                found_pos = v
+        if found_neg == 0.0:
+            p = dir_to_pixel(wp.normalize(g - float(k) * step * t), width, height)
+            col = int(wp.round(p[0])) % width
+            row = wp.clamp(int(wp.round(p[1])), 0, height - 1)
+            if col < 0:
+                col = col + width
+            v = depth[row, col]
+            if v < FAR_SENTINEL:
+                found_neg = v
+    out[y, x] = wp.max(found_pos, found_neg)
+
+
+def _make_blend_kernels(lens: str, shape: str) -> dict:
+    project_point = camera_mod.KERNELS[(lens, shape)]["project_point"]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def blend_weights(k: Any, h: Any, cos_half_fov: float, cam: int, R_c_rig: wp.mat33, t_c_rig: wp.vec3,
+                      centre: wp.vec3, d_near: float, d_far: float, motion_px: float, feather: float,
+                      mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32)):
+        """Plan weight of camera ``cam`` at each panorama pixel: feather / (1 + motion / motion_px)^2, with
+        motion the pixel displacement between the nearest and farthest candidate (small = little parallax)."""
+        y, x = wp.tid()
+        height = weights.shape[1]
+        width = weights.shape[2]
+        g = pixel_to_dir(float(x), float(y), width, height)
+        p0 = R_c_rig * (centre + d_near * g) + t_c_rig
+        p1 = R_c_rig * (centre + d_far * g) + t_c_rig
+        uv0, ok0 = wp.static(project_point)(k, h, p0, cos_half_fov)
+        uv1, ok1 = wp.static(project_point)(k, h, p1, cos_half_fov)
+        wgt = float(0.0)
+        if ok1 and in_image_mask(uv1, mask, cam):
+            motion = float(1.0e3)
+            if ok0 and in_image_mask(uv0, mask, cam):
+                motion = wp.length(uv1 - uv0)
+            # Feather over the outer ``feather`` radians of the field of view (cos_half_fov = -1: none).
+            ang = wp.acos(wp.clamp(wp.normalize(p1)[2], -1.0, 1.0))
+            edge = wp.acos(wp.clamp(cos_half_fov, -1.0, 1.0))
+            f = wp.clamp((edge - ang) / feather, 0.0, 1.0)
+            q = 1.0 + motion / motion_px
+            wgt = f / (q * q)
+        weights[cam, y, x] = wgt
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def accumulate_colour(k: Any, h: Any, cos_half_fov: float, cam: int, R_c_rig: wp.mat33, t_c_rig: wp.vec3,
+                          centre: wp.vec3, d_far: float, distance: wp.array2d(dtype=wp.float32),
+                          images: wp.array3d(dtype=wp.vec3), mask: wp.array3d(dtype=wp.uint8),
+                          weights: wp.array3d(dtype=wp.float32), acc: wp.array2d(dtype=wp.vec4)):
+        y, x = wp.tid()
+        wgt = weights[cam, y, x]
+        if wgt <= 0.0:
+            return
+        height = distance.shape[0]
+        width = distance.shape[1]
+        d = distance[y, x]
+        if d <= 0.0:
+            d = d_far
+        g = pixel_to_dir(float(x), float(y), width, height)
+        p = R_c_rig * (centre + d * g) + t_c_rig
+        uv, ok = wp.static(project_point)(k, h, p, cos_half_fov)
+        if not (ok and in_image_mask(uv, mask, cam)):
+            return
+        c, ok2 = bilinear(images, cam, uv)
+        if ok2:
+            acc[y, x] = acc[y, x] + wp.vec4(wgt * c[0], wgt * c[1], wgt * c[2], wgt)
+
+    return dict(blend_weights=blend_weights, accumulate_colour=accumulate_colour)
+
+
+BLEND_KERNELS = {key: _make_blend_kernels(*key) for key in camera_mod.KERNELS}
+
+
+@wp.kernel(enable_backward=False)
+def clear_accumulator(acc: wp.array2d(dtype=wp.vec4)):
+    y, x = wp.tid()
+    acc[y, x] = wp.vec4(0.0)
+
+
+@wp.kernel(enable_backward=False)
+def finish_panorama(acc: wp.array2d(dtype=wp.vec4), distance: wp.array2d(dtype=wp.float32), centre: wp.vec3,
+                    rgb: wp.array3d(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3)):
+    """Normalise the blended colours into an 8-bit RGB panorama; 3-D points in the rig frame (NaN-free:
+    invalid pixels get the centre and distance 0)."""
+    y, x = wp.tid()
+    a = acc[y, x]
+    c = wp.vec3(0.0)
+    if a[3] > 0.0:
+        c = wp.vec3(a[0], a[1], a[2]) / a[3]
+    for j in range(3):
+        rgb[y, x, j] = wp.uint8(int(wp.clamp(c[j] + 0.5, 0.0, 255.0)))
+    d = distance[y, x]
+    g = pixel_to_dir(float(x), float(y), distance.shape[1], distance.shape[0])
+    points[y, x] = centre + d * g

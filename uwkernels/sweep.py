@@ -1,0 +1,175 @@
+"""Sphere-sweep matching (UWA360CAM section IV.C, after Meuleman et al., CVPR 2021), refraction-aware.
+
+Plan (once per calibration):
+- reference grid: an M x M equidistant fisheye grid about the reference camera's optical axis covering
+  its field of view; cell (x, y) -> water direction g; the reference pixel is the exact projection of the
+  point at the farthest candidate distance along g (through lens and housing), and the cell's ray is that
+  pixel's water ray (origin o on the housing, direction w);
+- candidates: N distances uniform in inverse distance, d_i along the water ray, X_i = o + d_i * w
+  (i = 0 nearest);
+- camera selection (the paper's eq. 16): for every other camera, the angle at its centre between the
+  nearest and the farthest candidate it sees (projection valid, in the image and in the mask); cameras
+  must see the farthest candidate and at least half of them; the camera with the largest angle wins;
+- sweep grid: the selected camera's pixel of every X_i, through its exact model.
+Per frame: the matching cost (eq. 17): mean absolute RGB difference between the reference colour and the
+selected camera's colour sampled bilinearly at the sweep grid.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import warp as wp
+
+from . import camera as camera_mod
+from .sample import bilinear
+
+# Cost of a candidate the selected camera cannot see: a poor but bounded match on the 0-255 scale, so that
+# the aggregation treats it as evidence against the candidate without letting it swamp its neighbours.
+INVALID_COST = wp.constant(100.0)
+
+
+@wp.func
+def grid_direction(x: int, y: int, size: int, half_fov: float):
+    """Water direction of reference grid cell (x, y): equidistant fisheye, radius in [0, 1] -> angle."""
+    gx = (float(x) + 0.5) / float(size) * 2.0 - 1.0
+    gy = (float(y) + 0.5) / float(size) * 2.0 - 1.0
+    r = wp.sqrt(gx * gx + gy * gy)
+    if r > 1.0:
+        return wp.vec3(0.0, 0.0, 1.0), False
+    theta = r * half_fov
+    s = wp.sin(theta)
+    if r > 0.0:
+        return wp.vec3(s * gx / r, s * gy / r, wp.cos(theta)), True
+    return wp.vec3(0.0, 0.0, 1.0), True
+
+
+@wp.func
+def candidate_distance(i: int, n: int, inv_near: float, inv_far: float):
+    t = float(i) / float(wp.max(n - 1, 1))
+    return 1.0 / (inv_near + t * (inv_far - inv_near))
+
+
+@wp.func
+def in_image_mask(uv: wp.vec2, mask: wp.array3d(dtype=wp.uint8), cam: int):
+    h = mask.shape[1]
+    w = mask.shape[2]
+    if not (uv[0] >= 0.0 and uv[1] >= 0.0 and uv[0] <= float(w - 1) and uv[1] <= float(h - 1)):
+        return False
+    return mask[cam, int(uv[1] + 0.5), int(uv[0] + 0.5)] != wp.uint8(0)
+
+
+def _make_plan_kernels(lens: str, shape: str) -> dict:
+    fns = camera_mod.KERNELS[(lens, shape)]
+    unproject_pixel = fns["unproject_pixel"]
+    project_point = fns["project_point"]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def reference_grid(k: Any, h: Any, cos_half_fov: float, half_fov: float, d_far: float, cam: int,
+                       mask: wp.array3d(dtype=wp.uint8), grid_uv: wp.array2d(dtype=wp.vec2),
+                       origin: wp.array2d(dtype=wp.vec3), direction: wp.array2d(dtype=wp.vec3),
+                       valid: wp.array2d(dtype=wp.uint8)):
+        y, x = wp.tid()
+        size = grid_uv.shape[0]
+        g, ok = grid_direction(x, y, size, half_fov)
+        uv, ok2 = wp.static(project_point)(k, h, g * d_far, cos_half_fov)
+        ok = ok and ok2 and in_image_mask(uv, mask, cam)
+        o, w, ok3 = wp.static(unproject_pixel)(k, h, uv, cos_half_fov)
+        ok = ok and ok3
+        grid_uv[y, x] = uv
+        origin[y, x] = o
+        direction[y, x] = w
+        valid[y, x] = wp.uint8(1) if ok else wp.uint8(0)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def selection_score(k: Any, h: Any, cos_half_fov: float, cam: int, R_c_ref: wp.mat33, t_c_ref: wp.vec3,
+                        inv_near: float, inv_far: float, n: int, min_visible: int, mask: wp.array3d(dtype=wp.uint8),
+                        origin: wp.array2d(dtype=wp.vec3), direction: wp.array2d(dtype=wp.vec3),
+                        valid: wp.array2d(dtype=wp.uint8), best_score: wp.array2d(dtype=wp.float32),
+                        best_cam: wp.array2d(dtype=wp.int32)):
+        # eq. 16: the angular change at camera c between the nearest and the farthest candidate it sees.
+        # The paper requires the first and the last candidate; behind a housing the nearest candidates
+        # often fall outside every other camera's view, so a camera qualifies when it sees the farthest
+        # candidate and at least min_visible candidates in all, and the change is measured between the
+        # nearest and farthest of those.
+        y, x = wp.tid()
+        if valid[y, x] == wp.uint8(0):
+            return
+        o = origin[y, x]
+        w = direction[y, x]
+        count = int(0)
+        first = wp.vec3(0.0)
+        last = wp.vec3(0.0)
+        far_seen = bool(False)
+        for i in range(n):
+            d = candidate_distance(i, n, inv_near, inv_far)
+            p = R_c_ref * (o + d * w) + t_c_ref
+            uv, ok = wp.static(project_point)(k, h, p, cos_half_fov)
+            if ok and in_image_mask(uv, mask, cam):
+                if count == 0:
+                    first = p
+                last = p
+                count = count + 1
+                if i == n - 1:
+                    far_seen = True
+        if not far_seen or count < min_visible:
+            return
+        q = wp.acos(wp.clamp(wp.dot(wp.normalize(first), wp.normalize(last)), -1.0, 1.0))
+        if q > best_score[y, x]:
+            best_score[y, x] = q
+            best_cam[y, x] = cam
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def sweep_grid(k: Any, h: Any, cos_half_fov: float, cam: int, R_c_ref: wp.mat33, t_c_ref: wp.vec3,
+                   inv_near: float, inv_far: float, mask: wp.array3d(dtype=wp.uint8),
+                   origin: wp.array2d(dtype=wp.vec3), direction: wp.array2d(dtype=wp.vec3),
+                   selected: wp.array2d(dtype=wp.int32), uv_out: wp.array3d(dtype=wp.vec2)):
+        i, y, x = wp.tid()
+        if selected[y, x] != cam:
+            return
+        n = uv_out.shape[0]
+        d = candidate_distance(i, n, inv_near, inv_far)
+        p = R_c_ref * (origin[y, x] + d * direction[y, x]) + t_c_ref
+        uv, ok = wp.static(project_point)(k, h, p, cos_half_fov)
+        if not (ok and in_image_mask(uv, mask, cam)):
+            uv = wp.vec2(-1.0e9, -1.0e9)  # outside every image: the cost kernel marks it invalid
+        uv_out[i, y, x] = uv
+
+    return dict(reference_grid=reference_grid, selection_score=selection_score, sweep_grid=sweep_grid)
+
+
+PLAN_KERNELS = {key: _make_plan_kernels(*key) for key in camera_mod.KERNELS}
+
+
+@wp.kernel(enable_backward=False)
+def reference_colours(images: wp.array3d(dtype=wp.vec3), cam: int, grid_uv: wp.array2d(dtype=wp.vec2),
+                      valid: wp.array2d(dtype=wp.uint8), guide: wp.array2d(dtype=wp.vec3)):
+    """The reference camera's colour at every grid cell (the guidance image of the aggregation)."""
+    y, x = wp.tid()
+    c = wp.vec3(0.0)
+    if valid[y, x] != wp.uint8(0):
+        c, ok = bilinear(images, cam, grid_uv[y, x])
+    guide[y, x] = c
+
+
+@wp.kernel(enable_backward=False)
+def matching_cost(images: wp.array3d(dtype=wp.vec3), guide: wp.array2d(dtype=wp.vec3),
+                  selected: wp.array2d(dtype=wp.int32), sweep_uv: wp.array3d(dtype=wp.vec2),
+                  cost: wp.array3d(dtype=wp.float32)):
+    """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale)."""
+    i, y, x = wp.tid()
+    cam = selected[y, x]
+    if cam < 0:
+        cost[i, y, x] = INVALID_COST
+        return
+    c, ok = bilinear(images, cam, sweep_uv[i, y, x])
+    if not ok:
+        cost[i, y, x] = INVALID_COST
+        return
+    diff = c - guide[y, x]
+    cost[i, y, x] = (wp.abs(diff[0]) + wp.abs(diff[1]) + wp.abs(diff[2])) / 3.0
+
+
+def half_fov_radians(fov_deg: float | None) -> float:
+    return math.radians((220.0 if fov_deg is None else min(fov_deg, 359.0)) / 2.0)

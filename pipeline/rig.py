@@ -230,6 +230,33 @@ class Camera:
 
         return geometry.unproject(self, pixels)
 
+    def scaled(self, scale: float) -> "Camera":
+        """A copy for images resized by ``scale`` (fx, fy, cx, cy and the resolution; housing, pose and field
+        of view unchanged).
+
+        The new size is the nearest whole number of pixels, at least 1; the focal lengths and centres use the
+        ratios actually achieved per axis, so the image edges stay where they were. With pixel centres at
+        integers, a centre maps as c' = (c + 0.5) * s - 0.5. The mask path is dropped (the file has the old
+        size); resize the mask with nearest-neighbour sampling if one is needed.
+        """
+        from uwkernels import lens as lens_mod
+
+        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0.0):
+            raise CalibrationError(f"scale must be a positive number, got {scale!r}")
+        if scale == 1.0:
+            return self
+        width = max(1, int(math.floor(self.width * scale + 0.5)))
+        height = max(1, int(math.floor(self.height * scale + 0.5)))
+        sx, sy = width / self.width, height / self.height
+        names = lens_mod.MODELS[self.model].PARAM_NAMES
+        params = np.array(self.params, dtype=np.float64)
+        i_fx, i_fy, i_cx, i_cy = (names.index(n) for n in ("fx", "fy", "cx", "cy"))
+        params[i_fx] *= sx
+        params[i_fy] *= sy
+        params[i_cx] = (params[i_cx] + 0.5) * sx - 0.5
+        params[i_cy] = (params[i_cy] + 0.5) * sy - 0.5
+        return dataclasses.replace(self, params=params, width=width, height=height, mask=None)
+
     def to_dict(self) -> dict:
         d = {
             "name": self.name,

@@ -61,32 +61,41 @@ def downsample_guide(fine: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float, coa
 @wp.kernel(enable_backward=False)
 def downsample_cost(fine: wp.array3d(dtype=wp.float32), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
                     coarse: wp.array3d(dtype=wp.float32)):
-    """eq. 19 on every cost slice at once: (N, h, w) -> (N, ceil(h/2), ceil(w/2))."""
-    i, y, x = wp.tid()
+    """eq. 19 on every cost slice: (N, h, w) -> (N, ceil(h/2), ceil(w/2)). One thread per coarse cell
+    computes the nine weights once and applies them to all N slices."""
+    y, x = wp.tid()
+    n = fine.shape[0]
     hf = fine.shape[1]
     wf = fine.shape[2]
     cy = wp.min(2 * y, hf - 1)
     cx = wp.min(2 * x, wf - 1)
     centre = guide[cy, cx]
-    acc = float(0.0)
+    wgt = wp.vector(dtype=wp.float32, length=9)
     tau = float(0.0)
-    for n in range(-1, 2):
-        for m in range(-1, 2):
-            yy = cy + n
-            xx = cx + m
-            if yy >= 0 and yy < hf and xx >= 0 and xx < wf:
-                wgt = _spatial(m, n) * _colour_weight(centre, guide[yy, xx], inv_two_sigma2)
-                acc = acc + wgt * fine[i, yy, xx]
-                tau = tau + wgt
-    coarse[i, y, x] = acc / tau
+    for n9 in range(9):
+        yy = cy + n9 / 3 - 1
+        xx = cx + n9 % 3 - 1
+        if yy >= 0 and yy < hf and xx >= 0 and xx < wf:
+            wv = _spatial(n9 % 3 - 1, n9 / 3 - 1) * _colour_weight(centre, guide[yy, xx], inv_two_sigma2)
+            wgt[n9] = wv
+            tau = tau + wv
+    inv_tau = 1.0 / tau
+    for i in range(n):
+        acc = float(0.0)
+        for n9 in range(9):
+            if wgt[n9] > 0.0:
+                acc = acc + wgt[n9] * fine[i, cy + n9 / 3 - 1, cx + n9 % 3 - 1]
+        coarse[i, y, x] = acc * inv_tau
 
 
 @wp.kernel(enable_backward=False)
 def upsample_mix(fine: wp.array3d(dtype=wp.float32), fine_guide: wp.array2d(dtype=wp.vec3),
                  coarse: wp.array3d(dtype=wp.float32), coarse_guide: wp.array2d(dtype=wp.vec3),
                  inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=wp.float32)):
-    """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost."""
-    i, y, x = wp.tid()
+    """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
+    One thread per fine cell: the four guidance weights and the scale weight once, then all N slices."""
+    y, x = wp.tid()
+    n = fine.shape[0]
     hc = coarse.shape[1]
     wc = coarse.shape[2]
     # Fine cell centre in coarse coordinates (coarse cell j covers fine 2j).
@@ -99,34 +108,32 @@ def upsample_mix(fine: wp.array3d(dtype=wp.float32), fine_guide: wp.array2d(dtyp
     ay = fy - float(y0)
     ax = fx - float(x0)
     g = fine_guide[y, x]
-    acc = float(0.0)
-    tau = float(0.0)
-    gup = wp.vec3(0.0)
-    bsum = float(0.0)
-    for n in range(2):
-        for m in range(2):
-            yy = y0
-            by = 1.0 - ay
-            if n == 1:
-                yy = y1
-                by = ay
-            xx = x0
-            bx = 1.0 - ax
-            if m == 1:
-                xx = x1
-                bx = ax
-            b = by * bx
-            cg = coarse_guide[yy, xx]
-            wgt = b * _colour_weight(g, cg, inv_two_sigma_i2)
-            acc = acc + wgt * coarse[i, yy, xx]
-            tau = tau + wgt
-            gup = gup + b * cg
-            bsum = bsum + b
-    up = fine[i, y, x]
-    if tau > 1.0e-12:
-        up = acc / tau
-    lam = _colour_weight(g, gup / bsum, inv_two_sigma_s2)
-    out[i, y, x] = (1.0 - lam) * fine[i, y, x] + lam * up
+    c00 = coarse_guide[y0, x0]
+    c01 = coarse_guide[y0, x1]
+    c10 = coarse_guide[y1, x0]
+    c11 = coarse_guide[y1, x1]
+    b00 = (1.0 - ay) * (1.0 - ax)
+    b01 = (1.0 - ay) * ax
+    b10 = ay * (1.0 - ax)
+    b11 = ay * ax
+    w00 = b00 * _colour_weight(g, c00, inv_two_sigma_i2)
+    w01 = b01 * _colour_weight(g, c01, inv_two_sigma_i2)
+    w10 = b10 * _colour_weight(g, c10, inv_two_sigma_i2)
+    w11 = b11 * _colour_weight(g, c11, inv_two_sigma_i2)
+    tau = w00 + w01 + w10 + w11
+    gup = b00 * c00 + b01 * c01 + b10 * c10 + b11 * c11
+    lam = _colour_weight(g, gup, inv_two_sigma_s2)
+    use_up = tau > 1.0e-12
+    inv_tau = float(0.0)
+    if use_up:
+        inv_tau = 1.0 / tau
+    for i in range(n):
+        f = fine[i, y, x]
+        up = f
+        if use_up:
+            up = (w00 * coarse[i, y0, x0] + w01 * coarse[i, y0, x1] + w10 * coarse[i, y1, x0]
+                  + w11 * coarse[i, y1, x1]) * inv_tau
+        out[i, y, x] = (1.0 - lam) * f + lam * up
 
 
 class Pyramid:
@@ -162,11 +169,11 @@ class Pyramid:
         for l in range(1, len(self.shapes)):
             wp.launch(downsample_guide, dim=self.shapes[l], inputs=[self.guides[l - 1], self.inv_i],
                       outputs=[self.guides[l]], device=self.device)
-            wp.launch(downsample_cost, dim=(self.n,) + self.shapes[l],
+            wp.launch(downsample_cost, dim=self.shapes[l],
                       inputs=[self.costs[l - 1], self.guides[l - 1], self.inv_i], outputs=[self.costs[l]], device=self.device)
         upper = self.costs[-1]
         for l in range(len(self.shapes) - 2, -1, -1):
-            wp.launch(upsample_mix, dim=(self.n,) + self.shapes[l],
+            wp.launch(upsample_mix, dim=self.shapes[l],
                       inputs=[self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s],
                       outputs=[self.mixed[l]], device=self.device)
             upper = self.mixed[l]

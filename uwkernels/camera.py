@@ -185,6 +185,7 @@ class RayTable:
     direction: wp.array
     moment: wp.array
     valid: wp.array
+    no_mask: wp.array | None = None  # a 1x1 placeholder for mask=None, allocated once with the table
 
 
 def ray_table(cam: KernelCamera, device="cpu", dtype="float32", mask=None, out: RayTable | None = None) -> RayTable:
@@ -199,7 +200,12 @@ def ray_table(cam: KernelCamera, device="cpu", dtype="float32", mask=None, out: 
         out = RayTable(wp.empty(shape, dtype=ft["vec3"], device=device), wp.empty(shape, dtype=ft["vec3"], device=device),
                        wp.empty(shape, dtype=ft["vec3"], device=device), wp.empty(shape, dtype=wp.uint8, device=device))
     k, h = _params(cam, ft)
-    m, use = _mask_arg(mask, cam, device)
+    if mask is None:
+        if out.no_mask is None:
+            out.no_mask = wp.zeros((1, 1), dtype=wp.uint8, device=device)
+        m, use = out.no_mask, 0
+    else:
+        m, use = _mask_arg(mask, cam, device)
     wp.launch(KERNELS[(cam.lens, cam.housing)]["ray_table"], dim=shape, device=device,
               inputs=[k, h, ft["scalar"](cam.cos_half_fov), m, use, out.origin, out.direction, out.moment, out.valid])
     return out

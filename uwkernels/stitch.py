@@ -216,10 +216,81 @@ def _make_blend_kernels(lens: str, shape: str) -> dict:
         if ok2:
             acc[y, x] = acc[y, x] + wp.vec4(wgt * c[0], wgt * c[1], wgt * c[2], wgt)
 
-    return dict(blend_weights=blend_weights, accumulate_colour=accumulate_colour)
+    @wp.kernel(enable_backward=False, module="unique")
+    def blend_table(k: Any, h: Any, cos_half_fov: float, cam: int, R_c_rig: wp.mat33, t_c_rig: wp.vec3,
+                    centre: wp.vec3, inv_near: float, inv_far: float, weights: wp.array3d(dtype=wp.float32),
+                    table: wp.array4d(dtype=wp.vec2)):
+        """Pixels of the panorama point at each of K distances uniform in inverse distance (plan time), so
+        that the per-frame colour lookup interpolates instead of solving through the housing."""
+        kk, y, x = wp.tid()
+        if weights[cam, y, x] <= 0.0:
+            return
+        nodes = table.shape[1]
+        height = weights.shape[1]
+        width = weights.shape[2]
+        g = pixel_to_dir(float(x), float(y), width, height)
+        t = float(kk) / float(nodes - 1)
+        d = 1.0 / (inv_near + t * (inv_far - inv_near))
+        p = R_c_rig * (centre + d * g) + t_c_rig
+        uv, ok = wp.static(project_point)(k, h, p, cos_half_fov)
+        if not ok:
+            uv = wp.vec2(-1.0e9, -1.0e9)
+        table[cam, kk, y, x] = uv
+
+    return dict(blend_weights=blend_weights, accumulate_colour=accumulate_colour, blend_table=blend_table)
 
 
 BLEND_KERNELS = {key: _make_blend_kernels(*key) for key in camera_mod.KERNELS}
+
+
+@wp.func
+def _catmull_rom(p0: wp.vec2, p1: wp.vec2, p2: wp.vec2, p3: wp.vec2, t: float):
+    t2 = t * t
+    t3 = t2 * t
+    return 0.5 * ((2.0 * p1) + (p2 - p0) * t + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * t2
+                  + (3.0 * p1 - p0 - 3.0 * p2 + p3) * t3)
+
+
+@wp.kernel(enable_backward=False)
+def accumulate_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
+                            distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=wp.vec3),
+                            mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32),
+                            acc: wp.array2d(dtype=wp.vec4)):
+    """All cameras' colours at the panorama point, pixels interpolated (Catmull-Rom in inverse distance)
+    from the plan's blend table; one thread per panorama pixel, no housing solve per frame."""
+    y, x = wp.tid()
+    nodes = table.shape[1]
+    d = distance[y, x]
+    t = float(1.0)
+    if d > 0.0:
+        t = wp.clamp((1.0 / d - inv_near) / (inv_far - inv_near), 0.0, 1.0)
+    s = t * float(nodes - 1)
+    i1 = wp.min(int(s), nodes - 2)
+    f = s - float(i1)
+    i0 = wp.max(i1 - 1, 0)
+    i2 = i1 + 1
+    i3 = wp.min(i1 + 2, nodes - 1)
+    total = wp.vec4(0.0)
+    for cam in range(weights.shape[0]):
+        wgt = weights[cam, y, x]
+        if wgt > 0.0:
+            p0 = table[cam, i0, y, x]
+            p1 = table[cam, i1, y, x]
+            p2 = table[cam, i2, y, x]
+            p3 = table[cam, i3, y, x]
+            # Outer nodes the camera cannot see are extrapolated from the inner two (the curve turns
+            # linear there); the bracketing nodes themselves must be seen.
+            if p0[0] <= -1.0e8:
+                p0 = 2.0 * p1 - p2
+            if p3[0] <= -1.0e8:
+                p3 = 2.0 * p2 - p1
+            if p1[0] > -1.0e8 and p2[0] > -1.0e8:
+                uv = _catmull_rom(p0, p1, p2, p3, f)
+                if in_image_mask(uv, mask, cam):
+                    c, ok = bilinear(images, cam, uv)
+                    if ok:
+                        total = total + wp.vec4(wgt * c[0], wgt * c[1], wgt * c[2], wgt)
+    acc[y, x] = total
 
 
 @wp.kernel(enable_backward=False)

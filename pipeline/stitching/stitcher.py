@@ -33,6 +33,7 @@ class StitchConfig:
     inpaint_steps: int = 64            # how far (panorama pixels) the parallax inpainting searches
     motion_px: float = 4.0             # blend weight 1 / (1 + motion / motion_px)^2
     feather_deg: float = 10.0          # blend feather at the edge of each lens's field of view
+    blend_nodes: int = 16              # per-pixel projection table for the colours (0: exact solve per frame)
     gains: tuple | None = None         # per-camera RGB gains (divided out), or None
     vignetting: tuple | None = None    # per-camera (v1, v2, v3) radial vignetting, or None
 
@@ -48,6 +49,8 @@ class StitchConfig:
             problems.append(f"need 0 < min_dist < max_dist, got {self.min_dist}, {self.max_dist}")
         if self.matching_size < 8:
             problems.append(f"matching_size must be >= 8, got {self.matching_size}")
+        if self.blend_nodes != 0 and self.blend_nodes < 4:
+            problems.append(f"blend_nodes must be 0 (exact per-frame solve) or >= 4, got {self.blend_nodes}")
         if self.pano_width < 8 or self.pano_height < 4:
             problems.append(f"panorama size {self.pano_width}x{self.pano_height} is too small")
         if ncam < 2:
@@ -141,6 +144,12 @@ class Stitcher:
                                   ref["direction"], ref["valid"]],
                           outputs=[score, selected])
             ref["selected"] = selected
+            sel = selected.numpy()
+            if not (sel >= 0).any():
+                raise CalibrationError(
+                    f"no other camera sees the view of reference camera {rig.cameras[r].name!r} between "
+                    f"{cfg.min_dist} m and {cfg.max_dist} m: the cameras do not overlap, so no distance can be "
+                    "estimated (check the rig's poses, masks and fields of view)")
             ref["sweep_uv"] = wp.full((n, M, M), wp.vec2(-1.0e9, -1.0e9), dtype=wp.vec2, device=dev)
             for c in range(ncam):
                 if c == r:
@@ -171,6 +180,17 @@ class Stitcher:
                       inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]), _vec3(T_c_rig[:3, 3]),
                               _vec3(self.centre), cfg.min_dist, cfg.max_dist, cfg.motion_px, math.radians(cfg.feather_deg),
                               self.masks], outputs=[self.weights])
+        self.blend_table = None
+        if cfg.blend_nodes:
+            self.blend_table = wp.full((ncam, cfg.blend_nodes, H, W), wp.vec2(-1.0e9, -1.0e9), dtype=wp.vec2, device=dev)
+            for c in range(ncam):
+                T_c_rig = np.linalg.inv(T[c])
+                kk, hh = self.params[c]
+                kcc = self.kcams[c]
+                wp.launch(stitch.BLEND_KERNELS[(kcc.lens, kcc.housing)]["blend_table"], dim=(cfg.blend_nodes, H, W),
+                          device=dev, inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]),
+                                              _vec3(T_c_rig[:3, 3]), _vec3(self.centre), self.inv_near, self.inv_far,
+                                              self.weights], outputs=[self.blend_table])
         baselines = np.array([T[r][:3, 3] - self.centre for r in cfg.references])
         axes = np.array([T[r][:3, 2] for r in cfg.references])
         self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
@@ -199,44 +219,75 @@ class Stitcher:
             raise Uw360Error(f"frames must be uint8 of shape {shape} (cameras, rows, columns, BGR), got "
                              f"{getattr(frames, 'dtype', '?')} {tuple(frames.shape)}")
 
-    def __call__(self, frames: wp.array) -> StitchOutput:
-        """frames: (ncam, H, W, 3) uint8 BGR on the stitcher's device. Only kernel launches (capturable)."""
+    def stages(self, frames: wp.array) -> list:
+        """The per-frame kernel sequence as named stages [(name, fn)], in order (for profiling)."""
         cfg = self.config
         dev = self.device
         M = cfg.matching_size
         n = cfg.candidates
-        wp.launch(sample.prepare_images, dim=self.images.shape, device=dev,
-                  inputs=[frames, self.gains, self.vignetting, 1 if cfg.vignetting is not None else 0], outputs=[self.images])
-        for ref in self.refs:
-            wp.launch(sweep.reference_colours, dim=(M, M), device=dev,
-                      inputs=[self.images, ref["index"], ref["grid_uv"], ref["valid"]], outputs=[ref["guide"]])
-            wp.launch(sweep.matching_cost, dim=(n, M, M), device=dev,
-                      inputs=[self.images, ref["guide"], ref["selected"], ref["sweep_uv"]], outputs=[ref["cost"]])
-            aggregated = self.pyramid.run(ref["cost"], ref["guide"])
-            wp.launch(depth.winner_takes_all, dim=(M, M), device=dev,
-                      inputs=[aggregated, ref["selected"], ref["valid"], self.inv_near, self.inv_far],
-                      outputs=[ref["distance"]])
         H, W = cfg.pano_height, cfg.pano_width
-        wp.launch(stitch.clear_depth, dim=(H, W), device=dev, outputs=[self.depth_buffer])
         centre = _vec3(self.centre)
-        for ref in self.refs:
-            T = ref["T_rig_ref"]
-            wp.launch(stitch.rasterise_reference, dim=(M, M), device=dev,
-                      inputs=[ref["distance"], ref["origin"], ref["direction"], _mat33(T[:3, :3]), _vec3(T[:3, 3]),
-                              centre, cfg.max_depth_ratio, cfg.max_quad_span_px], outputs=[self.depth_buffer])
-        wp.launch(stitch.inpaint_parallax, dim=(H, W), device=dev,
-                  inputs=[self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps], outputs=[self.pano_distance])
-        wp.launch(stitch.clear_accumulator, dim=(H, W), device=dev, outputs=[self.acc])
-        for c, cam in enumerate(self.rig.cameras):
-            T_c_rig = np.linalg.inv(cam.T_rig_cam)
-            kk, hh = self.params[c]
-            kcc = self.kcams[c]
-            wp.launch(stitch.BLEND_KERNELS[(kcc.lens, kcc.housing)]["accumulate_colour"], dim=(H, W), device=dev,
-                      inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]), _vec3(T_c_rig[:3, 3]),
-                              centre, cfg.max_dist, self.pano_distance, self.images, self.masks, self.weights],
-                      outputs=[self.acc])
-        wp.launch(stitch.finish_panorama, dim=(H, W), device=dev, inputs=[self.acc, self.pano_distance, centre],
-                  outputs=[self.rgb, self.points])
+
+        def prepare():
+            wp.launch(sample.prepare_images, dim=self.images.shape, device=dev,
+                      inputs=[frames, self.gains, self.vignetting, 1 if cfg.vignetting is not None else 0],
+                      outputs=[self.images])
+
+        def match():
+            for ref in self.refs:
+                wp.launch(sweep.reference_colours, dim=(M, M), device=dev,
+                          inputs=[self.images, ref["index"], ref["grid_uv"], ref["valid"]], outputs=[ref["guide"]])
+                wp.launch(sweep.matching_cost, dim=(n, M, M), device=dev,
+                          inputs=[self.images, ref["guide"], ref["selected"], ref["sweep_uv"]], outputs=[ref["cost"]])
+
+        def aggregate_and_select():
+            for ref in self.refs:
+                # The pyramid's buffers are shared by the references: each result is consumed by the
+                # winner-takes-all before the next reference runs.
+                aggregated = self.pyramid.run(ref["cost"], ref["guide"])
+                wp.launch(depth.winner_takes_all, dim=(M, M), device=dev,
+                          inputs=[aggregated, ref["selected"], ref["valid"], self.inv_near, self.inv_far],
+                          outputs=[ref["distance"]])
+
+        def rasterise():
+            wp.launch(stitch.clear_depth, dim=(H, W), device=dev, outputs=[self.depth_buffer])
+            for ref in self.refs:
+                T = ref["T_rig_ref"]
+                wp.launch(stitch.rasterise_reference, dim=(M, M), device=dev,
+                          inputs=[ref["distance"], ref["origin"], ref["direction"], _mat33(T[:3, :3]), _vec3(T[:3, 3]),
+                                  centre, cfg.max_depth_ratio, cfg.max_quad_span_px], outputs=[self.depth_buffer])
+            wp.launch(stitch.inpaint_parallax, dim=(H, W), device=dev,
+                      inputs=[self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps], outputs=[self.pano_distance])
+
+        def blend():
+            if self.blend_table is not None:
+                wp.launch(stitch.accumulate_colour_table, dim=(H, W), device=dev,
+                          inputs=[self.blend_table, self.inv_near, self.inv_far, self.pano_distance, self.images,
+                                  self.masks, self.weights], outputs=[self.acc])
+                wp.launch(stitch.finish_panorama, dim=(H, W), device=dev, inputs=[self.acc, self.pano_distance, centre],
+                          outputs=[self.rgb, self.points])
+                return
+            wp.launch(stitch.clear_accumulator, dim=(H, W), device=dev, outputs=[self.acc])
+            for c, cam in enumerate(self.rig.cameras):
+                T_c_rig = np.linalg.inv(cam.T_rig_cam)
+                kk, hh = self.params[c]
+                kcc = self.kcams[c]
+                wp.launch(stitch.BLEND_KERNELS[(kcc.lens, kcc.housing)]["accumulate_colour"], dim=(H, W), device=dev,
+                          inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]), _vec3(T_c_rig[:3, 3]),
+                                  centre, cfg.max_dist, self.pano_distance, self.images, self.masks, self.weights],
+                          outputs=[self.acc])
+            wp.launch(stitch.finish_panorama, dim=(H, W), device=dev, inputs=[self.acc, self.pano_distance, centre],
+                      outputs=[self.rgb, self.points])
+
+        return [("prepare", prepare), ("match", match), ("aggregate_wta", aggregate_and_select),
+                ("rasterise_inpaint", rasterise), ("blend", blend)]
+
+    def __call__(self, frames: wp.array) -> StitchOutput:
+        """frames: (ncam, H, W, 3) uint8 BGR on the stitcher's device. Only kernel launches (capturable)."""
+        if not self.built:
+            raise Uw360Error("Stitcher.build() must run before the first frame")
+        for _, fn in self.stages(frames):
+            fn()
         return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs])
 
     def stitch_numpy(self, frames: list) -> dict:

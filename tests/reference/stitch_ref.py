@@ -49,3 +49,32 @@ def downsample(values, guide, sigma_i):
 def parabola_offset(cm, c0, cp):
     den = cm - 2 * c0 + cp
     return 0.0 if den <= 0 else float(np.clip(0.5 * (cm - cp) / den, -0.5, 0.5))
+
+
+def upsample_mix(fine, fine_guide, coarse, coarse_guide, sigma_i, sigma_s):
+    """Guided 2x2 upsampling of coarse (..., hc, wc) to fine (..., h, w) and the scale-weighted mix."""
+    h, w = fine_guide.shape[:2]
+    hc, wc = coarse_guide.shape[:2]
+    out = np.zeros_like(fine)
+    for y in range(h):
+        for x in range(w):
+            fy, fx = y / 2.0, x / 2.0
+            y0, x0 = min(int(fy), hc - 1), min(int(fx), wc - 1)
+            y1, x1 = min(y0 + 1, hc - 1), min(x0 + 1, wc - 1)
+            ay, ax = fy - y0, fx - x0
+            g = fine_guide[y, x]
+            acc = 0.0
+            tau = 0.0
+            gup = np.zeros(3)
+            for yy, by in ((y0, 1 - ay), (y1, ay)):
+                for xx, bx in ((x0, 1 - ax), (x1, ax)):
+                    d = g - coarse_guide[yy, xx]
+                    wgt = by * bx * np.exp(-(d @ d) / (2 * sigma_i**2))
+                    acc = acc + wgt * coarse[..., yy, xx]
+                    tau += wgt
+                    gup = gup + by * bx * coarse_guide[yy, xx]
+            up = acc / tau if tau > 1e-12 else fine[..., y, x]
+            d = g - gup
+            lam = np.exp(-(d @ d) / (2 * sigma_s**2))
+            out[..., y, x] = (1 - lam) * fine[..., y, x] + lam * up
+    return out

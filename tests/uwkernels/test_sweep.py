@@ -71,7 +71,7 @@ def test_pyramid_downsample_matches_reference(device, rng):
     cost = rng.uniform(0, 50, size=(n, h, w))
     out = wp.zeros((n, (h + 1) // 2, (w + 1) // 2), dtype=wp.float32, device=device)
     inv = 1.0 / (2 * 10.0**2)
-    wp.launch(aggregate.downsample_cost, dim=out.shape, device=device,
+    wp.launch(aggregate.downsample_cost, dim=out.shape[1:], device=device,
               inputs=[wp.array(cost.astype(np.float32), device=device), wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device), inv],
               outputs=[out])
     np.testing.assert_allclose(out.numpy(), stitch_ref.downsample(cost, guide, 10.0), rtol=1e-4, atol=1e-4)
@@ -170,3 +170,23 @@ def test_equirect_round_trip(device, rng):
     # Row 0 looks up (-y), the centre column looks forward (+z).
     assert equirect.directions(w, h)[0, w // 2, 1] < -0.99
     np.testing.assert_allclose(equirect.directions(w, h)[h // 2, w // 2], [0, 0, 1], atol=0.07)
+
+
+def test_pyramid_upsample_matches_reference(device, rng):
+    h, w, n = 11, 14, 3
+    hc, wc = (h + 1) // 2, (w + 1) // 2
+    fine_guide = rng.uniform(0, 255, size=(h, w, 3))
+    coarse_guide = rng.uniform(0, 255, size=(hc, wc, 3))
+    coarse_guide[::2] = fine_guide[::2, ::2][: len(coarse_guide[::2])]  # some cells alike, some not
+    fine = rng.uniform(0, 50, size=(n, h, w))
+    coarse = rng.uniform(0, 50, size=(n, hc, wc))
+    out = wp.zeros((n, h, w), dtype=wp.float32, device=device)
+    si, ss = 30.0, 25.0
+    wp.launch(aggregate.upsample_mix, dim=(h, w), device=device,
+              inputs=[wp.array(fine.astype(np.float32), device=device),
+                      wp.array(fine_guide.astype(np.float32), dtype=wp.vec3, device=device),
+                      wp.array(coarse.astype(np.float32), device=device),
+                      wp.array(coarse_guide.astype(np.float32), dtype=wp.vec3, device=device),
+                      1 / (2 * si**2), 1 / (2 * ss**2)], outputs=[out])
+    ref = stitch_ref.upsample_mix(fine, fine_guide, coarse, coarse_guide, si, ss)
+    np.testing.assert_allclose(out.numpy(), ref, rtol=1e-4, atol=1e-3)

@@ -83,8 +83,8 @@ def make_from_water(shape: str, to_water):
     Newton on two tangent-plane coordinates of the air direction, started from a thin-wall guess (the
     line camera -> X bent back into air where it leaves the outer surface). The residual is the angular
     miss of the water ray (two components), its Jacobian a forward difference; steps that leave the
-    traced domain are halved. Within about a degree of grazing incidence on the port the problem is
-    ill conditioned and the solve may not converge: it is then flagged, never returned silently.
+    traced domain or do not reduce the miss are halved. Close to grazing incidence on the port the problem
+    is ill conditioned and the solve may not converge: it is then flagged, never returned silently.
     valid is False when the trace is invalid, the iteration does not converge, or the point is behind
     the water ray.
     """
@@ -162,12 +162,15 @@ def make_from_water(shape: str, to_water):
                 break
             sa = -(J[1, 1] * r[0] - J[0, 1] * r[1]) / det
             sb = -(-J[1, 0] * r[0] + J[0, 0] * r[1]) / det
-            # Halve the step while it leaves the traced domain (no hit, total internal reflection).
+            # Halve the step while it leaves the traced domain (no hit, total internal reflection) or does
+            # not reduce the angular miss: near grazing incidence full Newton steps overshoot and cycle.
+            err0 = wp.length(u - w)
             nxt = wp.normalize(d + sa * e1 + sb * e2)
             for _ in range(30):
                 o2, w2, ok2 = to_water(h, nxt)
                 if ok2:
-                    break
+                    if wp.length(wp.normalize(X - o2) - w2) < err0 or wp.sqrt(sa * sa + sb * sb) < tol_step:
+                        break
                 sa = sa * type(X[0])(0.5)
                 sb = sb * type(X[0])(0.5)
                 nxt = wp.normalize(d + sa * e1 + sb * e2)

@@ -52,7 +52,9 @@ def hit_outer(h: Any, o: Any, d: Any):
     half = h[H_HALF_LENGTH]
     thick = h[H_THICKNESS]
     inner_r = h[H_SIZE]
-    eps = type(half)(1.0e-9) * (type(half)(1.0) + half)
+    # Generous enough for float32 at tube scales: a wall point taken for a cap point still leaves through
+    # the wall below (going outwards from the wall it cannot meet the cap face inside the inner radius).
+    eps = type(half)(1.0e-5) * (type(half)(1.0) + half)
     if half > type(half)(0.0) and wp.abs(o[0]) >= half - eps:
         # Entered through an end cap: out through its outer face unless the ray reaches the wall first.
         xc, nc, tc = _cap_hit(o, d, half + thick)

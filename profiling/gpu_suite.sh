@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# The GPU session in one command: CUDA kernel tests, then the benchmarks, results into DIR.
+# Usage (from the repository root, Warp importable): bash profiling/gpu_suite.sh DIR
+set -uo pipefail
+OUT_DIR="${1:-profiling/results}"
+mkdir -p "$OUT_DIR"
+export PYTHONUNBUFFERED=1 PYTHONHASHSEED=0
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
+python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
+python -m pytest -q -m cuda tests/uwkernels -p no:cacheprovider 2>&1 | tail -25 | tee "$OUT_DIR/cuda-tests.txt"
+python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json" 2>&1 | tail -12
+for s in published full; do
+  python -m profiling.bench_stitch --device cuda:0 --setting $s --repeats 30 --json "$OUT_DIR/stitch-$s-cuda.json" 2>&1 | tail -12
+done

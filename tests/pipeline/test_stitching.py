@@ -1,0 +1,134 @@
+"""The stitcher end to end on a scene with a known answer, plus its error handling.
+
+The scene: a textured sphere of radius R about the panorama centre, imaged by the uwa360 rig (closed acrylic
+tube, in water) through the cameras' exact ray tables (float64), so every pixel's true distance is known.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pipeline.errors import CalibrationError, Uw360Error
+from pipeline.geometry import kernel_camera
+from pipeline.presets import make
+from pipeline.rig import Rig
+from pipeline.stitching import StitchConfig, Stitcher
+from pipeline.stitching import metrics
+from uwkernels import camera as kc
+from uwkernels import equirect
+
+RADIUS_M = 3.0
+SCALE = 0.1
+
+
+def _texture(u):
+    def t(d):
+        return 127 + 60 * np.sin(9 * d[..., 0]) * np.cos(7 * d[..., 1]) + 60 * np.sin(13 * d[..., 2] + 3 * d[..., 0])
+
+    return np.stack([t(u), t(u[..., [1, 2, 0]]), t(u[..., [2, 0, 1]])], -1)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rig = make("uwa360")
+    rig = Rig([c.scaled(SCALE) for c in rig.cameras], name="uwa360-small")
+    centre = np.mean([c.T_rig_cam[:3, 3] for c in rig.cameras[:2]], axis=0)
+    frames = []
+    for cam in rig.cameras:
+        t = kc.ray_table(kernel_camera(cam), "cpu", "float64")
+        o, d, v = t.origin.numpy(), t.direction.numpy(), t.valid.numpy().astype(bool)
+        R, T = cam.T_rig_cam[:3, :3], cam.T_rig_cam[:3, 3]
+        orig = o @ R.T + T - centre
+        dr = d @ R.T
+        b = np.sum(orig * dr, -1)
+        c = np.sum(orig * orig, -1) - RADIUS_M**2
+        with np.errstate(invalid="ignore"):
+            X = orig + (-b + np.sqrt(b * b - c))[..., None] * dr
+        u = X / np.linalg.norm(X, axis=-1, keepdims=True)
+        img = np.nan_to_num(_texture(u))
+        img[~v] = 0
+        frames.append(np.clip(img, 0, 255).astype(np.uint8)[..., ::-1].copy())
+    return rig, frames, centre
+
+
+def _config(**kw):
+    base = dict(candidates=24, matching_size=96, pano_width=256, pano_height=128)
+    base.update(kw)
+    return StitchConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def stitched(scene):
+    """The stitcher built once (the plan is the slow part on a CPU) and its output for the scene."""
+    rig, frames, _ = scene
+    st = Stitcher(rig, _config(), "cpu").build()
+    return st, st.stitch_numpy(frames)
+
+
+def test_sphere_distances_recovered(scene, stitched):
+    rig, frames, centre = scene
+    st, out = stitched
+    np.testing.assert_allclose(st.centre, centre)
+    truth = np.full(out["distance"].shape, RADIUS_M)
+    m = metrics.distance_metrics(out["distance"], truth)
+    assert m["coverage"] > 0.6, m
+    assert m["inv_mae"] < 0.02, m
+    assert m["bad_0.1"] < 0.02, m
+    # The panorama's points lie on the sphere where the distance is known.
+    pts = out["points"][out["distance"] > 0] - centre
+    assert np.median(np.abs(np.linalg.norm(pts, axis=1) - RADIUS_M)) < 0.1
+
+
+def test_colours_match_the_scene(stitched):
+    st, out = stitched
+    dirs = equirect.directions(256, 128)
+    truth = np.clip(_texture(dirs), 0, 255)[..., ::-1]
+    seen = out["rgb"].sum(-1) > 0
+    assert seen.mean() > 0.9
+    err = np.abs(out["rgb"].astype(float) - truth)[seen].mean()
+    assert err < 12.0, f"mean colour error {err:.1f}"
+
+
+def test_blend_table_matches_exact_projection(scene, stitched):
+    rig, frames, _ = scene
+    _, a = stitched
+    b = Stitcher(rig, _config(blend_nodes=0), "cpu").build().stitch_numpy(frames)
+    assert np.array_equal(a["distance"], b["distance"])
+    diff = np.abs(a["rgb"].astype(int) - b["rgb"].astype(int)).max(-1)
+    assert np.mean(diff <= 2) > 0.99
+
+
+def test_repeatable(scene, stitched):
+    _, frames, _ = scene
+    st, a = stitched
+    b = st.stitch_numpy(frames)
+    assert np.array_equal(a["rgb"], b["rgb"]) and np.array_equal(a["distance"], b["distance"])
+
+
+def test_bad_input(scene, stitched, tmp_path):
+    rig, frames, _ = scene
+    st, _ = stitched
+    with pytest.raises(Uw360Error, match="frames must be uint8 of shape"):
+        st.stitch_numpy(frames[:3])
+    with pytest.raises(Uw360Error, match="frames must be uint8 of shape"):
+        st.stitch_numpy([f[:-1] for f in frames])
+    import cv2
+
+    empty = tmp_path / "mask.png"
+    cv2.imwrite(str(empty), np.zeros((rig.cameras[0].height, rig.cameras[0].width), np.uint8))
+    masked = Rig([dataclasses.replace(rig.cameras[0], mask=str(empty))] + rig.cameras[1:])
+    with pytest.raises(CalibrationError, match="excludes every pixel"):
+        Stitcher(masked, _config(), "cpu").build()
+    with pytest.raises(Uw360Error, match="references"):
+        Stitcher(rig, _config(references=(0, 7)), "cpu")
+
+
+def test_cameras_that_do_not_overlap(scene):
+    rig, _, _ = scene
+    # Two cameras 50 m apart facing away from each other see nothing in common.
+    far = rig.cameras[1].T_rig_cam.copy()
+    far[:3, 3] += [0.0, 0.0, -50.0]
+    apart = Rig([rig.cameras[0], dataclasses.replace(rig.cameras[1], T_rig_cam=far)])
+    with pytest.raises(CalibrationError, match="do not overlap"):
+        Stitcher(apart, _config(references=(0,)), "cpu").build()

@@ -4,7 +4,9 @@ Surfaces are given in the housing frame H; T_housing_cam (4x4) maps camera point
 centre sits at T_housing_cam[:3, 3] in H.
     flat      inner plane z = distance, outer plane z = distance + thickness
     dome      inner sphere |X| = inner_radius, outer |X| = inner_radius + thickness, centred at H's origin
-    cylinder  axis = H's x axis; inner radius inner_radius, outer inner_radius + thickness
+    cylinder  axis = H's x axis; inner radius inner_radius, outer inner_radius + thickness; with
+              dims["half_length"] = L > 0 a closed tube: end-cap plugs (radius inner_radius) with inner
+              faces x = +-L and outer faces x = +-(L + thickness), the wall running on past them
 Rays start at the camera centre, hit the inner surface (forward; far root for dome and cylinder, since
 the camera is inside), refract air -> housing, hit the outer surface, refract housing -> water.
 """
@@ -109,8 +111,30 @@ def trace(shape, dims, T_housing_cam, n_air, n_housing, n_water, dirs_cam):
     d = d_cam @ R.T
     o = np.broadcast_to(t, d.shape)
     X1, N1, ok1 = _surface_hit(shape, s_in, o, d, inner=True)
+    half = float(dims.get("half_length") or 0.0) if shape == "cylinder" else 0.0
+    on_cap = np.zeros(len(d), dtype=bool)
+    if half > 0:
+        # A ray whose wall hit lies beyond a cap's inner face meets that face first.
+        with np.errstate(all="ignore"):
+            side = np.sign(d[:, 0]) * half
+            s_cap = (side - o[:, 0]) / d[:, 0]
+            cap_point = o + s_cap[:, None] * d
+        on_cap = (d[:, 0] != 0) & (s_cap > 0) & (~ok1 | (np.abs(X1[:, 0]) > half))
+        X1 = np.where(on_cap[:, None], cap_point, X1)
+        N1 = np.where(on_cap[:, None], np.array([1.0, 0.0, 0.0]), N1)
+        ok1 = ok1 | on_cap
     d1, ok2 = refract(d, N1, n_air, n_housing)
     X2, N2, ok3 = _surface_hit(shape, s_out, X1, d1, inner=False)
+    if half > 0:
+        # Out of a cap through its outer face, unless the ray reaches the wall (same acrylic) first.
+        with np.errstate(all="ignore"):
+            face = np.sign(d1[:, 0]) * (half + float(dims["thickness"]))
+            s_face = (face - X1[:, 0]) / d1[:, 0]
+            face_point = X1 + s_face[:, None] * d1
+            through_face = on_cap & (s_face >= 0) & (np.hypot(face_point[:, 1], face_point[:, 2]) <= s_in)
+        X2 = np.where(through_face[:, None], face_point, X2)
+        N2 = np.where(through_face[:, None], np.array([1.0, 0.0, 0.0]), N2)
+        ok3 = ok3 | through_face
     d2, ok4 = refract(d1, N2, n_housing, n_water)
     valid = ok1 & ok2 & ok3 & ok4 & np.all(np.isfinite(d_cam), axis=1)
 

@@ -131,7 +131,7 @@ def make_from_water(shape: str, to_water):
         if is_float64(X[0]):
             step_fd = type(X[0])(1.0e-7)
             tol_step = type(X[0])(1.0e-14)
-            tol_accept = type(X[0])(1.0e-10)
+            tol_accept = type(X[0])(1.0e-12)
         zero = type(X[0])(0.0)
         if not (wp.length(X) > zero):
             return wp.vector(zero, zero, type(X[0])(1.0)), False

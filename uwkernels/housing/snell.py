@@ -17,7 +17,9 @@ def refract(r: Any, normal: Any, e: Any):
     if c < type(e)(0.0):
         n = -normal
         c = -c
-    rad = type(e)(1.0) - e * e * (type(e)(1.0) - c * c)
+    # (1 - e^2) + e^2 c^2 rather than 1 - e^2 (1 - c^2): exact for e = 1, and c^2 is not lost in
+    # float32 near grazing incidence.
+    rad = (type(e)(1.0) - e * e) + e * e * c * c
     if rad < type(e)(0.0):
         return r, False
     return wp.normalize(e * r - (e * c - wp.sqrt(rad)) * n), True

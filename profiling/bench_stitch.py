@@ -89,12 +89,15 @@ def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3):
 
     total = StageTimer(device, warmup=warmup, repeats=repeats)
     total.time("frame_total", whole)
+    wp.copy(stitcher.frame_buffer, frames)
+    total.time("frame_graph", lambda: stitcher.run_graph())
     for name, fn in stages:
         timer.time(name, fn)
     info = dict(setting=setting_name, inputs=f"{len(rig.cameras)}x{rig.cameras[0].width}x{rig.cameras[0].height}",
                 matching=cfg.matching_size, candidates=cfg.candidates, pano=f"{cfg.pano_width}x{cfg.pano_height}",
                 plan_build_s=round(plan_s, 3), frame_total_ms=total.results()[0]["median_ms"],
-                frame_total_p90_ms=total.results()[0]["p90_ms"])
+                frame_total_p90_ms=total.results()[0]["p90_ms"], frame_graph_ms=total.results()[1]["median_ms"],
+                frame_graph_p90_ms=total.results()[1]["p90_ms"])
     return timer, info
 
 

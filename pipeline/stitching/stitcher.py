@@ -201,6 +201,9 @@ class Stitcher:
         self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
         self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
         self.images = wp.empty((ncam, self.height, self.width), dtype=wp.vec3, device=dev)
+        # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
+        self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
+        self._graph = None
         gains = np.ones((ncam, 3), dtype=np.float32) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
         self.gains = wp.array(gains, dtype=wp.vec3, device=dev)
         vig = np.zeros((ncam, 5), dtype=np.float32)
@@ -288,6 +291,25 @@ class Stitcher:
             raise Uw360Error("Stitcher.build() must run before the first frame")
         for _, fn in self.stages(frames):
             fn()
+        return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs])
+
+    def run_graph(self, frames: wp.array | None = None) -> StitchOutput:
+        """The per-frame sequence captured once as a graph (CUDA graph on a GPU) and replayed, so launch
+        overhead vanishes. frames, if given, are copied into ``frame_buffer`` first (or write into
+        ``frame_buffer`` directly and pass None)."""
+        if not self.built:
+            raise Uw360Error("Stitcher.build() must run before the first frame")
+        if frames is not None:
+            self.check_frames(frames)
+            wp.copy(self.frame_buffer, frames)
+        if self._graph is None:
+            for _, fn in self.stages(self.frame_buffer):  # compile every kernel before capturing
+                fn()
+            with wp.ScopedCapture(device=self.device) as capture:
+                for _, fn in self.stages(self.frame_buffer):
+                    fn()
+            self._graph = capture.graph
+        wp.capture_launch(self._graph)
         return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs])
 
     def stitch_numpy(self, frames: list) -> dict:

@@ -132,3 +132,17 @@ def test_cameras_that_do_not_overlap(scene):
     apart = Rig([rig.cameras[0], dataclasses.replace(rig.cameras[1], T_rig_cam=far)])
     with pytest.raises(CalibrationError, match="do not overlap"):
         Stitcher(apart, _config(references=(0,)), "cpu").build()
+
+
+def test_captured_graph_replays_the_same_frame(scene, stitched):
+    import warp as wp
+
+    _, frames, _ = scene
+    st, ref = stitched
+    stack = np.stack(frames)
+    out = st.run_graph(wp.array(stack, dtype=wp.uint8, device=st.device))
+    assert np.array_equal(out.distance.numpy(), ref["distance"])
+    assert np.array_equal(out.rgb.numpy()[..., ::-1], ref["rgb"])
+    # A second frame through the same graph: a changed input changes the output.
+    out2 = st.run_graph(wp.array(np.ascontiguousarray(stack[:, ::-1]), dtype=wp.uint8, device=st.device))
+    assert not np.array_equal(out2.rgb.numpy()[..., ::-1], ref["rgb"])

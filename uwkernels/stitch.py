@@ -294,6 +294,41 @@ def accumulate_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, i
 
 
 @wp.kernel(enable_backward=False)
+def camera_samples(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
+                   distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=wp.vec3),
+                   mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32),
+                   colour: wp.array3d(dtype=wp.vec3), pixel: wp.array3d(dtype=wp.vec2)):
+    """Each camera's own colour and pixel at every panorama point it sees (pixel -1e9 where it does not):
+    the overlaps from which per-camera gains and vignetting are estimated."""
+    cam, y, x = wp.tid()
+    pixel[cam, y, x] = wp.vec2(-1.0e9, -1.0e9)
+    if weights[cam, y, x] <= 0.0 or distance[y, x] <= 0.0:
+        return
+    nodes = table.shape[1]
+    t = wp.clamp((1.0 / distance[y, x] - inv_near) / (inv_far - inv_near), 0.0, 1.0)
+    s = t * float(nodes - 1)
+    i1 = wp.min(int(s), nodes - 2)
+    f = s - float(i1)
+    p0 = table[cam, wp.max(i1 - 1, 0), y, x]
+    p1 = table[cam, i1, y, x]
+    p2 = table[cam, i1 + 1, y, x]
+    p3 = table[cam, wp.min(i1 + 2, nodes - 1), y, x]
+    if p1[0] <= -1.0e8 or p2[0] <= -1.0e8:
+        return
+    if p0[0] <= -1.0e8:
+        p0 = 2.0 * p1 - p2
+    if p3[0] <= -1.0e8:
+        p3 = 2.0 * p2 - p1
+    uv = _catmull_rom(p0, p1, p2, p3, f)
+    if not in_image_mask(uv, mask, cam):
+        return
+    c, ok = bilinear(images, cam, uv)
+    if ok:
+        colour[cam, y, x] = c
+        pixel[cam, y, x] = uv
+
+
+@wp.kernel(enable_backward=False)
 def clear_accumulator(acc: wp.array2d(dtype=wp.vec4)):
     y, x = wp.tid()
     acc[y, x] = wp.vec4(0.0)

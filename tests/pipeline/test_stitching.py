@@ -146,3 +146,36 @@ def test_captured_graph_replays_the_same_frame(scene, stitched):
     # A second frame through the same graph: a changed input changes the output.
     out2 = st.run_graph(wp.array(np.ascontiguousarray(stack[:, ::-1]), dtype=wp.uint8, device=st.device))
     assert not np.array_equal(out2.rgb.numpy()[..., ::-1], ref["rgb"])
+
+
+def test_gains_and_vignetting_estimated_from_overlaps(scene):
+    from pipeline.stitching import photometric
+
+    rig, frames, _ = scene
+    true_gain = np.array([[1.25, 1.0, 0.85], [0.8, 0.9, 1.1], [1.0, 1.15, 0.95], [0.95, 0.9, 1.05]])
+    true_gain /= np.exp(np.log(true_gain).mean(axis=0))  # geometric mean 1 per channel (the gauge)
+    v1 = -0.3
+    altered = []
+    for cam, f, g in zip(rig.cameras, frames, true_gain):
+        yy, xx = np.mgrid[0:cam.height, 0:cam.width]
+        r2 = ((xx - (cam.width - 1) / 2) ** 2 + (yy - (cam.height - 1) / 2) ** 2) / (0.25 * (cam.width**2 + cam.height**2))
+        V = 1 + v1 * r2
+        img = f.astype(np.float64) * (g[::-1] * V[..., None])  # BGR frames, RGB gains
+        altered.append(np.clip(img, 0, 255).astype(np.uint8))
+    st = Stitcher(rig, _config(), "cpu").build()
+    gains, vig = photometric.estimate(st, altered)
+    ratio = gains / true_gain
+    assert np.abs(ratio / ratio.mean(axis=0) - 1).max() < 0.05, gains
+    assert np.all(vig[:, 0] < -0.15) and np.all(vig[:, 0] > -0.45), vig
+    # Compensation makes the cameras agree: the colour error of the stitched panorama drops.
+    dirs = equirect.directions(256, 128)
+    truth = np.clip(_texture(dirs), 0, 255)[..., ::-1]
+
+    def colour_error(out):
+        seen = out["rgb"].sum(-1) > 0
+        return np.abs(out["rgb"].astype(float) - truth)[seen].mean()
+
+    raw = colour_error(st.stitch_numpy(altered))
+    comp = Stitcher(rig, _config(gains=tuple(map(tuple, gains)), vignetting=tuple(map(tuple, vig))), "cpu").build()
+    fixed = colour_error(comp.stitch_numpy(altered))
+    assert fixed < 0.7 * raw, (raw, fixed)

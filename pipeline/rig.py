@@ -294,6 +294,13 @@ class Rig:
     def __getitem__(self, i) -> Camera:
         return self.cameras[i]
 
+    def panorama_centre(self, references=(0, 1)) -> np.ndarray:
+        """The 360-degree panorama's centre in the rig frame: the mean of the reference cameras' centres
+        (UWA360CAM: the two top cameras; REFERENCE.md section 4). The stitcher and the renderer's ground
+        truth both use it, so a stitched panorama and its truth are seen from the same point."""
+        refs = [r for r in references if 0 <= r < len(self.cameras)] or [0]
+        return np.mean([self.cameras[r].T_rig_cam[:3, 3] for r in refs], axis=0)
+
     def save(self, path) -> None:
         """Write the rig as native uw360 JSON (metres, radians; see README)."""
         from . import formats

@@ -21,9 +21,14 @@ Shading of a hit (all float32):
   path inside the housing (a few millimetres of air and acrylic) attenuates negligibly and is left out.
   A ray that hits nothing sees the veiling light B (d -> infinity), or ``background`` with water off.
 
-Per pixel, after averaging its S x S regular sub-pixel samples (sample (i, j) at
-u = col + (i + 0.5)/S - 0.5, v = row + (j + 0.5)/S - 0.5; samples outside the camera's domain count as
-black, which antialiases the image-circle edge):
+Per pixel, after averaging its S x S sub-pixel samples (sample (i, j) at u = col + (i + (j + 0.5)/S)/S - 0.5,
+v = row + (j + (i + 0.5)/S)/S - 0.5: the canonical multi-jittered pattern, one sample per cell of the
+S x S grid and one per row and column of the S^2 x S^2 grid, so an edge's coverage, and with it the edge
+position seen by a corner detector, is resolved to 1/S^2 of a pixel in every direction, where a regular
+grid resolves edges near the pixel axes only to 1/S; optionally (psf_sigma > 0) the pattern is spread
+into a Gaussian pixel filter of that standard deviation, an optical blur that spares sub-pixel detectors
+the bias a hard pixel box gives them; samples outside the camera's domain count as black, which
+antialiases the image-circle edge):
 
 - vignetting V = max(0, 1 + v1 rho^2 + v2 rho^4 + v3 rho^6), rho = |(u, v) - (cx, cy)| / half image diagonal;
 - sensor noise: I + sqrt(sigma^2 + gain * I) * N(0, 1) per channel (read noise plus a signal-dependent,
@@ -35,12 +40,14 @@ origin to the hit, the hit point in the camera frame, the material id of the hit
 centre ray is valid for the lens, its field of view, the housing and the mask) and the valid flag (domain
 and a hit). Invalid pixels hold distance 0, point (0, 0, 0), material -1.
 
-Equirectangular panorama (``render_panorama``), in the panorama frame P (axes of the rig frame, origin at
-the panorama centre; x right, y down, z front), for a W x H image with pixel centres at integers:
-longitude phi = atan2(x, z) in [-pi, pi), phi = -pi + 2 pi (u + 0.5) / W (phi = 0, the rig's +z front, at
-u = W/2 - 0.5; +x at u = 3W/4 - 0.5); latitude theta = asin(y) in [-pi/2, pi/2], theta = -pi/2 + pi (v + 0.5) / H
-(row 0 is up, -y); the unit direction of (phi, theta) is (cos theta sin phi, sin theta, cos theta cos phi).
-Panorama rays start at the centre in water without a housing (no vignetting, no noise).
+Equirectangular panorama (``render_panorama``), in the convention of ``uwkernels.equirect`` shared with the
+stitcher: the panorama frame P has the rig frame's axes (x right, y down, z front) and its origin at the
+panorama centre; for a W x H image with pixel centres at integers, longitude phi = atan2(x, z) in
+[-pi, pi) runs across the width, phi = 2 pi (u + 0.5) / W - pi (phi = 0, the rig's +z front, at
+u = W/2 - 0.5; +x at u = 3W/4 - 0.5), and latitude theta = asin(-y) in [-pi/2, pi/2] down the height,
+theta = pi/2 - pi (v + 0.5) / H (row 0 looks up, -y); the unit direction is
+(cos theta sin phi, -sin theta, cos theta cos phi). Panorama rays start at the centre in water without a
+housing (no vignetting, no noise).
 
 Material slots (float32, ``MAT_SLOTS`` per material):
     0 kind (MAT_NOISE, MAT_CHECKER, MAT_SOLID)
@@ -57,7 +64,6 @@ x in [-s, cols*s] and y in [-s, rows*s] with the square (-1, -1) dark; outside t
 from __future__ import annotations
 
 import dataclasses
-import math
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -66,6 +72,7 @@ import warp as wp
 from . import housing as housing_mod
 from . import lens as lens_mod
 from .camera import KERNELS, KernelCamera, device_params, mask_ok
+from .equirect import pixel_to_dir
 from .types import housing_params32, lens_params32
 
 MAT_SLOTS = 32
@@ -85,7 +92,6 @@ _LACUNARITY = wp.constant(wp.float32(2.03))
 # Perlin fBm has a standard deviation of about 0.17 (measured over 1e6 samples); this gain brings a
 # texture of contrast 1 to about +-50 % of its base colour.
 _NOISE_GAIN = wp.constant(wp.float32(2.5))
-_PI = wp.constant(wp.float32(math.pi))
 
 
 @wp.struct
@@ -104,6 +110,7 @@ class SceneDevice:
 @wp.struct
 class OptionsDevice:
     supersample: int
+    psf_sigma: wp.float32
     ambient: wp.float32
     light_dir: wp.vec3f
     background: wp.vec3f
@@ -281,12 +288,21 @@ def sensor(opts: OptionsDevice, c: wp.vec3f, uv: wp.vec2f, centre: wp.vec2f, inv
 
 
 @wp.func
-def equirect_direction(u: wp.float32, v: wp.float32, width: int, height: int):
-    """Unit direction (panorama frame) of the equirectangular image point (u, v); see the module docstring."""
-    phi = -_PI + wp.float32(2.0) * _PI * (u + wp.float32(0.5)) / wp.float32(width)
-    theta = -wp.float32(0.5) * _PI + _PI * (v + wp.float32(0.5)) / wp.float32(height)
-    ct = wp.cos(theta)
-    return wp.vec3f(ct * wp.sin(phi), wp.sin(theta), ct * wp.cos(phi))
+def subpixel_offset(i: int, j: int, inv: wp.float32, psf_sigma: wp.float32):
+    """Offset from the pixel centre of sub-pixel sample (i, j) of S x S (inv = 1/S).
+
+    The canonical multi-jittered pattern (Chiu, Shirley, Wang 1994): one sample per cell of the S x S
+    grid and, at the same time, one per row and per column of the S^2 x S^2 grid. With psf_sigma > 0 the
+    pattern's coordinates go through the inverse normal CDF, sqrt(2) sigma erfinv(2 xi - 1), so that the
+    equally weighted samples follow a Gaussian pixel filter of that standard deviation (pixels) instead
+    of the pixel's box."""
+    x = (wp.float32(i) + (wp.float32(j) + wp.float32(0.5)) * inv) * inv
+    y = (wp.float32(j) + (wp.float32(i) + wp.float32(0.5)) * inv) * inv
+    if psf_sigma > wp.float32(0.0):
+        k = wp.float32(1.4142135623730951) * psf_sigma
+        return wp.vec2f(k * wp.erfinv(wp.float32(2.0) * x - wp.float32(1.0)),
+                        k * wp.erfinv(wp.float32(2.0) * y - wp.float32(1.0)))
+    return wp.vec2f(x - wp.float32(0.5), y - wp.float32(0.5))
 
 
 # ------------------------------------------------------------------------------------------------- kernels
@@ -311,8 +327,8 @@ def _make_camera_kernel(lens_name: str, shape: str):
         acc = wp.vec3f(0.0, 0.0, 0.0)
         for j in range(s):
             for i in range(s):
-                uv = wp.vec2f(wp.float32(col) + (wp.float32(i) + wp.float32(0.5)) * inv - wp.float32(0.5),
-                              wp.float32(row) + (wp.float32(j) + wp.float32(0.5)) * inv - wp.float32(0.5))
+                off = subpixel_offset(i, j, inv, opts.psf_sigma)
+                uv = wp.vec2f(wp.float32(col) + off[0], wp.float32(row) + off[1])
                 o, d, ok = wp.static(unproject_pixel)(k, h, uv, cos_half_fov)
                 if ok and mask_ok(mask, uv, use_mask):
                     acc += radiance(scene, opts, R_world_cam * o + t_world_cam, R_world_cam * d)
@@ -358,12 +374,11 @@ def render_panorama_kernel(centre_world: wp.vec3f, R_world_pano: wp.mat33f, scen
     acc = wp.vec3f(0.0, 0.0, 0.0)
     for j in range(s):
         for i in range(s):
-            d = equirect_direction(wp.float32(col) + (wp.float32(i) + wp.float32(0.5)) * inv - wp.float32(0.5),
-                                   wp.float32(row) + (wp.float32(j) + wp.float32(0.5)) * inv - wp.float32(0.5),
-                                   width, height)
+            off = subpixel_offset(i, j, inv, opts.psf_sigma)
+            d = pixel_to_dir(wp.float32(col) + off[0], wp.float32(row) + off[1], width, height)
             acc += radiance(scene, opts, centre_world, R_world_pano * d)
     image[row, col] = acc * (inv * inv)
-    dc = equirect_direction(wp.float32(col), wp.float32(row), width, height)
+    dc = pixel_to_dir(wp.float32(col), wp.float32(row), width, height)
     hit, t, nrm, mat, front = trace(scene, centre_world, R_world_pano * dc)
     if hit != 0:
         distance[row, col] = t
@@ -458,13 +473,15 @@ def upload_scene(vertices, faces, face_material, spheres, sphere_material, mater
 class RenderOptions:
     """How a frame is formed. Colours are linear RGB in [0, 1]; beta in 1/m; each effect switchable.
 
-    supersample: S for S x S sub-pixel samples per pixel. ambient in [0, 1] (1 = bare albedo) and
-    light_dir (world, towards the light). water: per-channel beta and backscatter B, or off.
+    supersample: S for S x S sub-pixel samples per pixel; psf_sigma: 0 for the pixel's box, else the
+    standard deviation (pixels) of a Gaussian pixel filter the samples follow (use S >= 6 with it).
+    ambient in [0, 1] (1 = bare albedo) and light_dir (world, towards the light). water: per-channel beta and backscatter B, or off.
     vignetting: (v1, v2, v3) of V = 1 + v1 rho^2 + v2 rho^4 + v3 rho^6, or off. noise: read-noise sigma and
     shot-noise gain (variance sigma^2 + gain * I), or off; seed selects the noise (see ``frame_seed``).
     """
 
     supersample: int = 2
+    psf_sigma: float = 0.0
     ambient: float = 1.0
     light_dir: tuple = (0.3, -1.0, 0.2)
     background: tuple = (0.0, 0.0, 0.0)
@@ -488,6 +505,9 @@ class RenderOptions:
         light = light / np.linalg.norm(light)
         o = OptionsDevice()
         o.supersample = s
+        if not self.psf_sigma >= 0.0:
+            raise ValueError(f"psf_sigma must be >= 0, got {self.psf_sigma}")
+        o.psf_sigma = float(self.psf_sigma)
         o.ambient = float(self.ambient)
         o.light_dir = wp.vec3f(*light)
         o.background = wp.vec3f(*self.background)

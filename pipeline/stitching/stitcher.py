@@ -169,7 +169,7 @@ class Stitcher:
         self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size)
 
         # Panorama: centre = mean of the reference camera centres (REFERENCE.md section 4).
-        self.centre = np.mean([T[r][:3, 3] for r in cfg.references], axis=0)
+        self.centre = rig.panorama_centre(cfg.references)
         H, W = cfg.pano_height, cfg.pano_width
         self.weights = wp.zeros((ncam, H, W), dtype=wp.float32, device=dev)
         for c in range(ncam):

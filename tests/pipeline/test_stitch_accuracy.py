@@ -1,0 +1,60 @@
+"""Stitching accuracy on a rendered tank under water: the physical housing model against a plain in-air DS.
+
+A small version of profiling/eval_stitch.py (which reports the full table): the same frames stitched with
+the exact refractive model and with a Double Sphere lens fitted to each camera in air (housing ignored).
+The physical model must win on every published metric.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pipeline.presets import make
+from pipeline.rig import Rig
+from pipeline.stitching import StitchConfig
+from profiling import eval_stitch
+
+
+@pytest.fixture(scope="module")
+def underwater():
+    from pipeline.synth import scenes
+    from pipeline.synth.render import SynthSettings
+
+    rig = Rig([c.scaled(0.12) for c in make("uwa360").cameras], name="uwa360")
+    renderer, frames = eval_stitch.render(rig, scenes.tank(), SynthSettings(supersample=2, water="clear"), "cpu",
+                                          np.eye(4))
+    centre = rig.panorama_centre()
+    truth = eval_stitch.truth_panorama(renderer, centre, 256, 128, "cpu")
+    return rig, frames, truth
+
+
+def test_physical_model_beats_inair_double_sphere(underwater):
+    rig, frames, truth = underwater
+    cfg = StitchConfig(candidates=24, matching_size=96, pano_width=256, pano_height=128)
+    exact, _, _ = eval_stitch.evaluate(rig, frames, *truth, cfg, "cpu", "exact")
+    rig_ds = Rig([eval_stitch.fit_ds_in_air(c)[0] for c in rig.cameras])
+    ds, _, _ = eval_stitch.evaluate(rig_ds, frames, *truth, cfg, "cpu", "inair_ds")
+    assert exact["coverage"] > 0.6
+    for key in ("inv_mae", "inv_rmse", "bad_0.1", "bad_0.4"):
+        assert exact[key] < ds[key], (key, exact[key], ds[key])
+    for key in ("psnr", "ssim"):
+        assert exact[key] > ds[key], (key, exact[key], ds[key])
+    # And the exact model is accurate in absolute terms on this small setting.
+    assert exact["inv_mae"] < 0.12 and exact["psnr"] > 25.0, exact
+
+
+def test_cpu_and_cuda_agree(underwater):
+    import warp as wp
+
+    if not wp.is_cuda_available():
+        pytest.skip("needs a CUDA device")
+    rig, frames, truth = underwater
+    cfg = StitchConfig(candidates=24, matching_size=96, pano_width=256, pano_height=128)
+    _, cpu, _ = eval_stitch.evaluate(rig, frames, *truth, cfg, "cpu", "cpu")
+    _, gpu, _ = eval_stitch.evaluate(rig, frames, *truth, cfg, "cuda:0", "cuda")
+    both = (cpu["distance"] > 0) & (gpu["distance"] > 0)
+    assert both.mean() > 0.5
+    rel = np.abs(cpu["distance"][both] - gpu["distance"][both]) / cpu["distance"][both]
+    assert np.mean(rel < 1e-3) > 0.99
+    assert np.mean(np.abs(cpu["rgb"].astype(int) - gpu["rgb"].astype(int)) <= 1) > 0.99

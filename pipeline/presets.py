@@ -54,9 +54,9 @@ UWA360_TUBE_THICKNESS_M = 0.008  # 8 mm wall and end caps
 # origin (5 mm beyond the cameras). Through the wall alone no water ray rises more than asin(1/1.333) =
 # 48.6 deg above the horizon, so the caps are what the cameras see the zenith and nadir through. A flat cap
 # and a wall can never together cover every elevation from one camera (each compresses its view to 48.6
-# deg about its normal); with caps this close, the top cameras see down to about 42 deg elevation through
-# the cap and the bottom cameras up to about 41 deg through the wall, leaving a band about a degree wide
-# that no camera sees.
+# deg about its normal): with caps this close, bands at about 32-40 deg latitude (about 8 % of the sphere)
+# are seen by no camera at a 2 m working distance, and much of the rest by one camera only. A rig that
+# must see every direction in stereo needs domes, not flat caps.
 UWA360_TUBE_HALF_LENGTH_M = 0.035
 
 

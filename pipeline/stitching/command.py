@@ -22,6 +22,13 @@ def _size(text: str):
     return w, h
 
 
+def default_plan_cache() -> Path:
+    import os
+
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "uw360" / "plans"
+
+
 def add_parser(sub, fmt=None) -> None:
     import argparse
 
@@ -48,6 +55,10 @@ def add_parser(sub, fmt=None) -> None:
     p.add_argument("--exr", action="store_true", help="write distance maps as OpenEXR instead of .npy")
     p.add_argument("--rerun", type=Path, default=None, help="write a Rerun recording (.rrd)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty output folder")
+    p.add_argument("--plan-cache", type=Path, default=default_plan_cache(),
+                   help="folder of cached stitching plans (one per rig, masks and setting); the plan takes "
+                        "seconds on a GPU but minutes on a CPU")
+    p.add_argument("--no-plan-cache", action="store_true", help="always compute the plan, cache nothing")
 
     r = sub.add_parser(
         "remap", formatter_class=fmt, help="rectified views of each camera (equirect, perspective, cube map)",
@@ -97,7 +108,7 @@ def run_stitch(args) -> int:
                        pano_height=args.pano_size[1])
     _prepare_out(args.out, args.overwrite)
     t0 = time.perf_counter()
-    stitcher = Stitcher(rig, cfg, device).build()
+    stitcher = Stitcher(rig, cfg, device).build(cache_dir=None if args.no_plan_cache else args.plan_cache)
     wp.synchronize_device(device)
     print(f"plan built in {time.perf_counter() - t0:.2f} s on {device}", file=sys.stderr)
     for sub in ("pano", "distance") + (("ply",) if args.ply else ()):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -59,6 +61,11 @@ class StitchConfig:
             raise Uw360Error("stitch configuration: " + "; ".join(problems))
 
 
+# The configuration fields the plan depends on (the others only change the per-frame kernels).
+_PLAN_FIELDS = ("references", "candidates", "min_dist", "max_dist", "matching_size", "pano_width", "pano_height",
+                "motion_px", "feather_deg", "blend_nodes")
+
+
 @dataclasses.dataclass
 class StitchOutput:
     """Per-frame results on the device (views into the stitcher's buffers: copy before the next call).
@@ -96,7 +103,10 @@ class Stitcher:
         self.built = False
 
     # ------------------------------------------------------------------------------------------- plan
-    def build(self) -> "Stitcher":
+    def build(self, cache_dir=None) -> "Stitcher":
+        """Compute the plan on the device (allocates everything the frames need). With ``cache_dir``, a
+        plan computed before for the same rig, masks and configuration is read from there instead (the
+        plan's housing solves take minutes on a CPU), and a new one is written there."""
         cfg = self.config
         dev = self.device
         rig = self.rig
@@ -115,6 +125,54 @@ class Stitcher:
         T = [c.T_rig_cam for c in rig.cameras]
         self.inv_near = 1.0 / cfg.min_dist
         self.inv_far = 1.0 / cfg.max_dist
+        self.centre = rig.panorama_centre(cfg.references)
+        path = None
+        if cache_dir is not None:
+            path = Path(cache_dir) / f"plan-{self._plan_key(masks)}.npz"
+        if path is None or not self._load_plan(path):
+            self._compute_plan(T)
+            if path is not None:
+                self._save_plan(path)
+        M = cfg.matching_size
+        n = cfg.candidates
+        H, W = cfg.pano_height, cfg.pano_width
+        for r, ref in zip(cfg.references, self.refs):
+            ref["index"] = r
+            ref["T_rig_ref"] = T[r]
+            ref["guide"] = wp.empty((M, M), dtype=wp.vec3, device=dev)
+            ref["cost"] = wp.empty((n, M, M), dtype=wp.float32, device=dev)
+            ref["distance"] = wp.empty((M, M), dtype=wp.float32, device=dev)
+        self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size)
+        baselines = np.array([T[r][:3, 3] - self.centre for r in cfg.references])
+        axes = np.array([T[r][:3, 2] for r in cfg.references])
+        self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
+        self.axes = wp.array(axes.astype(np.float32), dtype=wp.vec3, device=dev)
+        self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
+        self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
+        self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)
+        self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
+        self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
+        self.images = wp.empty((ncam, self.height, self.width), dtype=wp.vec3, device=dev)
+        # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
+        self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
+        self._graph = None
+        gains = np.ones((ncam, 3), dtype=np.float32) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
+        self.gains = wp.array(gains, dtype=wp.vec3, device=dev)
+        vig = np.zeros((ncam, 5), dtype=np.float32)
+        vig[:, 3] = (self.width - 1) / 2.0
+        vig[:, 4] = (self.height - 1) / 2.0
+        if self.config.vignetting is not None:
+            vig[:, :3] = np.asarray(self.config.vignetting, dtype=np.float32)
+        self.vignetting = wp.array(vig, dtype=wp.float32, device=dev)
+        self.built = True
+        return self
+
+    def _compute_plan(self, T) -> None:
+        """Reference grids, camera selection, sweep grids, blend weights and tables (device kernels)."""
+        cfg = self.config
+        dev = self.device
+        rig = self.rig
+        ncam = len(rig.cameras)
         M = cfg.matching_size
         n = cfg.candidates
         self.refs = []
@@ -161,15 +219,7 @@ class Stitcher:
                           inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_ref[:3, :3]), _vec3(T_c_ref[:3, 3]),
                                   self.inv_near, self.inv_far, self.masks, ref["origin"], ref["direction"], selected],
                           outputs=[ref["sweep_uv"]])
-            ref["guide"] = wp.empty((M, M), dtype=wp.vec3, device=dev)
-            ref["cost"] = wp.empty((n, M, M), dtype=wp.float32, device=dev)
-            ref["distance"] = wp.empty((M, M), dtype=wp.float32, device=dev)
-            ref["T_rig_ref"] = T[r]
             self.refs.append(ref)
-        self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size)
-
-        # Panorama: centre = mean of the reference camera centres (REFERENCE.md section 4).
-        self.centre = rig.panorama_centre(cfg.references)
         H, W = cfg.pano_height, cfg.pano_width
         self.weights = wp.zeros((ncam, H, W), dtype=wp.float32, device=dev)
         for c in range(ncam):
@@ -191,29 +241,52 @@ class Stitcher:
                           device=dev, inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]),
                                               _vec3(T_c_rig[:3, 3]), _vec3(self.centre), self.inv_near, self.inv_far,
                                               self.weights], outputs=[self.blend_table])
-        baselines = np.array([T[r][:3, 3] - self.centre for r in cfg.references])
-        axes = np.array([T[r][:3, 2] for r in cfg.references])
-        self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
-        self.axes = wp.array(axes.astype(np.float32), dtype=wp.vec3, device=dev)
-        self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
-        self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
-        self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)
-        self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
-        self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
-        self.images = wp.empty((ncam, self.height, self.width), dtype=wp.vec3, device=dev)
-        # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
-        self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
-        self._graph = None
-        gains = np.ones((ncam, 3), dtype=np.float32) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
-        self.gains = wp.array(gains, dtype=wp.vec3, device=dev)
-        vig = np.zeros((ncam, 5), dtype=np.float32)
-        vig[:, 3] = (self.width - 1) / 2.0
-        vig[:, 4] = (self.height - 1) / 2.0
-        if self.config.vignetting is not None:
-            vig[:, :3] = np.asarray(self.config.vignetting, dtype=np.float32)
-        self.vignetting = wp.array(vig, dtype=wp.float32, device=dev)
-        self.built = True
-        return self
+
+    _PLAN_REF_KEYS = ("grid_uv", "origin", "direction", "valid", "selected", "sweep_uv")
+    _PLAN_VERSION = 1
+
+    def _plan_key(self, masks) -> str:
+        import hashlib
+        import json
+
+        doc = {"version": self._PLAN_VERSION, "cameras": [c.to_dict() for c in self.rig.cameras],
+               "config": {k: v for k, v in dataclasses.asdict(self.config).items() if k in _PLAN_FIELDS}}
+        h = hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode())
+        h.update(np.ascontiguousarray(masks).tobytes())
+        return h.hexdigest()[:24]
+
+    def _save_plan(self, path) -> None:
+        arrays = {"weights": self.weights.numpy()}
+        if self.blend_table is not None:
+            arrays["blend_table"] = self.blend_table.numpy()
+        for i, ref in enumerate(self.refs):
+            for key in self._PLAN_REF_KEYS:
+                arrays[f"ref{i}_{key}"] = ref[key].numpy()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **arrays)
+        tmp.replace(path)  # never leave a half-written plan behind
+
+    def _load_plan(self, path) -> bool:
+        if not path.exists():
+            return False
+        try:
+            data = np.load(path)
+            dtypes = {"grid_uv": wp.vec2, "origin": wp.vec3, "direction": wp.vec3, "valid": wp.uint8,
+                      "selected": wp.int32, "sweep_uv": wp.vec2}
+            refs = []
+            for i, _ in enumerate(self.config.references):
+                refs.append({k: wp.array(data[f"ref{i}_{k}"], dtype=dtypes[k], device=self.device)
+                             for k in self._PLAN_REF_KEYS})
+            weights = wp.array(data["weights"], dtype=wp.float32, device=self.device)
+            table = None
+            if self.config.blend_nodes:
+                table = wp.array(data["blend_table"], dtype=wp.vec2, device=self.device)
+        except (OSError, KeyError, ValueError) as exc:
+            warnings.warn(f"{path}: cached stitching plan unreadable ({exc}); computing it again")
+            return False
+        self.refs, self.weights, self.blend_table = refs, weights, table
+        return True
 
     # -------------------------------------------------------------------------------------- per frame
     def check_frames(self, frames) -> None:

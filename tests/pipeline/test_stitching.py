@@ -179,3 +179,21 @@ def test_gains_and_vignetting_estimated_from_overlaps(scene):
     comp = Stitcher(rig, _config(gains=tuple(map(tuple, gains)), vignetting=tuple(map(tuple, vig))), "cpu").build()
     fixed = colour_error(comp.stitch_numpy(altered))
     assert fixed < 0.7 * raw, (raw, fixed)
+
+
+def test_plan_cache_round_trip(scene, stitched, tmp_path):
+    rig, frames, _ = scene
+    _, ref = stitched
+    a = Stitcher(rig, _config(), "cpu").build(cache_dir=tmp_path)
+    files = list(tmp_path.glob("plan-*.npz"))
+    assert len(files) == 1
+    b = Stitcher(rig, _config(), "cpu").build(cache_dir=tmp_path)  # read back, not recomputed
+    out = b.stitch_numpy(frames)
+    assert np.array_equal(out["distance"], ref["distance"]) and np.array_equal(out["rgb"], ref["rgb"])
+    # Another configuration gets its own plan; a damaged file is recomputed with a warning.
+    Stitcher(rig, _config(candidates=12), "cpu").build(cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("plan-*.npz"))) == 2
+    files[0].write_bytes(b"not a plan")
+    with pytest.warns(UserWarning, match="cached stitching plan unreadable"):
+        c = Stitcher(rig, _config(), "cpu").build(cache_dir=tmp_path)
+    assert np.array_equal(c.stitch_numpy(frames)["distance"], ref["distance"])

@@ -65,7 +65,7 @@ _WARP_NO_DRIVER_LINE = "Could not find or load the NVIDIA CUDA driver"
 RIG_FORMATS = ("native", "basalt", "kalibr", "opencv")
 # Subcommands defined next to the code they drive (add_parser(subparsers) and run(args) in each).
 COMMAND_MODULES = ("pipeline.synth.command", "pipeline.calibration.command", "pipeline.stitching.command",
-                   "pipeline.rsfm.command")
+                   "pipeline.rsfm.command", "pipeline.live")
 _DEVICE_PATTERN = re.compile(r"^(cpu|cuda(:\d+)?)$")
 
 

@@ -142,6 +142,8 @@ def inpaint_parallax(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dt
     found_pos = float(0.0)
     found_neg = float(0.0)
     for k in range(1, max_steps + 1):
+        if found_pos > 0.0 and found_neg > 0.0:
+            break
         if found_pos == 0.0:
             p = dir_to_pixel(wp.normalize(g + float(k) * step * t), width, height)
             col = int(wp.round(p[0])) % width

@@ -11,8 +11,8 @@ def bilinear(img, u, v):
     u = np.asarray(u, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
     inside = (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
-    uc = np.clip(u, 0, w - 1)
-    vc = np.clip(v, 0, h - 1)
+    uc = np.clip(np.nan_to_num(u), 0, w - 1)
+    vc = np.clip(np.nan_to_num(v), 0, h - 1)
     x0 = np.clip(np.floor(uc).astype(int), 0, w - 2)
     y0 = np.clip(np.floor(vc).astype(int), 0, h - 2)
     fx = (uc - x0)[..., None]

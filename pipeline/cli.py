@@ -302,6 +302,15 @@ def _log_demo_to_rerun(path: Path, rig, cams, results, coverage_rgb) -> None:
     rec.disconnect()
 
 
+def _demo(args) -> int:
+    """uw360 demo: the live pipeline on the synthetic source (pipeline.live), or --geometry."""
+    if args.geometry:
+        return cmd_demo(args)
+    from .live import demo_main
+
+    return demo_main(args)
+
+
 def cmd_demo(args) -> int:
     from uwkernels import camera as kc
     from uwkernels import housing as housing_mod
@@ -583,7 +592,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "demo", formatter_class=fmt, help="ray tables, refraction and coverage of a rig as images and a Rerun recording",
         description=(
-            "Compute every camera's ray table (float32) of a rig and write, into --out:\n"
+            "The main job on its embedded default: the live pipeline (pipeline.live) on the synthetic tank\n"
+            "source through the stitcher, writing a Rerun recording, a panorama image and video into --out.\n"
+            "With --geometry instead: compute every camera's ray table (float32) of a rig and write:\n"
             "  CAM-valid.png            the pixels that have a water ray (white)\n"
             "  CAM-water-direction.png  the water-ray direction in the camera frame as RGB = d*0.5+0.5,\n"
             "                           black where invalid\n"
@@ -611,7 +622,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="write into a non-empty --out, replacing files of the same names (others are kept)")
     _add_verbose(p)
-    p.set_defaults(func=cmd_demo)
+    p.add_argument("--geometry", action="store_true",
+                   help="the geometry demo instead: ray tables, refraction and coverage images of the rig")
+    from .live import add_demo_arguments
+
+    add_demo_arguments(p)
+    p.set_defaults(func=_demo)
 
     # bench
     p = sub.add_parser("bench", formatter_class=fmt, help="benchmarks (per-stage device timings)",

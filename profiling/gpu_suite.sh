@@ -16,3 +16,4 @@ for s in published full; do
 done
 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json" 2>&1 | tail -10
 python -m profiling.eval_stitch --device cuda:0 --out "$OUT_DIR/stitch-accuracy-cuda.json" 2>&1 | tail -9
+python -m profiling.bench_pipeline --device cuda:0 --setting full --json "$OUT_DIR/pipeline-full-cuda.json" 2>&1 | tail -10

@@ -28,7 +28,7 @@ def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "out"
     stdout, stderr = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-        rc = cli.main(["demo", "--out", str(out), "--scale", str(DEMO_SCALE)])
+        rc = cli.main(["demo", "--geometry", "--out", str(out), "--scale", str(DEMO_SCALE)])
     return rc, stdout.getvalue(), stderr.getvalue(), out
 
 
@@ -90,7 +90,7 @@ def test_demo_recording(demo):
 def test_demo_refuses_to_overwrite(demo, capsys):
     _, _, _, out = demo
     before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
-    rc = cli.main(["demo", "--out", str(out), "--scale", str(DEMO_SCALE)])
+    rc = cli.main(["demo", "--geometry", "--out", str(out), "--scale", str(DEMO_SCALE)])
     err = capsys.readouterr().err
     assert rc == 2
     lines = [line for line in err.splitlines() if line.strip()]
@@ -169,7 +169,7 @@ def test_bench_raytables_prints_stages(tmp_path, capsys):
 
 def test_unknown_rig_file_is_one_line_error(tmp_path, capsys):
     missing = tmp_path / "no-such-rig.json"
-    for argv in (["rig", "show", str(missing)], ["demo", "--rig", str(missing), "--out", str(tmp_path / "d")]):
+    for argv in (["rig", "show", str(missing)], ["demo", "--geometry", "--rig", str(missing), "--out", str(tmp_path / "d")]):
         assert cli.main(argv) == 2
         err = capsys.readouterr().err
         lines = [line for line in err.splitlines() if line.strip() and cli.NO_CUDA_MESSAGE not in line]
@@ -188,10 +188,10 @@ def test_bad_file_content_is_one_line_error(tmp_path, capsys):
 
 def test_usage_errors_and_help(capsys):
     assert cli.main([]) == 2
-    assert cli.main(["demo", "--scale", "-1"]) == 2
-    assert cli.main(["demo", "--device", "gpu"]) == 2
+    assert cli.main(["demo", "--geometry", "--scale", "-1"]) == 2
+    assert cli.main(["demo", "--geometry", "--device", "gpu"]) == 2
     capsys.readouterr()
-    for argv, options in ((["demo"], ("--rig", "--device", "--out", "--scale", "--overwrite")),
+    for argv, options in ((["demo", "--geometry"], ("--rig", "--device", "--out", "--scale", "--overwrite")),
                           (["bench", "raytables"], ("--device", "--repeats", "--scale", "--json", "--rerun")),
                           (["rig", "convert"], ("--format", "--overwrite", "IN", "OUT")),
                           (["rig", "show"], ("FILE|PRESET",))):

@@ -1,0 +1,458 @@
+"""Outputs of the live pipeline: Rerun (recording file and/or live viewer) and files (MP4, PNG, EXR, PLY).
+
+Every sink is called from one thread, the runtime's sink thread (Rerun's time is thread-local), with:
+``open(info)`` once, ``write(result)`` per stitched set (``pipeline.runtime.StitchResult``: RGB panorama,
+distance in metres, optional points), ``status(snapshot)`` about once a second (counters, rates, stage
+percentiles, host and GPU health), ``event(level, text)`` for problems and reconnections, and
+``close()`` once at the end, which completes the files. ``wants_points(index)`` tells the stitch loop
+whether to copy the panorama's 3-D points back for that set.
+
+Rerun layout (entity paths; "frame" timeline = set index, "time" = wall clock):
+    panorama/rgb, panorama/distance     equirectangular colour (JPEG above RERUN_JPEG_ABOVE_PX) and distance
+                                        (uint16 centimetres), at most PANORAMA_MAX_WIDTH wide
+    world/points                        the panorama's points in the rig frame, subsampled, every N sets
+    world/rig/<camera>                  camera poses (static)
+    cameras/<camera>                    each input image (downscaled to CAMERA_MAX_WIDTH, JPEG)
+    timings/<stage>_ms, latency/*_ms    per-set stage times and capture-to-panorama latency
+    rate/fps, counters/*                frame rate and the pipeline's counters
+    health/*                            host RSS, device memory, GPU temperature, utilisation, power (NVML)
+    log                                 problems, drops and reconnections as text
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import shutil
+import struct
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FormatError, Uw360Error
+
+# Rerun: images larger than this many pixels are JPEG-compressed; panoramas are shown at most
+# PANORAMA_MAX_WIDTH wide, cameras at most CAMERA_MAX_WIDTH (a 2048x1024 colour + depth pair at 30 fps
+# would otherwise be about 300 MB/s). Distances are logged as uint16 centimetres (to 655 m; 0 = unknown).
+RERUN_JPEG_ABOVE_PX = 250_000
+RERUN_JPEG_QUALITY = 85
+PANORAMA_MAX_WIDTH = 1024
+CAMERA_MAX_WIDTH = 640
+DEPTH_UNITS_PER_M = 100.0
+# Point clouds: every POINTS_EVERY sets, at most MAX_POINTS points (a regular subsample of the valid pixels).
+POINTS_EVERY = 10
+MAX_POINTS = 60_000
+POINT_RADIUS_M = 0.01
+# The gRPC server keeps this much for viewers that connect late; older data is dropped (static data kept).
+SERVER_MEMORY_LIMIT = "256MB"
+DEFAULT_GRPC_PORT = 9876
+DEFAULT_WEB_PORT = 9090
+DEFAULT_BIND = "127.0.0.1"
+# MP4: MPEG-4 Part 2 ("mp4v") is what OpenCV's bundled FFmpeg writes everywhere.
+MP4_FOURCC = "mp4v"
+
+
+def _rgb_to_bgr(rgb: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(rgb[..., ::-1])
+
+
+def distance_preview_bgr(distance: np.ndarray) -> np.ndarray:
+    """(H, W) metres -> (H, W, 3) uint8 BGR, log-distance turbo colours, black where unknown (0)."""
+    from .synth.render import distance_preview
+
+    return distance_preview(distance, distance > 0)
+
+
+def subsample_points(points: np.ndarray, rgb: np.ndarray, distance: np.ndarray, max_points: int = MAX_POINTS):
+    """Valid (distance > 0) points and their RGB colours, a regular subsample of at most max_points.
+    points (H, W, 3) float32, rgb (H, W, 3) uint8 -> (N, 3) float32, (N, 3) uint8."""
+    valid = distance > 0
+    pts = points[valid]
+    cols = rgb[valid]
+    if len(pts) > max_points:
+        step = int(math.ceil(len(pts) / max_points))
+        pts, cols = pts[::step], cols[::step]
+    return pts, cols
+
+
+# -------------------------------------------------------------------------------------------- EXR
+
+
+def write_exr(path, image: np.ndarray, channels: tuple | None = None) -> Path:
+    """Write float32 (H, W) or (H, W, C) as an uncompressed scanline OpenEXR file.
+
+    channels: names per channel (default "Y" for one channel, which every EXR viewer shows as grey;
+    "R", "G", "B"[, "A"] for three or four). Follows the OpenEXR file layout: magic, version 2, the required header
+    attributes, the line offset table, then one block per scanline with channels in name order.
+    """
+    path = Path(path)
+    img = np.asarray(image, dtype=np.float32)
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.ndim != 3:
+        raise Uw360Error(f"{path}: EXR image must be (H, W) or (H, W, C), got shape {img.shape}")
+    h, w, c = img.shape
+    if channels is None:
+        channels = {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}.get(c)
+        if channels is None:
+            channels = tuple(f"C{i}" for i in range(c))
+    if len(channels) != c:
+        raise Uw360Error(f"{path}: {c} channels but {len(channels)} names")
+    order = sorted(range(c), key=lambda i: channels[i])
+
+    def attr(name, kind, data: bytes) -> bytes:
+        return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(data)) + data
+
+    FLOAT = 2  # pixel type FLOAT
+    chlist = b"".join(channels[i].encode() + b"\0" + struct.pack("<iB3xii", FLOAT, 0, 1, 1) for i in order) + b"\0"
+    box = struct.pack("<iiii", 0, 0, w - 1, h - 1)
+    header = b"".join([
+        attr("channels", "chlist", chlist),
+        attr("compression", "compression", b"\0"),  # NO_COMPRESSION
+        attr("dataWindow", "box2i", box),
+        attr("displayWindow", "box2i", box),
+        attr("lineOrder", "lineOrder", b"\0"),  # INCREASING_Y
+        attr("pixelAspectRatio", "float", struct.pack("<f", 1.0)),
+        attr("screenWindowCenter", "v2f", struct.pack("<ff", 0.0, 0.0)),
+        attr("screenWindowWidth", "float", struct.pack("<f", 1.0)),
+    ]) + b"\0"
+    start = 8 + len(header) + 8 * h
+    line_bytes = 4 * w * c
+    block = 8 + line_bytes
+    offsets = np.arange(h, dtype="<u8") * block + start
+    planar = np.ascontiguousarray(img[..., order].transpose(0, 2, 1)).astype("<f4")  # (H, C, W)
+    blocks = np.empty((h, block), dtype=np.uint8)
+    blocks[:, 0:4] = np.arange(h, dtype="<i4").view(np.uint8).reshape(h, 4)
+    blocks[:, 4:8] = np.frombuffer(struct.pack("<i", line_bytes), dtype=np.uint8)
+    blocks[:, 8:] = planar.view(np.uint8).reshape(h, line_bytes)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with open(path, "wb") as f:
+            f.write(struct.pack("<ii", 20000630, 2))
+            f.write(header)
+            f.write(offsets.tobytes())
+            f.write(blocks.tobytes())
+    except OSError as exc:
+        raise FormatError(path, f"cannot write: {exc.strerror or exc}") from None
+    return path
+
+
+def _imwrite(path: Path, bgr: np.ndarray) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), bgr):
+        raise FormatError(path, "could not write the image")
+
+
+# ------------------------------------------------------------------------------------------ files
+
+
+class VideoSink:
+    """The colour panorama as an MP4 video (mp4v), opened at the first panorama with its size."""
+
+    def __init__(self, path, fps: float = 10.0):
+        self.path = Path(path)
+        self.fps = float(fps)
+        self._writer = None
+        self.frames = 0
+
+    def write(self, result) -> None:
+        import cv2
+
+        if self._writer is None:
+            h, w = result.rgb.shape[:2]
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*MP4_FOURCC), self.fps, (w, h))
+            if not self._writer.isOpened():
+                self._writer = None
+                raise FormatError(self.path, "cannot open an MP4 writer (is the folder writable?)")
+        self._writer.write(_rgb_to_bgr(result.rgb))
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+
+
+class StillsSink:
+    """Per-set files every ``every`` sets: pano/NNNNNN.png (colour), distance/NNNNNN.exr (metres, channel Y,
+    0 = unknown) and ply/NNNNNN.ply (coloured rig-frame points), each on request."""
+
+    def __init__(self, folder, png: bool = True, exr: bool = False, ply: bool = False, every: int = 1):
+        self.folder = Path(folder)
+        self.png, self.exr, self.ply = png, exr, ply
+        self.every = max(1, int(every))
+        self.written = 0
+
+    def wants_points(self, index: int) -> bool:
+        return self.ply and index % self.every == 0
+
+    def write(self, result) -> None:
+        if result.index % self.every:
+            return
+        stem = f"{result.index:06d}"
+        if self.png:
+            _imwrite(self.folder / "pano" / f"{stem}.png", _rgb_to_bgr(result.rgb))
+        if self.exr:
+            write_exr(self.folder / "distance" / f"{stem}.exr", result.distance)
+        if self.ply and result.points is not None:
+            from .ply import write_ply
+
+            valid = result.distance > 0
+            write_ply(self.folder / "ply" / f"{stem}.ply", result.points[valid], result.rgb[valid])
+        self.written += 1
+
+
+class LatestSink:
+    """Keeps the newest panorama and writes it at close: panorama.png, distance.png (preview) and
+    distance.exr in ``folder`` (``paths`` lists what was written)."""
+
+    def __init__(self, folder, exr: bool = True):
+        self.folder = Path(folder)
+        self.exr = exr
+        self.latest = None
+        self.paths: dict = {}
+
+    def write(self, result) -> None:
+        self.latest = result
+
+    def close(self) -> None:
+        if self.latest is None:
+            return
+        r = self.latest
+        self.paths["panorama"] = self.folder / "panorama.png"
+        _imwrite(self.paths["panorama"], _rgb_to_bgr(r.rgb))
+        self.paths["distance_preview"] = self.folder / "distance.png"
+        _imwrite(self.paths["distance_preview"], distance_preview_bgr(r.distance))
+        if self.exr:
+            self.paths["distance"] = write_exr(self.folder / "distance.exr", r.distance)
+
+
+# ------------------------------------------------------------------------------------------ Rerun
+
+
+def _rerun_binary() -> list | None:
+    """The command of the viewer bundled with rerun-sdk, or None."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.exists():
+            return [str(exe)]
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    return [found] if found else None
+
+
+class RerunSink:
+    """Logs the pipeline to Rerun: a recording file (``path``) and/or a live server (``serve``).
+
+    serve: a gRPC server on ``bind``:``grpc_port`` (loopback unless asked otherwise) that native viewers
+    connect to (``rerun rerun+http://127.0.0.1:9876/proxy``) and, with ``web_port``, the bundled web
+    viewer served on the same address (a child process; the data stays in this process). recording: an
+    existing ``rr.RecordingStream`` (tests), used as given. points_every / max_points: the point cloud's
+    rate and size; cameras_every: the input images' rate (0: never).
+    """
+
+    def __init__(self, path=None, *, serve: bool = False, bind: str = DEFAULT_BIND, grpc_port: int = DEFAULT_GRPC_PORT,
+                 web_port: int | None = DEFAULT_WEB_PORT, points_every: int = POINTS_EVERY,
+                 max_points: int = MAX_POINTS, cameras_every: int = 1,
+                 server_memory_limit: str = SERVER_MEMORY_LIMIT, recording=None, application_id: str = "uw360"):
+        if path is None and not serve and recording is None:
+            raise Uw360Error("RerunSink needs a recording file, a server (serve=True) or a recording")
+        self.path = None if path is None else Path(path)
+        self.serve = serve
+        self.bind = bind
+        self.grpc_port = int(grpc_port)
+        self.web_port = web_port
+        self.points_every = int(points_every)
+        self.max_points = int(max_points)
+        self.cameras_every = int(cameras_every)
+        self.server_memory_limit = server_memory_limit
+        self.application_id = application_id
+        self.rec = recording
+        self._own_recording = recording is None
+        self.uri = None
+        self.web_url = None
+        self._web = None
+        self._rr = None
+        self.camera_names: list = []
+
+    # ---------------------------------------------------------------------------------------------
+    def wants_points(self, index: int) -> bool:
+        return self.points_every > 0 and index % self.points_every == 0
+
+    def open(self, info: dict) -> None:
+        import rerun as rr
+        import rerun.blueprint as rrb
+
+        self._rr = rr
+        rig = info.get("rig")
+        self.camera_names = [c.name for c in rig.cameras] if rig is not None else \
+            [f"cam{i}" for i in range(info.get("ncam", 0))]
+        blueprint = self._blueprint(rrb)
+        if self.rec is None:
+            self.rec = rr.RecordingStream(self.application_id)
+        sinks = []
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(self.path)))
+        if self.serve:
+            server = rr.GrpcServerSink(bind_ip=self.bind, port=self.grpc_port,
+                                       server_memory_limit=self.server_memory_limit)
+            self.uri = server.uri
+            sinks.append(server)
+        if sinks:
+            self.rec.set_sinks(*sinks, default_blueprint=blueprint)
+        else:
+            self.rec.send_blueprint(blueprint)
+        if self.serve and self.web_port:
+            self._start_web_viewer()
+        self._log_static(rr, info)
+
+    def _blueprint(self, rrb):
+        cams = [rrb.Spatial2DView(origin=f"cameras/{self._part(n)}", name=n) for n in self.camera_names]
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Vertical(
+                    rrb.Spatial2DView(origin="panorama/rgb", name="panorama"),
+                    rrb.Spatial2DView(origin="panorama/distance", name="distance (m)"),
+                    rrb.Grid(*cams) if cams else rrb.Spatial2DView(origin="cameras"),
+                    row_shares=[2, 2, 2],
+                ),
+                rrb.Vertical(
+                    rrb.Spatial3DView(origin="world", name="point cloud"),
+                    rrb.Tabs(
+                        rrb.TimeSeriesView(origin="latency", name="latency (ms)"),
+                        rrb.TimeSeriesView(origin="timings", name="stage times (ms)"),
+                        rrb.TimeSeriesView(origin="rate", name="frame rate"),
+                        rrb.TimeSeriesView(origin="counters", name="counters"),
+                        rrb.TimeSeriesView(origin="health", name="health"),
+                    ),
+                    rrb.TextLogView(origin="log", name="log"),
+                    row_shares=[3, 3, 1],
+                ),
+                column_shares=[3, 2],
+            ),
+            collapse_panels=True,
+        )
+
+    def _part(self, name: str) -> str:
+        return self._rr.escape_entity_path_part(name)
+
+    def _start_web_viewer(self) -> None:
+        cmd = _rerun_binary()
+        if cmd is None:
+            logging.getLogger("uw360.live").warning("the Rerun viewer binary was not found: no web viewer "
+                                                    "(native viewers can still connect to %s)", self.uri)
+            return
+        cmd = cmd + ["--serve-web", "--bind", self.bind, "--web-viewer-port", str(self.web_port), self.uri]
+        self._web = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.DEVNULL)
+        host = "127.0.0.1" if self.bind in ("0.0.0.0", "::") else self.bind
+        from urllib.parse import quote
+
+        self.web_url = f"http://{host}:{self.web_port}/?url={quote(self.uri, safe='')}"
+
+    def _log_static(self, rr, info) -> None:
+        rec = self.rec
+        rec.log("world", rr.ViewCoordinates.RDF, static=True)  # rig frame: x right, y down, z forward
+        rig = info.get("rig")
+        if rig is not None:
+            centres = np.array([c.T_rig_cam[:3, 3] for c in rig.cameras])
+            rec.log("world/rig", rr.Points3D(centres, radii=0.01, labels=[c.name for c in rig.cameras]), static=True)
+            for cam in rig.cameras:
+                rec.log(f"world/rig/{self._part(cam.name)}",
+                        rr.Transform3D(translation=cam.T_rig_cam[:3, 3], mat3x3=cam.T_rig_cam[:3, :3]), static=True)
+        text = "\n".join(f"{k}: {v}" for k, v in info.items() if k not in ("rig",) and isinstance(v, (str, int, float)))
+        if text:
+            rec.log("log", rr.TextLog(text, level=rr.TextLogLevel.INFO))
+
+    def _image(self, rgb):
+        rr = self._rr
+        img = rr.Image(rgb)
+        if rgb.shape[0] * rgb.shape[1] > RERUN_JPEG_ABOVE_PX:
+            img = img.compress(jpeg_quality=RERUN_JPEG_QUALITY)
+        return img
+
+    def write(self, result) -> None:
+        import cv2
+
+        rr, rec = self._rr, self.rec
+        rec.set_time("frame", sequence=int(result.index))
+        rec.set_time("time", timestamp=time.time())
+        rgb, distance = result.rgb, result.distance
+        if rgb.shape[1] > PANORAMA_MAX_WIDTH:
+            size = (PANORAMA_MAX_WIDTH, max(1, round(rgb.shape[0] * PANORAMA_MAX_WIDTH / rgb.shape[1])))
+            rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+            # Nearest neighbour: averaging would mix unknown (0) and known distances.
+            distance = cv2.resize(distance, size, interpolation=cv2.INTER_NEAREST)
+        rec.log("panorama/rgb", self._image(rgb))
+        depth = np.clip(np.round(distance * DEPTH_UNITS_PER_M), 0, 65535).astype(np.uint16)
+        rec.log("panorama/distance", rr.DepthImage(depth, meter=DEPTH_UNITS_PER_M))
+        if result.points is not None:
+            pts, cols = subsample_points(result.points, result.rgb, result.distance, self.max_points)
+            rec.log("world/points", rr.Points3D(pts, colors=cols, radii=POINT_RADIUS_M))
+        if self.cameras_every > 0 and result.index % self.cameras_every == 0:
+            for name, img in zip(self.camera_names, result.frameset.images):
+                if img is None:
+                    continue
+                if img.shape[1] > CAMERA_MAX_WIDTH:
+                    s = CAMERA_MAX_WIDTH / img.shape[1]
+                    img = cv2.resize(img, (CAMERA_MAX_WIDTH, max(1, round(img.shape[0] * s))),
+                                     interpolation=cv2.INTER_AREA)
+                rgb = np.ascontiguousarray(img[..., ::-1])
+                rec.log(f"cameras/{self._part(name)}", rr.Image(rgb).compress(jpeg_quality=RERUN_JPEG_QUALITY)
+                        if rgb.shape[0] * rgb.shape[1] > 20_000 else rr.Image(rgb))
+        for stage, seconds in result.timings.items():
+            rec.log(f"timings/{stage}_ms", rr.Scalars(1e3 * float(seconds)))
+        rec.log("latency/capture_to_panorama_ms", rr.Scalars(1e3 * result.latency_s))
+        rec.log("counters/degraded", rr.Scalars(1.0 if result.degraded else 0.0))
+
+    def status(self, snap: dict) -> None:
+        rr, rec = self._rr, self.rec
+        rec.set_time("time", timestamp=time.time())
+        rec.log("rate/fps", rr.Scalars(float(snap.get("fps", 0.0))))
+        c = snap["counters"]
+        for key in ("stitched", "failed", "dropped_incomplete", "dropped_queue", "results_dropped", "reconnects",
+                    "stream_errors"):
+            rec.log(f"counters/{key}", rr.Scalars(float(c[key])))
+        rec.log("counters/bad_frames", rr.Scalars(float(sum(c["frames_bad"]))))
+        lat = snap.get("stages", {}).get("latency")
+        if lat:
+            rec.log("latency/p50_ms", rr.Scalars(lat["p50_ms"]))
+            rec.log("latency/p99_ms", rr.Scalars(lat["p99_ms"]))
+        q = snap.get("queue", {})
+        if q:
+            rec.log("counters/queue_sets", rr.Scalars(float(q.get("sets", 0))))
+        for key, value in snap.get("health", {}).items():
+            rec.log(f"health/{key}", rr.Scalars(float(value)))
+
+    def event(self, level: int, text: str) -> None:
+        rr = self._rr
+        lvl = rr.TextLogLevel.ERROR if level >= logging.ERROR else (
+            rr.TextLogLevel.WARN if level >= logging.WARNING else rr.TextLogLevel.INFO)
+        self.rec.set_time("time", timestamp=time.time())
+        self.rec.log("log", rr.TextLog(text, level=lvl))
+
+    def close(self) -> None:
+        if self.rec is not None:
+            self.rec.flush()
+            if self._own_recording:
+                self.rec.disconnect()  # completes the file (footer) and stops the server
+        if self._web is not None:
+            self._web.terminate()
+            try:
+                self._web.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self._web.kill()
+            self._web = None
+
+
+__all__ = ["LatestSink", "RerunSink", "StillsSink", "VideoSink", "distance_preview_bgr", "subsample_points",
+           "write_exr"]

@@ -134,10 +134,9 @@ def run_stitch(args) -> int:
         cv2.imwrite(str(args.out / "pano" / f"{name}.png"), out["rgb"])
         dist = out["distance"].astype(np.float32)
         if args.exr:
-            import os
+            from ..sinks import write_exr
 
-            os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
-            cv2.imwrite(str(args.out / "distance" / f"{name}.exr"), dist)
+            write_exr(args.out / "distance" / f"{name}.exr", dist)
         else:
             np.save(args.out / "distance" / f"{name}.npy", dist)
         valid = dist > 0

@@ -63,6 +63,14 @@ def test_corrupt_image_is_reported(synth_dir, tmp_path, capsys):
     assert (tmp_path / "o" / "pano" / f"{frames[1]}.png").exists()  # the good frame is still stitched
 
 
+def test_exr_distances(synth_dir, tmp_path):
+    out = tmp_path / "o"
+    assert main(["stitch", "--rig", str(synth_dir / "rig.json"), "--input", str(synth_dir), "--out", str(out),
+                 "--exr", "--no-plan-cache", *SMALL]) == 0
+    files = sorted((out / "distance").glob("*.exr"))
+    assert len(files) == 2 and files[0].read_bytes()[:4] == b"\x76\x2f\x31\x01"  # the OpenEXR magic number
+
+
 def test_mosaic_input(synth_dir, tmp_path):
     frames = sorted(p.stem for p in (synth_dir / "cam0").glob("0*.png"))
     mosaic = tmp_path / "mosaic"

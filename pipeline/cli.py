@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import Uw360Error
+from .argtypes import positive_float as _positive_float, positive_int as _positive_int, device as _device
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -66,7 +67,6 @@ RIG_FORMATS = ("native", "basalt", "kalibr", "opencv")
 # Subcommands defined next to the code they drive (add_parser(subparsers) and run(args) in each).
 COMMAND_MODULES = ("pipeline.synth.command", "pipeline.calibration.command", "pipeline.stitching.command",
                    "pipeline.rsfm.command", "pipeline.live")
-_DEVICE_PATTERN = re.compile(r"^(cpu|cuda(:\d+)?)$")
 
 
 # ------------------------------------------------------------------------------------------- helpers
@@ -539,30 +539,10 @@ def cmd_rig_convert(args) -> int:
 # -------------------------------------------------------------------------------------------- parser
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return value
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
-    return value
 
 
-def _device(text: str) -> str:
-    if not _DEVICE_PATTERN.match(text):
-        raise argparse.ArgumentTypeError(f"expected cpu, cuda or cuda:N, got {text!r}")
-    return text
 
 
 def _add_device(p: argparse.ArgumentParser) -> None:

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import Uw360Error
+from .argtypes import positive_int as _positive_int, non_negative_int as _non_negative_int, positive_float as _positive_float, non_negative_float as _non_negative_float, device as _device
 
 log = logging.getLogger("uw360.live")
 
@@ -55,7 +56,6 @@ DEMO_FPS = 10.0
 
 SAVE_KINDS = ("png", "exr", "ply")
 _SIZE = re.compile(r"^(\d+)[xX](\d+)$")
-_DEVICE = re.compile(r"^(cpu|cuda(:\d+)?)$")
 
 
 # ----------------------------------------------------------------------------------------- parsing
@@ -68,50 +68,14 @@ def _size(text: str) -> tuple:
     return int(m.group(1)), int(m.group(2))
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
-    return v
 
 
-def _non_negative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text!r}")
-    return v
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return v
 
 
-def _non_negative_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v >= 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be 0 or a positive number, got {text!r}")
-    return v
 
 
-def _device(text: str) -> str:
-    if not _DEVICE.match(text):
-        raise argparse.ArgumentTypeError(f"expected cpu, cuda or cuda:N, got {text!r}")
-    return text
 
 
 def _save_kinds(text: str) -> tuple:

@@ -8,7 +8,6 @@ problem.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -16,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FormatError, Uw360Error
+from ..argtypes import positive_float as _positive_float, positive_int as _positive_int
 
 # Rerun: dense clouds are subsampled to at most this many points in the recording.
 RERUN_MAX_POINTS = 500_000
@@ -49,24 +49,8 @@ Exit codes: 0 success, 2 input error or a reconstruction that the data do not su
 gives the reason: too few matches, pure rotation, degenerate configuration), 130 interrupted."""
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return value
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text!r}")
-    return value
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

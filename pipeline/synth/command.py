@@ -12,9 +12,9 @@ import numpy as np
 
 from ..errors import FormatError, Uw360Error
 from . import render, scenes
+from ..argtypes import positive_int as _positive_int, device as _device
 
 _SIZE = re.compile(r"^(\d+)[xX](\d+)$")
-_DEVICE = re.compile(r"^(cpu|cuda(:\d+)?)$")
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -38,20 +38,8 @@ def _pano_size(text: str):
     return w, h
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
 
 
-def _device(text: str) -> str:
-    if not _DEVICE.match(text):
-        raise argparse.ArgumentTypeError(f"expected cpu, cuda or cuda:N, got {text!r}")
-    return text
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

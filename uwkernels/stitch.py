@@ -113,6 +113,22 @@ def rasterise_reference(distance: wp.array2d(dtype=wp.float32), origin: wp.array
     _raster_triangle(depth, a, d, c, r00, r11, r10, width, height)
 
 
+@wp.func
+def _depth_at(depth: wp.array2d(dtype=wp.float32), d: wp.vec3):
+    """The depth buffer's distance at the panorama pixel nearest direction d, 0 where it holds none."""
+    height = depth.shape[0]
+    width = depth.shape[1]
+    p = dir_to_pixel(d, width, height)
+    col = int(wp.round(p[0])) % width
+    if col < 0:
+        col = col + width
+    row = wp.clamp(int(wp.round(p[1])), 0, height - 1)
+    v = depth[row, col]
+    if v < FAR_SENTINEL:
+        return v
+    return 0.0
+
+
 @wp.kernel(enable_backward=False)
 def inpaint_parallax(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
                      axes: wp.array(dtype=wp.vec3), max_steps: int, out: wp.array2d(dtype=wp.float32)):
@@ -145,23 +161,9 @@ def inpaint_parallax(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dt
         if found_pos > 0.0 and found_neg > 0.0:
             break
         if found_pos == 0.0:
-            p = dir_to_pixel(wp.normalize(g + float(k) * step * t), width, height)
-            col = int(wp.round(p[0])) % width
-            row = wp.clamp(int(wp.round(p[1])), 0, height - 1)
-            if col < 0:
-                col = col + width
-            v = depth[row, col]
-            if v < FAR_SENTINEL:
-                found_pos = v
+            found_pos = _depth_at(depth, wp.normalize(g + float(k) * step * t))
         if found_neg == 0.0:
-            p = dir_to_pixel(wp.normalize(g - float(k) * step * t), width, height)
-            col = int(wp.round(p[0])) % width
-            row = wp.clamp(int(wp.round(p[1])), 0, height - 1)
-            if col < 0:
-                col = col + width
-            v = depth[row, col]
-            if v < FAR_SENTINEL:
-                found_neg = v
+            found_neg = _depth_at(depth, wp.normalize(g - float(k) * step * t))
     out[y, x] = wp.max(found_pos, found_neg)
 
 
@@ -253,6 +255,28 @@ def _catmull_rom(p0: wp.vec2, p1: wp.vec2, p2: wp.vec2, p3: wp.vec2, t: float):
                   + (3.0 * p1 - p0 - 3.0 * p2 + p3) * t3)
 
 
+@wp.func
+def _table_pixel(table: wp.array4d(dtype=wp.vec2), cam: int, y: int, x: int, t: float):
+    """Camera ``cam``'s pixel of panorama pixel (x, y) at position t in [0, 1] along the inverse-distance
+    nodes (Catmull-Rom). Outer nodes the camera cannot see are extrapolated from the inner two (the curve
+    turns linear there); the bracketing nodes themselves must be seen, else valid is False."""
+    nodes = table.shape[1]
+    s = t * float(nodes - 1)
+    i1 = wp.min(int(s), nodes - 2)
+    f = s - float(i1)
+    p0 = table[cam, wp.max(i1 - 1, 0), y, x]
+    p1 = table[cam, i1, y, x]
+    p2 = table[cam, i1 + 1, y, x]
+    p3 = table[cam, wp.min(i1 + 2, nodes - 1), y, x]
+    if p1[0] <= -1.0e8 or p2[0] <= -1.0e8:
+        return p1, False
+    if p0[0] <= -1.0e8:
+        p0 = 2.0 * p1 - p2
+    if p3[0] <= -1.0e8:
+        p3 = 2.0 * p2 - p1
+    return _catmull_rom(p0, p1, p2, p3, f), True
+
+
 @wp.kernel(enable_backward=False)
 def accumulate_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
                             distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=wp.vec3),
@@ -261,37 +285,19 @@ def accumulate_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, i
     """All cameras' colours at the panorama point, pixels interpolated (Catmull-Rom in inverse distance)
     from the plan's blend table; one thread per panorama pixel, no housing solve per frame."""
     y, x = wp.tid()
-    nodes = table.shape[1]
     d = distance[y, x]
     t = float(1.0)
     if d > 0.0:
         t = wp.clamp((1.0 / d - inv_near) / (inv_far - inv_near), 0.0, 1.0)
-    s = t * float(nodes - 1)
-    i1 = wp.min(int(s), nodes - 2)
-    f = s - float(i1)
-    i0 = wp.max(i1 - 1, 0)
-    i2 = i1 + 1
-    i3 = wp.min(i1 + 2, nodes - 1)
     total = wp.vec4(0.0)
     for cam in range(weights.shape[0]):
         wgt = weights[cam, y, x]
         if wgt > 0.0:
-            p0 = table[cam, i0, y, x]
-            p1 = table[cam, i1, y, x]
-            p2 = table[cam, i2, y, x]
-            p3 = table[cam, i3, y, x]
-            # Outer nodes the camera cannot see are extrapolated from the inner two (the curve turns
-            # linear there); the bracketing nodes themselves must be seen.
-            if p0[0] <= -1.0e8:
-                p0 = 2.0 * p1 - p2
-            if p3[0] <= -1.0e8:
-                p3 = 2.0 * p2 - p1
-            if p1[0] > -1.0e8 and p2[0] > -1.0e8:
-                uv = _catmull_rom(p0, p1, p2, p3, f)
-                if in_image_mask(uv, mask, cam):
-                    c, ok = bilinear(images, cam, uv)
-                    if ok:
-                        total = total + wp.vec4(wgt * c[0], wgt * c[1], wgt * c[2], wgt)
+            uv, seen = _table_pixel(table, cam, y, x, t)
+            if seen and in_image_mask(uv, mask, cam):
+                c, ok = bilinear(images, cam, uv)
+                if ok:
+                    total = total + wp.vec4(wgt * c[0], wgt * c[1], wgt * c[2], wgt)
     acc[y, x] = total
 
 
@@ -306,22 +312,10 @@ def camera_samples(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: f
     pixel[cam, y, x] = wp.vec2(-1.0e9, -1.0e9)
     if weights[cam, y, x] <= 0.0 or distance[y, x] <= 0.0:
         return
-    nodes = table.shape[1]
     t = wp.clamp((1.0 / distance[y, x] - inv_near) / (inv_far - inv_near), 0.0, 1.0)
-    s = t * float(nodes - 1)
-    i1 = wp.min(int(s), nodes - 2)
-    f = s - float(i1)
-    p0 = table[cam, wp.max(i1 - 1, 0), y, x]
-    p1 = table[cam, i1, y, x]
-    p2 = table[cam, i1 + 1, y, x]
-    p3 = table[cam, wp.min(i1 + 2, nodes - 1), y, x]
-    if p1[0] <= -1.0e8 or p2[0] <= -1.0e8:
+    uv, seen = _table_pixel(table, cam, y, x, t)
+    if not seen:
         return
-    if p0[0] <= -1.0e8:
-        p0 = 2.0 * p1 - p2
-    if p3[0] <= -1.0e8:
-        p3 = 2.0 * p2 - p1
-    uv = _catmull_rom(p0, p1, p2, p3, f)
     if not in_image_mask(uv, mask, cam):
         return
     c, ok = bilinear(images, cam, uv)

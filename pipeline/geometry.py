@@ -38,19 +38,34 @@ def _warp():
 
 
 def load_mask(cam) -> np.ndarray | None:
-    """The camera's mask as an (H, W) uint8 array, or None. Raises a clear error naming the file."""
+    """The camera's mask as an (H, W) uint8 array (read-only), or None. Raises a clear error naming the file."""
     if cam.mask is None:
         return None
+    import os
+
+    try:
+        stamp = os.stat(cam.mask).st_mtime_ns
+    except OSError:
+        stamp = None  # let the read below report the file
+    return _read_mask(str(cam.mask), stamp, cam.name, cam.width, cam.height)
+
+
+@functools.lru_cache(maxsize=32)
+def _read_mask(path: str, stamp, name: str, width: int, height: int) -> np.ndarray:
+    # Camera.project / unproject run per call on NumPy input: read each mask file once, not every call
+    # (keyed by modification time, so an edited mask is read again).
     import cv2
 
-    m = cv2.imread(str(cam.mask), cv2.IMREAD_GRAYSCALE)
+    m = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
     if m is None:
-        raise CalibrationError(f"{cam.mask}: mask of camera {cam.name!r} could not be read as an image")
-    if m.shape != (cam.height, cam.width):
+        raise CalibrationError(f"{path}: mask of camera {name!r} could not be read as an image")
+    if m.shape != (height, width):
         raise CalibrationError(
-            f"{cam.mask}: mask of camera {cam.name!r} is {m.shape[1]}x{m.shape[0]}, the camera is {cam.width}x{cam.height}"
+            f"{path}: mask of camera {name!r} is {m.shape[1]}x{m.shape[0]}, the camera is {width}x{height}"
         )
-    return (m > 0).astype(np.uint8)
+    out = (m > 0).astype(np.uint8)
+    out.flags.writeable = False
+    return out
 
 
 def _mask_array(cam):

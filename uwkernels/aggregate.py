@@ -14,6 +14,8 @@ neighbourhood) take the coarse scales' aggregated cost and edges and fine textur
 this is uw360's reading, documented here and in the README.
 """
 
+from typing import Any
+
 import warp as wp
 
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
@@ -59,10 +61,11 @@ def downsample_guide(fine: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float, coa
 
 
 @wp.kernel(enable_backward=False)
-def downsample_cost(fine: wp.array3d(dtype=wp.float32), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
-                    coarse: wp.array3d(dtype=wp.float32)):
+def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
+                    coarse: wp.array3d(dtype=Any)):
     """eq. 19 on every cost slice: (N, h, w) -> (N, ceil(h/2), ceil(w/2)). One thread per coarse cell
-    computes the nine weights once and applies them to all N slices."""
+    computes the nine weights once and applies them to all N slices. Cost arrays are float32 or float16
+    (accumulation in float32 either way)."""
     y, x = wp.tid()
     n = fine.shape[0]
     hf = fine.shape[1]
@@ -84,20 +87,17 @@ def downsample_cost(fine: wp.array3d(dtype=wp.float32), guide: wp.array2d(dtype=
         acc = float(0.0)
         for n9 in range(9):
             if wgt[n9] > 0.0:
-                acc = acc + wgt[n9] * fine[i, cy + n9 / 3 - 1, cx + n9 % 3 - 1]
-        coarse[i, y, x] = acc * inv_tau
+                acc = acc + wgt[n9] * float(fine[i, cy + n9 / 3 - 1, cx + n9 % 3 - 1])
+        coarse[i, y, x] = coarse.dtype(acc * inv_tau)
 
 
-@wp.kernel(enable_backward=False)
-def upsample_mix(fine: wp.array3d(dtype=wp.float32), fine_guide: wp.array2d(dtype=wp.vec3),
-                 coarse: wp.array3d(dtype=wp.float32), coarse_guide: wp.array2d(dtype=wp.vec3),
-                 inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=wp.float32)):
-    """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
-    One thread per fine cell: the four guidance weights and the scale weight once, then all N slices."""
-    y, x = wp.tid()
-    n = fine.shape[0]
-    hc = coarse.shape[1]
-    wc = coarse.shape[2]
+@wp.func
+def upsample_stencil(fine_guide: wp.array2d(dtype=wp.vec3), coarse_guide: wp.array2d(dtype=wp.vec3), y: int, x: int,
+                     inv_two_sigma_i2: float, inv_two_sigma_s2: float):
+    """The guided upsampling of fine cell (x, y): the 2x2 coarse cells (y0, x0, y1, x1), their normalised
+    weights (bilinear x guidance; all zero when no coarse cell resembles the pixel) and the scale weight."""
+    hc = coarse_guide.shape[0]
+    wc = coarse_guide.shape[1]
     # Fine cell centre in coarse coordinates (coarse cell j covers fine 2j).
     fy = float(y) * 0.5
     fx = float(x) * 0.5
@@ -116,36 +116,56 @@ def upsample_mix(fine: wp.array3d(dtype=wp.float32), fine_guide: wp.array2d(dtyp
     b01 = (1.0 - ay) * ax
     b10 = ay * (1.0 - ax)
     b11 = ay * ax
-    w00 = b00 * _colour_weight(g, c00, inv_two_sigma_i2)
-    w01 = b01 * _colour_weight(g, c01, inv_two_sigma_i2)
-    w10 = b10 * _colour_weight(g, c10, inv_two_sigma_i2)
-    w11 = b11 * _colour_weight(g, c11, inv_two_sigma_i2)
-    tau = w00 + w01 + w10 + w11
+    w = wp.vec4(b00 * _colour_weight(g, c00, inv_two_sigma_i2), b01 * _colour_weight(g, c01, inv_two_sigma_i2),
+                b10 * _colour_weight(g, c10, inv_two_sigma_i2), b11 * _colour_weight(g, c11, inv_two_sigma_i2))
+    tau = w[0] + w[1] + w[2] + w[3]
     gup = b00 * c00 + b01 * c01 + b10 * c10 + b11 * c11
     lam = _colour_weight(g, gup, inv_two_sigma_s2)
-    use_up = tau > 1.0e-12
-    inv_tau = float(0.0)
+    if tau > 1.0e-12:
+        w = w / tau
+    else:
+        w = wp.vec4(0.0)
+    return wp.vec4i(y0, x0, y1, x1), w, lam, tau > 1.0e-12
+
+
+@wp.func
+def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), i: int, y: int, x: int, cells: wp.vec4i,
+               w: wp.vec4, lam: float, use_up: bool):
+    """C'(p) = (1 - lambda) C(p) + lambda U(p) for candidate slice i (see the module docstring)."""
+    f = float(fine[i, y, x])
+    up = f
     if use_up:
-        inv_tau = 1.0 / tau
-    for i in range(n):
-        f = fine[i, y, x]
-        up = f
-        if use_up:
-            up = (w00 * coarse[i, y0, x0] + w01 * coarse[i, y0, x1] + w10 * coarse[i, y1, x0]
-                  + w11 * coarse[i, y1, x1]) * inv_tau
-        out[i, y, x] = (1.0 - lam) * f + lam * up
+        up = (w[0] * float(coarse[i, cells[0], cells[1]]) + w[1] * float(coarse[i, cells[0], cells[3]])
+              + w[2] * float(coarse[i, cells[2], cells[1]]) + w[3] * float(coarse[i, cells[2], cells[3]]))
+    return (1.0 - lam) * f + lam * up
+
+
+@wp.kernel(enable_backward=False)
+def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.vec3),
+                 coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3),
+                 inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=Any)):
+    """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
+    One thread per fine cell: the four guidance weights and the scale weight once, then all N slices."""
+    y, x = wp.tid()
+    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
+    for i in range(fine.shape[0]):
+        out[i, y, x] = out.dtype(mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up))
 
 
 class Pyramid:
     """Preallocated levels for an (N, M, M) cost volume; ``run`` launches the fixed kernel sequence.
 
     Levels halve down to ``min_size`` (a few pixels, as published). Constructor allocates only; no
-    compute. ``run(cost, guide)`` returns the aggregated (N, M, M) volume (an internal buffer).
+    compute. ``run(cost, guide)`` returns the aggregated (N, M, M) volume (an internal buffer);
+    ``run_to_level1`` stops before the last (full-resolution) upsampling, for callers that fuse it with
+    what consumes the volume (``uwkernels.depth.aggregate_and_select``: no full-resolution aggregated
+    volume is ever written). ``dtype`` is the storage of the coarse levels (float32 or float16).
     """
 
     def __init__(self, n: int, height: int, width: int, device, sigma_i: float = SIGMA_I, sigma_s: float = SIGMA_S,
-                 min_size: int = 4):
+                 min_size: int = 4, dtype=wp.float32):
         self.device = device
+        self.dtype = dtype
         self.inv_i = 1.0 / (2.0 * sigma_i * sigma_i)
         self.inv_s = 1.0 / (2.0 * sigma_s * sigma_s)
         self.shapes = [(height, width)]
@@ -153,17 +173,18 @@ class Pyramid:
             h, w = self.shapes[-1]
             self.shapes.append(((h + 1) // 2, (w + 1) // 2))
         self.guides = [None] + [wp.empty(s, dtype=wp.vec3, device=device) for s in self.shapes[1:]]
-        self.costs = [None] + [wp.empty((n,) + s, dtype=wp.float32, device=device) for s in self.shapes[1:]]
-        self.mixed = [wp.empty((n,) + s, dtype=wp.float32, device=device) for s in self.shapes[:-1]]
+        self.costs = [None] + [wp.empty((n,) + s, dtype=dtype, device=device) for s in self.shapes[1:]]
+        # Level 0's mixed volume only exists for ``run`` (allocated on first use).
+        self.mixed = [None] + [wp.empty((n,) + s, dtype=dtype, device=device) for s in self.shapes[1:-1]]
         self.n = n
 
     @property
     def levels(self) -> int:
         return len(self.shapes)
 
-    def run(self, cost: wp.array, guide: wp.array) -> wp.array:
-        if len(self.shapes) == 1:
-            return cost
+    def run_to_level1(self, cost: wp.array, guide: wp.array) -> wp.array:
+        """All downsampling, and the upsampling down to level 1; returns level 1's aggregated volume
+        (the guides of every level are in ``guides``). Needs at least two levels."""
         self.guides[0] = guide
         self.costs[0] = cost
         for l in range(1, len(self.shapes)):
@@ -172,9 +193,20 @@ class Pyramid:
             wp.launch(downsample_cost, dim=self.shapes[l],
                       inputs=[self.costs[l - 1], self.guides[l - 1], self.inv_i], outputs=[self.costs[l]], device=self.device)
         upper = self.costs[-1]
-        for l in range(len(self.shapes) - 2, -1, -1):
+        for l in range(len(self.shapes) - 2, 0, -1):
             wp.launch(upsample_mix, dim=self.shapes[l],
                       inputs=[self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s],
                       outputs=[self.mixed[l]], device=self.device)
             upper = self.mixed[l]
         return upper
+
+    def run(self, cost: wp.array, guide: wp.array) -> wp.array:
+        if len(self.shapes) == 1:
+            return cost
+        upper = self.run_to_level1(cost, guide)
+        if self.mixed[0] is None:
+            self.mixed[0] = wp.empty(cost.shape, dtype=cost.dtype, device=self.device)
+        wp.launch(upsample_mix, dim=self.shapes[0],
+                  inputs=[cost, guide, upper, self.guides[1], self.inv_i, self.inv_s],
+                  outputs=[self.mixed[0]], device=self.device)
+        return self.mixed[0]

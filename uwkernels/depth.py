@@ -1,7 +1,15 @@
-"""Winner-takes-all over the candidates with parabolic sub-candidate refinement (UWA360CAM IV.C)."""
+"""Winner-takes-all over the candidates with parabolic sub-candidate refinement (UWA360CAM IV.C).
+
+``winner_takes_all`` reads an aggregated cost volume; ``upsample_winner_takes_all`` is the same selection
+fused with the pyramid's last (full-resolution) guided upsampling, so that the aggregated full-resolution
+volume is never written and read back (``aggregate_and_select`` launches the pair).
+"""
+
+from typing import Any
 
 import warp as wp
 
+from .aggregate import Pyramid, mixed_cost, upsample_stencil
 from .sweep import INVALID_COST
 
 
@@ -14,31 +22,90 @@ def parabola_offset(c_minus: float, c0: float, c_plus: float):
     return wp.clamp(0.5 * (c_minus - c_plus) / den, -0.5, 0.5)
 
 
+@wp.func
+def winner_distance(best: int, cbest: float, c_minus: float, c_plus: float, n: int, inv_near: float, inv_far: float):
+    """Distance of the winning candidate refined by the parabola through its neighbours; 0 when even the
+    winner is an invalid candidate. Candidates are uniform in inverse distance, so the sub-candidate
+    offset is linear there: 1/d = inv_near + (i* + delta) / (N - 1) * (inv_far - inv_near)."""
+    if cbest >= INVALID_COST * 0.999:
+        return 0.0
+    delta = float(0.0)
+    if best > 0 and best < n - 1:
+        delta = parabola_offset(c_minus, cbest, c_plus)
+    t = (float(best) + delta) / float(wp.max(n - 1, 1))
+    return 1.0 / (inv_near + t * (inv_far - inv_near))
+
+
 @wp.kernel(enable_backward=False)
-def winner_takes_all(cost: wp.array3d(dtype=wp.float32), selected: wp.array2d(dtype=wp.int32),
+def winner_takes_all(cost: wp.array3d(dtype=Any), selected: wp.array2d(dtype=wp.int32),
                      valid: wp.array2d(dtype=wp.uint8), inv_near: float, inv_far: float,
                      distance: wp.array2d(dtype=wp.float32)):
-    """Distance along the cell's water ray (metres), 0 where no camera could match the cell.
-
-    Candidates are uniform in inverse distance, so the sub-candidate offset is linear there:
-    1/d = inv_near + (i* + delta) / (N - 1) * (inv_far - inv_near)."""
+    """Distance along the cell's water ray (metres), 0 where no camera could match the cell."""
     y, x = wp.tid()
     n = cost.shape[0]
     if selected[y, x] < 0 or valid[y, x] == wp.uint8(0):
         distance[y, x] = 0.0
         return
     best = int(0)
-    cbest = cost[0, y, x]
+    cbest = float(cost[0, y, x])
     for i in range(1, n):
-        c = cost[i, y, x]
+        c = float(cost[i, y, x])
         if c < cbest:
             cbest = c
             best = i
-    if cbest >= INVALID_COST * 0.999:
+    c_minus = float(0.0)
+    c_plus = float(0.0)
+    if best > 0 and best < n - 1:
+        c_minus = float(cost[best - 1, y, x])
+        c_plus = float(cost[best + 1, y, x])
+    distance[y, x] = winner_distance(best, cbest, c_minus, c_plus, n, inv_near, inv_far)
+
+
+@wp.kernel(enable_backward=False)
+def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.vec3),
+                              coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3),
+                              inv_two_sigma_i2: float, inv_two_sigma_s2: float, selected: wp.array2d(dtype=wp.int32),
+                              valid: wp.array2d(dtype=wp.uint8), inv_near: float, inv_far: float,
+                              distance: wp.array2d(dtype=wp.float32)):
+    """The last guided upsampling (``aggregate.upsample_mix``) and the winner-takes-all in one pass: each
+    candidate's aggregated cost is formed in registers and only the winner and its two neighbours are
+    kept, with the same result as the two kernels in sequence."""
+    y, x = wp.tid()
+    n = fine.shape[0]
+    if selected[y, x] < 0 or valid[y, x] == wp.uint8(0):
         distance[y, x] = 0.0
         return
-    delta = float(0.0)
-    if best > 0 and best < n - 1:
-        delta = parabola_offset(cost[best - 1, y, x], cbest, cost[best + 1, y, x])
-    t = (float(best) + delta) / float(wp.max(n - 1, 1))
-    distance[y, x] = 1.0 / (inv_near + t * (inv_far - inv_near))
+    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
+    best = int(-1)
+    cbest = float(0.0)
+    c_minus = float(0.0)
+    c_plus = float(0.0)
+    prev = float(0.0)
+    want_plus = bool(False)
+    for i in range(n):
+        v = mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up)
+        if want_plus:
+            c_plus = v
+            want_plus = False
+        if best < 0 or v < cbest:
+            best = i
+            cbest = v
+            c_minus = prev
+            want_plus = True
+        prev = v
+    distance[y, x] = winner_distance(best, cbest, c_minus, c_plus, n, inv_near, inv_far)
+
+
+def aggregate_and_select(pyramid: Pyramid, cost: wp.array, guide: wp.array, selected: wp.array, valid: wp.array,
+                         inv_near: float, inv_far: float, distance: wp.array) -> None:
+    """Pyramid aggregation of ``cost`` (N, M, M) guided by ``guide`` and the winner-takes-all into
+    ``distance`` (M, M), the last upsampling fused with the selection."""
+    dev = pyramid.device
+    if pyramid.levels == 1:
+        wp.launch(winner_takes_all, dim=distance.shape, device=dev,
+                  inputs=[cost, selected, valid, inv_near, inv_far], outputs=[distance])
+        return
+    upper = pyramid.run_to_level1(cost, guide)
+    wp.launch(upsample_winner_takes_all, dim=distance.shape, device=dev,
+              inputs=[cost, guide, upper, pyramid.guides[1], pyramid.inv_i, pyramid.inv_s, selected, valid,
+                      inv_near, inv_far], outputs=[distance])

@@ -10,7 +10,10 @@ Plan (once per calibration):
 - camera selection (the paper's eq. 16): for every other camera, the angle at its centre between the
   nearest and the farthest candidate it sees (projection valid, in the image and in the mask); cameras
   must see the farthest candidate and at least half of them; the camera with the largest angle wins;
-- sweep grid: the selected camera's pixel of every X_i, through its exact model.
+- sweep grid: the selected camera's pixel of every X_i, through its exact model, stored packed: both
+  coordinates in 16-bit fixed point (1/scale px, scale the largest power of two that fits the image, 1/32 px
+  up to 2048 px: at most 1/64 px from the exact pixel) in one 32-bit word, half the bytes of two floats;
+  PACKED_INVALID where the camera does not see the candidate.
 Per frame: the matching cost (eq. 17): mean absolute RGB difference between the reference colour and the
 selected camera's colour sampled bilinearly at the sweep grid.
 """
@@ -20,6 +23,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import warp as wp
 
 from . import camera as camera_mod
@@ -28,6 +32,55 @@ from .sample import bilinear
 # Cost of a candidate the selected camera cannot see: a poor but bounded match on the 0-255 scale, so that
 # the aggregation treats it as evidence against the candidate without letting it swamp its neighbours.
 INVALID_COST = wp.constant(100.0)
+
+
+PACKED_INVALID = wp.constant(wp.uint32(0xFFFFFFFF))
+_PACKED_MAX = 65534  # largest fixed-point coordinate (65535 marks an invalid pixel)
+
+
+def pack_scale(width: int, height: int) -> float:
+    """Fixed-point steps per pixel of the packed sweep grid: the largest power of two (at most 256) for
+    which the image's last pixel still fits 16 bits."""
+    extent = max(width, height) - 1
+    if extent * 1.0 > _PACKED_MAX:
+        raise ValueError(f"images of {width}x{height} px are too large for the packed sweep grid")
+    s = 1
+    while s < 256 and extent * 2 * s <= _PACKED_MAX:
+        s *= 2
+    return float(s)
+
+
+@wp.func
+def pack_pixel(uv: wp.vec2, scale: float):
+    """A pixel in [0, 65534 / scale]^2 as two 16-bit fixed-point coordinates; PACKED_INVALID outside."""
+    qu = wp.round(uv[0] * scale)
+    qv = wp.round(uv[1] * scale)
+    if not (qu >= 0.0 and qv >= 0.0 and qu <= 65534.0 and qv <= 65534.0):
+        return PACKED_INVALID
+    return wp.uint32(int(qu)) | (wp.uint32(int(qv)) << wp.uint32(16))
+
+
+@wp.func
+def unpack_pixel(q: wp.uint32, inv_scale: float):
+    if q == PACKED_INVALID:
+        return wp.vec2(-1.0e9, -1.0e9), False
+    return wp.vec2(float(q & wp.uint32(0xFFFF)) * inv_scale, float(q >> wp.uint32(16)) * inv_scale), True
+
+
+def pack_pixels(uv: np.ndarray, scale: float) -> np.ndarray:
+    """NumPy twin of pack_pixel for (..., 2) pixels (NaN or out of range -> PACKED_INVALID)."""
+    q = np.floor(np.asarray(uv, dtype=np.float64) * scale + 0.5)  # round half up, as the kernel (uv >= 0)
+    ok = np.all((q >= 0) & (q <= _PACKED_MAX), axis=-1)
+    q = np.where(ok[..., None], q, 0).astype(np.uint32)
+    return np.where(ok, q[..., 0] | (q[..., 1] << 16), np.uint32(0xFFFFFFFF)).astype(np.uint32)
+
+
+def unpack_pixels(packed: np.ndarray, scale: float) -> np.ndarray:
+    """(...) packed words -> (..., 2) float64 pixels, NaN where invalid."""
+    packed = np.asarray(packed, dtype=np.uint32)
+    uv = np.stack([(packed & 0xFFFF).astype(np.float64), (packed >> 16).astype(np.float64)], axis=-1) / scale
+    uv[packed == 0xFFFFFFFF] = np.nan
+    return uv
 
 
 @wp.func
@@ -122,9 +175,9 @@ def _make_plan_kernels(lens: str, shape: str) -> dict:
 
     @wp.kernel(enable_backward=False, module="unique")
     def sweep_grid(k: Any, h: Any, cos_half_fov: float, cam: int, R_c_ref: wp.mat33, t_c_ref: wp.vec3,
-                   inv_near: float, inv_far: float, mask: wp.array3d(dtype=wp.uint8),
+                   inv_near: float, inv_far: float, scale: float, mask: wp.array3d(dtype=wp.uint8),
                    origin: wp.array2d(dtype=wp.vec3), direction: wp.array2d(dtype=wp.vec3),
-                   selected: wp.array2d(dtype=wp.int32), uv_out: wp.array3d(dtype=wp.vec2)):
+                   selected: wp.array2d(dtype=wp.int32), uv_out: wp.array3d(dtype=wp.uint32)):
         i, y, x = wp.tid()
         if selected[y, x] != cam:
             return
@@ -132,9 +185,10 @@ def _make_plan_kernels(lens: str, shape: str) -> dict:
         d = candidate_distance(i, n, inv_near, inv_far)
         p = R_c_ref * (origin[y, x] + d * direction[y, x]) + t_c_ref
         uv, ok = wp.static(project_point)(k, h, p, cos_half_fov)
-        if not (ok and in_image_mask(uv, mask, cam)):
-            uv = wp.vec2(-1.0e9, -1.0e9)  # outside every image: the cost kernel marks it invalid
-        uv_out[i, y, x] = uv
+        packed = PACKED_INVALID  # outside every image: the cost kernel marks it invalid
+        if ok and in_image_mask(uv, mask, cam):
+            packed = pack_pixel(uv, scale)
+        uv_out[i, y, x] = packed
 
     return dict(reference_grid=reference_grid, selection_score=selection_score, sweep_grid=sweep_grid)
 
@@ -155,20 +209,21 @@ def reference_colours(images: wp.array3d(dtype=wp.vec3), cam: int, grid_uv: wp.a
 
 @wp.kernel(enable_backward=False)
 def matching_cost(images: wp.array3d(dtype=wp.vec3), guide: wp.array2d(dtype=wp.vec3),
-                  selected: wp.array2d(dtype=wp.int32), sweep_uv: wp.array3d(dtype=wp.vec2),
-                  cost: wp.array3d(dtype=wp.float32)):
-    """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale)."""
+                  selected: wp.array2d(dtype=wp.int32), sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float,
+                  cost: wp.array3d(dtype=Any)):
+    """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale).
+    sweep_uv: the packed sweep grid (pack_pixel with 1 / inv_scale); cost float32 or float16."""
     i, y, x = wp.tid()
     cam = selected[y, x]
-    if cam < 0:
-        cost[i, y, x] = INVALID_COST
-        return
-    c, ok = bilinear(images, cam, sweep_uv[i, y, x])
-    if not ok:
-        cost[i, y, x] = INVALID_COST
-        return
-    diff = c - guide[y, x]
-    cost[i, y, x] = (wp.abs(diff[0]) + wp.abs(diff[1]) + wp.abs(diff[2])) / 3.0
+    value = float(INVALID_COST)
+    if cam >= 0:
+        uv, seen = unpack_pixel(sweep_uv[i, y, x], inv_scale)
+        if seen:
+            c, ok = bilinear(images, cam, uv)
+            if ok:
+                diff = c - guide[y, x]
+                value = (wp.abs(diff[0]) + wp.abs(diff[1]) + wp.abs(diff[2])) / 3.0
+    cost[i, y, x] = cost.dtype(value)
 
 
 def half_fov_radians(fov_deg: float | None) -> float:

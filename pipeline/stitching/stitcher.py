@@ -30,6 +30,9 @@ class StitchConfig:
     sigma_i: float = aggregate.SIGMA_I
     sigma_s: float = aggregate.SIGMA_S
     pyramid_min_size: int = 4
+    # Storage of the cost volume and its pyramid: "single" (float32) or "half" (float16: half the bytes of
+    # the matching and aggregation passes; moves the sub-candidate fit where the cost is flat, see PERFORMANCE.md).
+    cost_precision: str = "single"
     max_depth_ratio: float = 1.25      # quads whose corner distances differ more are disocclusions
     max_quad_span_px: float = 32.0
     inpaint_steps: int = 64            # how far (panorama pixels) the parallax inpainting searches
@@ -53,6 +56,8 @@ class StitchConfig:
             problems.append(f"matching_size must be >= 8, got {self.matching_size}")
         if self.blend_nodes != 0 and self.blend_nodes < 4:
             problems.append(f"blend_nodes must be 0 (exact per-frame solve) or >= 4, got {self.blend_nodes}")
+        if self.cost_precision not in ("half", "single"):
+            problems.append(f"cost_precision must be 'half' or 'single', got {self.cost_precision!r}")
         if self.pano_width < 8 or self.pano_height < 4:
             problems.append(f"panorama size {self.pano_width}x{self.pano_height} is too small")
         if ncam < 2:
@@ -126,6 +131,7 @@ class Stitcher:
         self.inv_near = 1.0 / cfg.min_dist
         self.inv_far = 1.0 / cfg.max_dist
         self.centre = rig.panorama_centre(cfg.references)
+        self.pack_scale = sweep.pack_scale(self.width, self.height)
         path = None
         if cache_dir is not None:
             path = Path(cache_dir) / f"plan-{self._plan_key(masks)}.npz"
@@ -136,13 +142,14 @@ class Stitcher:
         M = cfg.matching_size
         n = cfg.candidates
         H, W = cfg.pano_height, cfg.pano_width
+        cost_dtype = wp.float16 if cfg.cost_precision == "half" else wp.float32
         for r, ref in zip(cfg.references, self.refs):
             ref["index"] = r
             ref["T_rig_ref"] = T[r]
             ref["guide"] = wp.empty((M, M), dtype=wp.vec3, device=dev)
-            ref["cost"] = wp.empty((n, M, M), dtype=wp.float32, device=dev)
+            ref["cost"] = wp.empty((n, M, M), dtype=cost_dtype, device=dev)
             ref["distance"] = wp.empty((M, M), dtype=wp.float32, device=dev)
-        self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size)
+        self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size, cost_dtype)
         baselines = np.array([T[r][:3, 3] - self.centre for r in cfg.references])
         axes = np.array([T[r][:3, 2] for r in cfg.references])
         self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
@@ -208,7 +215,7 @@ class Stitcher:
                     f"no other camera sees the view of reference camera {rig.cameras[r].name!r} between "
                     f"{cfg.min_dist} m and {cfg.max_dist} m: the cameras do not overlap, so no distance can be "
                     "estimated (check the rig's poses, masks and fields of view)")
-            ref["sweep_uv"] = wp.full((n, M, M), wp.vec2(-1.0e9, -1.0e9), dtype=wp.vec2, device=dev)
+            ref["sweep_uv"] = wp.full((n, M, M), sweep.PACKED_INVALID, dtype=wp.uint32, device=dev)
             for c in range(ncam):
                 if c == r:
                     continue
@@ -217,7 +224,8 @@ class Stitcher:
                 kcc = self.kcams[c]
                 wp.launch(sweep.PLAN_KERNELS[(kcc.lens, kcc.housing)]["sweep_grid"], dim=(n, M, M), device=dev,
                           inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_ref[:3, :3]), _vec3(T_c_ref[:3, 3]),
-                                  self.inv_near, self.inv_far, self.masks, ref["origin"], ref["direction"], selected],
+                                  self.inv_near, self.inv_far, self.pack_scale, self.masks, ref["origin"],
+                                  ref["direction"], selected],
                           outputs=[ref["sweep_uv"]])
             self.refs.append(ref)
         H, W = cfg.pano_height, cfg.pano_width
@@ -243,7 +251,7 @@ class Stitcher:
                                               self.weights], outputs=[self.blend_table])
 
     _PLAN_REF_KEYS = ("grid_uv", "origin", "direction", "valid", "selected", "sweep_uv")
-    _PLAN_VERSION = 1
+    _PLAN_VERSION = 2  # 2: packed sweep grid
 
     def _plan_key(self, masks) -> str:
         import hashlib
@@ -273,7 +281,7 @@ class Stitcher:
         try:
             data = np.load(path)
             dtypes = {"grid_uv": wp.vec2, "origin": wp.vec3, "direction": wp.vec3, "valid": wp.uint8,
-                      "selected": wp.int32, "sweep_uv": wp.vec2}
+                      "selected": wp.int32, "sweep_uv": wp.uint32}
             refs = []
             for i, _ in enumerate(self.config.references):
                 refs.append({k: wp.array(data[f"ref{i}_{k}"], dtype=dtypes[k], device=self.device)
@@ -314,16 +322,15 @@ class Stitcher:
                 wp.launch(sweep.reference_colours, dim=(M, M), device=dev,
                           inputs=[self.images, ref["index"], ref["grid_uv"], ref["valid"]], outputs=[ref["guide"]])
                 wp.launch(sweep.matching_cost, dim=(n, M, M), device=dev,
-                          inputs=[self.images, ref["guide"], ref["selected"], ref["sweep_uv"]], outputs=[ref["cost"]])
+                          inputs=[self.images, ref["guide"], ref["selected"], ref["sweep_uv"], 1.0 / self.pack_scale],
+                          outputs=[ref["cost"]])
 
         def aggregate_and_select():
             for ref in self.refs:
                 # The pyramid's buffers are shared by the references: each result is consumed by the
                 # winner-takes-all before the next reference runs.
-                aggregated = self.pyramid.run(ref["cost"], ref["guide"])
-                wp.launch(depth.winner_takes_all, dim=(M, M), device=dev,
-                          inputs=[aggregated, ref["selected"], ref["valid"], self.inv_near, self.inv_far],
-                          outputs=[ref["distance"]])
+                depth.aggregate_and_select(self.pyramid, ref["cost"], ref["guide"], ref["selected"], ref["valid"],
+                                           self.inv_near, self.inv_far, ref["distance"])
 
         def rasterise():
             wp.launch(stitch.clear_depth, dim=(H, W), device=dev, outputs=[self.depth_buffer])

@@ -8,6 +8,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import warp as wp
 
 from pipeline.errors import CalibrationError, Uw360Error
 from pipeline.geometry import kernel_camera
@@ -97,6 +98,26 @@ def test_blend_table_matches_exact_projection(scene, stitched):
     assert np.array_equal(a["distance"], b["distance"])
     diff = np.abs(a["rgb"].astype(int) - b["rgb"].astype(int)).max(-1)
     assert np.mean(diff <= 2) > 0.99
+
+
+def test_half_cost_storage_keeps_the_distances(scene, stitched):
+    """cost_precision="half" stores the cost volume and pyramid in float16 (arithmetic stays float32): the
+    distances stay those of the float32 path within a small share of the candidate spacing."""
+    rig, frames, _ = scene
+    st, a = stitched
+    assert st.config.cost_precision == "single"
+    half = Stitcher(rig, _config(cost_precision="half"), "cpu").build()
+    assert half.refs[0]["cost"].dtype == wp.float16 and st.refs[0]["cost"].dtype == wp.float32
+    b = half.stitch_numpy(frames)
+    both = (a["distance"] > 0) & (b["distance"] > 0)
+    assert both.mean() > 0.95 * (a["distance"] > 0).mean()
+    spacing = (1.0 / st.config.min_dist - 1.0 / st.config.max_dist) / (st.config.candidates - 1)
+    d_inv = np.abs(1.0 / a["distance"][both] - 1.0 / b["distance"][both])
+    assert np.median(d_inv) < 0.002 * spacing, np.median(d_inv) / spacing
+    assert np.mean(d_inv < 0.25 * spacing) > 0.99
+    m_a = metrics.distance_metrics(a["distance"], np.full(a["distance"].shape, RADIUS_M))
+    m_b = metrics.distance_metrics(b["distance"], np.full(b["distance"].shape, RADIUS_M))
+    assert abs(m_b["inv_mae"] - m_a["inv_mae"]) < 0.05 * m_a["inv_mae"] + 1e-4, (m_a, m_b)
 
 
 def test_repeatable(scene, stitched):

@@ -48,21 +48,68 @@ def test_matching_cost_of_a_known_shift(device, rng):
     for i, s in enumerate(shifts):
         uv[i, ..., 0] = xx + s
         uv[i, ..., 1] = yy
+    uv[4, 5, 7] = np.nan  # a candidate the camera does not see
     selected = np.ones((h, w), dtype=np.int32)
     selected[0, 0] = -1
+    scale = sweep.pack_scale(w, h)
+    packed = wp.array(sweep.pack_pixels(uv, scale), dtype=wp.uint32, device=device)
     cost = wp.zeros((n, h, w), dtype=wp.float32, device=device)
     wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,
               inputs=[images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
-                      wp.array(selected, dtype=wp.int32, device=device), wp.array(uv, dtype=wp.vec2, device=device)],
+                      wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale],
               outputs=[cost])
     c = cost.numpy()
+    half = wp.zeros((n, h, w), dtype=wp.float16, device=device)
+    wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,
+              inputs=[images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
+                      wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale],
+              outputs=[half])
+    np.testing.assert_allclose(half.numpy().astype(np.float32), c, rtol=1e-3, atol=1e-2)
     samp = np.stack([stitch_ref.bilinear(shifted[:, :w], uv[i, ..., 0], uv[i, ..., 1]) for i in range(n)])
     ref = np.abs(samp - ref_img[None, :, :w]).mean(axis=-1)
     ref[np.isnan(ref)] = float(sweep.INVALID_COST)
     ref[:, 0, 0] = float(sweep.INVALID_COST)
     np.testing.assert_allclose(c, ref, rtol=1e-5, atol=1e-3)
+    assert c[4, 5, 7] == float(sweep.INVALID_COST)
     interior = (slice(1, None), slice(4, w - 6))
     assert np.abs(c[2][interior]).max() < 1e-3  # the true shift matches exactly
+
+
+def test_packed_sweep_pixels_round_trip(device, rng):
+    """The packed sweep grid keeps every pixel of the image to within half a fixed-point step (1/64 px at
+    2028x1520), marks out-of-range and NaN pixels invalid, and the kernel and NumPy packings agree."""
+    for w, h in ((2028, 1520), (1216, 1216), (64, 48), (5000, 3000)):
+        scale = sweep.pack_scale(w, h)
+        assert (max(w, h) - 1) * scale <= 65534 and (max(w, h) - 1) * scale * 2 > 65534 or scale == 256
+    w, h = 2028, 1520
+    scale = sweep.pack_scale(w, h)
+    assert scale == 32.0
+    uv = np.column_stack([rng.uniform(0, w - 1, 5000), rng.uniform(0, h - 1, 5000)])
+    uv[:4] = [[0, 0], [w - 1, h - 1], [-0.2, 3], [np.nan, 1]]
+
+    @wp.kernel
+    def k(uv: wp.array(dtype=wp.vec2), scale: float, packed: wp.array(dtype=wp.uint32), back: wp.array(dtype=wp.vec2),
+          ok: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        q = sweep.pack_pixel(uv[i], scale)
+        packed[i] = q
+        p, seen = sweep.unpack_pixel(q, 1.0 / scale)
+        back[i] = p
+        ok[i] = wp.where(seen, 1, 0)
+
+    packed = wp.zeros(len(uv), dtype=wp.uint32, device=device)
+    back = wp.zeros(len(uv), dtype=wp.vec2, device=device)
+    ok = wp.zeros(len(uv), dtype=wp.int32, device=device)
+    wp.launch(k, dim=len(uv), inputs=[wp.array(uv.astype(np.float32), dtype=wp.vec2, device=device), scale, packed, back, ok],
+              device=device)
+    host = sweep.pack_pixels(uv.astype(np.float32), scale)
+    np.testing.assert_array_equal(packed.numpy(), host)
+    seen = ok.numpy().astype(bool)
+    assert not seen[2] and not seen[3] and seen[[0, 1]].all() and seen[4:].all()
+    err = np.abs(back.numpy()[seen] - uv[seen])
+    assert err.max() <= 0.5 / scale + 1e-4
+    np.testing.assert_allclose(sweep.unpack_pixels(host, scale)[seen], back.numpy()[seen], atol=1e-6)
+    assert np.isnan(sweep.unpack_pixels(host, scale)[~seen]).all()
 
 
 def test_pyramid_downsample_matches_reference(device, rng):
@@ -190,3 +237,40 @@ def test_pyramid_upsample_matches_reference(device, rng):
                       1 / (2 * si**2), 1 / (2 * ss**2)], outputs=[out])
     ref = stitch_ref.upsample_mix(fine, fine_guide, coarse, coarse_guide, si, ss)
     np.testing.assert_allclose(out.numpy(), ref, rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("dtype", [wp.float32, wp.float16])
+def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, dtype):
+    """aggregate_and_select (last upsampling fused with the selection) gives the distances of the
+    pyramid's full volume followed by winner_takes_all, in both storage precisions."""
+    n, m = 12, 40
+    inv_near, inv_far = 1 / 0.55, 1 / 100.0
+    guide = rng.uniform(0, 255, size=(m, m, 3)).astype(np.float32)
+    guide[:, m // 2:] = 180.0 + rng.normal(0, 3, size=(m, m - m // 2, 3))
+    vertex = rng.uniform(0.5, n - 1.5, size=(m, m))
+    cost = 2.0 * (np.arange(n)[:, None, None] - vertex[None]) ** 2 + rng.uniform(0, 6, size=(n, m, m))
+    cost[:, :3, :3] = float(sweep.INVALID_COST)  # cells no camera matched
+    selected = np.zeros((m, m), dtype=np.int32)
+    selected[5, 5] = -1
+    valid = np.ones((m, m), dtype=np.uint8)
+    valid[6, 7] = 0
+    c = wp.array(cost.astype(np.float32), dtype=dtype, device=device)
+    g = wp.array(guide, dtype=wp.vec3, device=device)
+    sel = wp.array(selected, device=device)
+    val = wp.array(valid, device=device)
+    pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype)
+    fused = wp.zeros((m, m), dtype=wp.float32, device=device)
+    depth.aggregate_and_select(pyr, c, g, sel, val, inv_near, inv_far, fused)
+    volume = pyr.run(c, g)
+    assert volume.dtype == dtype
+    two = wp.zeros((m, m), dtype=wp.float32, device=device)
+    wp.launch(depth.winner_takes_all, dim=(m, m), device=device, inputs=[volume, sel, val, inv_near, inv_far], outputs=[two])
+    f, t = fused.numpy(), two.numpy()
+    assert f[5, 5] == 0 and f[6, 7] == 0 and (f[:3, :3] == 0).all()
+    assert (f > 0).mean() > 0.9
+    if dtype == wp.float32:
+        np.testing.assert_allclose(f, t, rtol=1e-5)
+    else:
+        # The two-pass path rounds the aggregated volume to half precision before selecting; the fused
+        # path selects in single precision: equal except where two candidates are within rounding.
+        assert np.mean(np.abs(f - t) <= 1e-3 * t + 1e-6) > 0.97

@@ -62,13 +62,14 @@ def textured_frames(rig, seed: int = 0) -> np.ndarray:
     return np.stack(out)
 
 
-def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3):
+def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3, cost_precision: str = "single"):
     from pipeline.stitching import StitchConfig, Stitcher
 
     setting = SETTINGS[setting_name]
     rig = rig_for(setting)
     cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
-                       pano_width=setting["pano"][0], pano_height=setting["pano"][1])
+                       pano_width=setting["pano"][0], pano_height=setting["pano"][1],
+                       cost_precision=cost_precision)
     timer = StageTimer(device, warmup=warmup, repeats=repeats)
     stitcher = Stitcher(rig, cfg, device)
     import time
@@ -95,7 +96,8 @@ def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3):
         timer.time(name, fn)
     info = dict(setting=setting_name, inputs=f"{len(rig.cameras)}x{rig.cameras[0].width}x{rig.cameras[0].height}",
                 matching=cfg.matching_size, candidates=cfg.candidates, pano=f"{cfg.pano_width}x{cfg.pano_height}",
-                plan_build_s=round(plan_s, 3), frame_total_ms=total.results()[0]["median_ms"],
+                cost_precision=cfg.cost_precision, plan_build_s=round(plan_s, 3),
+                frame_total_ms=total.results()[0]["median_ms"],
                 frame_total_p90_ms=total.results()[0]["p90_ms"], frame_graph_ms=total.results()[1]["median_ms"],
                 frame_graph_p90_ms=total.results()[1]["p90_ms"])
     return timer, info
@@ -106,10 +108,12 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")
     ap.add_argument("--setting", choices=sorted(SETTINGS), default=None)
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--cost-precision", choices=("half", "single"), default="single",
+                    help="storage of the cost volume (StitchConfig.cost_precision)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     setting = args.setting or ("published" if wp.get_device(args.device).is_cuda else "cpu")
-    timer, info = run(args.device, setting, args.repeats)
+    timer, info = run(args.device, setting, args.repeats, cost_precision=args.cost_precision)
     print(timer.table())
     print(json.dumps(info))
     kind = "cpu" if args.device == "cpu" else wp.get_device(args.device).name.replace(" ", "-").lower()

@@ -103,6 +103,8 @@ def main(argv=None) -> int:
     ap.add_argument("--candidates", type=int, default=32)
     ap.add_argument("--pano", default=None, help="WxH (default 512x256 CPU, 2048x1024 CUDA)")
     ap.add_argument("--supersample", type=int, default=2)
+    ap.add_argument("--cost-precision", choices=("half", "single"), default="single",
+                    help="storage of the cost volume (StitchConfig.cost_precision)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
@@ -123,7 +125,8 @@ def main(argv=None) -> int:
     rig_air = Rig([dataclasses.replace(c, housing=None) for c in rig.cameras], name="uwa360-air")
     scene = scenes.tank()
     T_world_rig = np.eye(4)
-    cfg = StitchConfig(candidates=args.candidates, matching_size=matching, pano_width=pw, pano_height=ph)
+    cfg = StitchConfig(candidates=args.candidates, matching_size=matching, pano_width=pw, pano_height=ph,
+                       cost_precision=args.cost_precision)
     centre = rig.panorama_centre(cfg.references)
     results = []
 
@@ -159,7 +162,8 @@ def main(argv=None) -> int:
 
     setting = dict(device=args.device, scale=scale, cameras=f"4x{rig.cameras[0].width}x{rig.cameras[0].height}",
                    matching=matching, candidates=args.candidates, pano=f"{pw}x{ph}", supersample=args.supersample,
-                   scene="tank", rig_pose="identity")
+                   scene="tank", rig_pose="identity",
+                   cost_precision=args.cost_precision)
     keys = ["label", "coverage", "inv_mae", "inv_rmse", "bad_0.1", "bad_0.4", "psnr", "ssim", "frame_s"]
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
     for m in results:

@@ -1,0 +1,101 @@
+"""Per-kernel device time of one stitched frame (CUDA activity timing), for the budget in PERFORMANCE.md.
+
+The stitcher of ``profiling.bench_stitch`` at a setting, fed either its smooth random texture or rendered
+tank-scene frames (the renderer's synthetic source: real depth structure, so that rasterisation and
+inpainting see the holes and discontinuities of a real frame). Every kernel launch of the per-frame
+sequence is timed by Warp's CUDA activity timing over ``--repeats`` frames; the table lists per kernel
+the launches per frame and the median device time per frame (all its launches summed).
+Run: python -m profiling.profile_kernels --setting published --frames tank --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+
+import numpy as np
+import warp as wp
+
+
+def tank_frames(rig, device: str) -> np.ndarray:
+    from pipeline.sources import SyntheticStream
+
+    s = SyntheticStream(rig, device, count=1)
+    s.open()
+    return np.stack(s.read().images)
+
+
+def profile(device: str, setting_name: str, frames_kind: str, repeats: int, config_overrides: dict | None = None):
+    from pipeline.stitching import StitchConfig, Stitcher
+    from profiling.bench_stitch import SETTINGS, rig_for, textured_frames
+
+    setting = SETTINGS[setting_name]
+    rig = rig_for(setting)
+    cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
+                       pano_width=setting["pano"][0], pano_height=setting["pano"][1], **(config_overrides or {}))
+    stitcher = Stitcher(rig, cfg, device).build()
+    host = tank_frames(rig, device) if frames_kind == "tank" else textured_frames(rig)
+    frames = wp.array(host, dtype=wp.uint8, device=device)
+    for _ in range(3):
+        stitcher(frames)
+    wp.synchronize_device(device)
+    per_frame = []
+    for _ in range(repeats):
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL, synchronize=True)
+        stitcher(frames)
+        results = wp.timing_end(synchronize=True)
+        sums = defaultdict(float)
+        counts = defaultdict(int)
+        for r in results:
+            sums[r.name] += r.elapsed
+            counts[r.name] += 1
+        per_frame.append((sums, counts))
+    names = list(per_frame[0][0])
+    rows = []
+    for name in names:
+        times = [s.get(name, 0.0) for s, _ in per_frame]
+        rows.append(dict(kernel=name, launches=per_frame[0][1][name], median_ms=float(np.median(times))))
+    rows.sort(key=lambda r: -r["median_ms"])
+    total = float(np.median([sum(s.values()) for s, _ in per_frame]))
+    dist = stitcher.pano_distance.numpy()
+    info = dict(setting=setting_name, frames=frames_kind, device=wp.get_device(device).name,
+                kernel_total_ms=total, pano_valid_fraction=float((dist > 0).mean()),
+                config={k: v for k, v in (config_overrides or {}).items()})
+    return rows, info
+
+
+def table(rows, info) -> str:
+    lines = [f"{info['setting']} / {info['frames']} on {info['device']}: kernels {info['kernel_total_ms']:.3f} ms "
+             f"per frame, panorama distance valid on {100 * info['pano_valid_fraction']:.1f} %",
+             f"{'kernel':<48} {'launches':>8} {'ms/frame':>9}"]
+    for r in rows:
+        lines.append(f"{r['kernel'][:48]:<48} {r['launches']:>8} {r['median_ms']:>9.4f}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda:0")
+    ap.add_argument("--setting", default="published")
+    ap.add_argument("--frames", choices=("textured", "tank"), default="tank")
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--cost-precision", choices=("half", "single"), default=None,
+                    help="StitchConfig.cost_precision (default: the config's)")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    if not wp.get_device(args.device).is_cuda:
+        print("profile_kernels needs a CUDA device (Warp's activity timing is CUDA only)", file=sys.stderr)
+        return 2
+    overrides = {} if args.cost_precision is None else {"cost_precision": args.cost_precision}
+    rows, info = profile(args.device, args.setting, args.frames, args.repeats, overrides)
+    print(table(rows, info))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(dict(info=info, kernels=rows), f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

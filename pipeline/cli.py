@@ -5,6 +5,7 @@ Subcommands (``uw360 COMMAND --help`` explains each option):
 - ``uw360 demo``: ray tables, refraction and coverage of a rig (the ``uwa360`` preset by default) written as
   PNG images, the rig as JSON and a Rerun recording. Needs no GPU, no data and no server.
 - ``uw360 bench raytables``: times the ray tables of the ``uwa360`` preset (profiling/bench_raytables.py).
+- ``uw360 bench stitch``: times the per-frame stitching by stage (profiling/bench_stitch.py).
 - ``uw360 rig show FILE|PRESET`` and ``uw360 rig convert IN OUT --format FORMAT``.
 
 Exit codes: 0 success, 2 usage or input error (printed as one line ``uw360: error: ...``), 130 interrupted.
@@ -440,17 +441,10 @@ def _bench_module():
     return bench_raytables
 
 
-def cmd_bench_raytables(args) -> int:
-    bench = _bench_module()
-    wp = init_warp(args.verbose)
-    device = resolve_device(args.device, wp)
-    scale = bench.default_scale(device) if args.scale is None else args.scale
-    if device == "cpu":
-        print(bench.CPU_NOTE, file=sys.stderr)
-    timer = bench.run(device, args.repeats, scale=scale)
-    print(timer.table())
+def _bench_outputs(args, timer, setting: dict) -> None:
+    """The benchmark's --json and --rerun outputs (shared by every ``uw360 bench`` benchmark)."""
     if args.json is not None:
-        path = timer.to_json(Path(args.json).expanduser(), bench.setting(scale, args.repeats))
+        path = timer.to_json(Path(args.json).expanduser(), setting)
         print(f"wrote {path}")
     if args.rerun is not None:
         import rerun as rr
@@ -462,6 +456,37 @@ def cmd_bench_raytables(args) -> int:
         rec.flush()
         rec.disconnect()
         print(f"wrote {path}")
+
+
+def cmd_bench_raytables(args) -> int:
+    bench = _bench_module()
+    wp = init_warp(args.verbose)
+    device = resolve_device(args.device, wp)
+    scale = bench.default_scale(device) if args.scale is None else args.scale
+    if device == "cpu":
+        print(bench.CPU_NOTE, file=sys.stderr)
+    timer = bench.run(device, args.repeats, scale=scale)
+    print(timer.table())
+    _bench_outputs(args, timer, bench.setting(scale, args.repeats))
+    return EXIT_OK
+
+
+def cmd_bench_stitch(args) -> int:
+    from profiling import bench_stitch
+
+    wp = init_warp(args.verbose)
+    device = resolve_device(args.device, wp)
+    setting = args.setting or ("published" if device != "cpu" else "cpu")
+    if device == "cpu":
+        print("CPU timings are for ratios only: Warp's CPU backend runs each kernel on one thread.", file=sys.stderr)
+    print(f"building the stitching plan ({setting} setting on {device}) ...", file=sys.stderr)
+    timer, info = bench_stitch.run(device, setting, args.repeats, cost_precision=args.cost_precision)
+    print(timer.table())
+    print(f"per frame: {info['frame_total_ms']:.3f} ms launched one by one, {info['frame_graph_ms']:.3f} ms "
+          f"replayed as one graph; plan built in {info['plan_build_s']:.1f} s "
+          f"({info['inputs']} inputs, {info['matching']}^2 matching, {info['candidates']} candidates, "
+          f"{info['pano']} panorama)")
+    _bench_outputs(args, timer, info)
     return EXIT_OK
 
 
@@ -633,6 +658,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write each stage's median as a Rerun scalar under timings/<stage> to FILE.rrd")
     _add_verbose(b)
     b.set_defaults(func=cmd_bench_raytables)
+    b = bench_sub.add_parser(
+        "stitch", formatter_class=fmt, help="per-frame stitching, by stage",
+        description=(
+            "Time the per-frame stitching kernels by stage (prepare, match, aggregate_wta, rasterise_inpaint,\n"
+            "blend), the whole frame launched kernel by kernel and replayed as one captured graph. Settings:\n"
+            "published (4 x 1216x1216, 1024^2 matching, 32 candidates, 2048x1024), full (the uwa360 preset,\n"
+            "4 x 2028x1520, 64 candidates), cpu (scale 0.25, 512^2, 16 candidates, 1024x512; the default on the\n"
+            "CPU), tiny (a smoke run). The plan is built first (minutes on a CPU at the larger settings)."),
+    )
+    _add_device(b)
+    b.add_argument("--setting", choices=("published", "full", "cpu", "tiny"), default=None,
+                   help="benchmark setting (default: published on CUDA, cpu on the CPU)")
+    b.add_argument("--cost-precision", choices=("single", "half"), default="single",
+                   help="storage of the cost volume and its pyramid (default: single)")
+    b.add_argument("--repeats", type=_positive_int, default=20, metavar="N", help="timed runs per stage (default: 20)")
+    b.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON to FILE")
+    b.add_argument("--rerun", default=None, metavar="FILE.rrd",
+                   help="also write each stage's median as a Rerun scalar under timings/<stage> to FILE.rrd")
+    _add_verbose(b)
+    b.set_defaults(func=cmd_bench_stitch)
 
     # rig
     p = sub.add_parser("rig", formatter_class=fmt, help="show or convert a rig calibration",

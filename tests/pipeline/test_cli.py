@@ -167,6 +167,23 @@ def test_bench_raytables_prints_stages(tmp_path, capsys):
     assert rrd.stat().st_size > 0
 
 
+def test_bench_stitch_prints_the_stage_table(tmp_path, capsys):
+    js, rrd = tmp_path / "stitch.json", tmp_path / "stitch.rrd"
+    rc = cli.main(["bench", "stitch", "--device", "cpu", "--setting", "tiny", "--repeats", "2",
+                   "--json", str(js), "--rerun", str(rrd)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    for stage in ("prepare", "match", "aggregate_wta", "rasterise_inpaint", "blend"):
+        assert stage in captured.out
+    assert "replayed as one graph" in captured.out and "ratios only" in captured.err
+    doc = json.loads(js.read_text())
+    stages = {s["stage"]: s for s in doc["stages"]}
+    assert set(stages) == {"prepare", "match", "aggregate_wta", "rasterise_inpaint", "blend"}
+    assert all(s["median_ms"] > 0 for s in stages.values())
+    assert doc["setting"]["setting"] == "tiny" and doc["setting"]["frame_graph_ms"] > 0
+    assert rrd.stat().st_size > 0
+
+
 def test_unknown_rig_file_is_one_line_error(tmp_path, capsys):
     missing = tmp_path / "no-such-rig.json"
     for argv in (["rig", "show", str(missing)], ["demo", "--geometry", "--rig", str(missing), "--out", str(tmp_path / "d")]):
@@ -193,6 +210,7 @@ def test_usage_errors_and_help(capsys):
     capsys.readouterr()
     for argv, options in ((["demo", "--geometry"], ("--rig", "--device", "--out", "--scale", "--overwrite")),
                           (["bench", "raytables"], ("--device", "--repeats", "--scale", "--json", "--rerun")),
+                          (["bench", "stitch"], ("--device", "--setting", "--cost-precision", "--repeats", "--json", "--rerun")),
                           (["rig", "convert"], ("--format", "--overwrite", "IN", "OUT")),
                           (["rig", "show"], ("FILE|PRESET",))):
         assert cli.main([*argv, "--help"]) == 0

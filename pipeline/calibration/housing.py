@@ -16,9 +16,18 @@ cylinder's 2 tilts and 2 offsets from the axis). The unobservable ones are taken
 by default the start (the design) -- and reported as such: the camera's position along a tube and its
 angle about the tube's axis come from the mechanical design, not from the images.
 
-Uncertainty: the covariance sigma^2 (J^T J)^-1 of the estimated components at the solution (sigma^2 from
-the residuals), carried to the reported Euler angles (about X, Y, Z with R = Rz Ry Rx, degrees) and
-camera centre (mm) by a numerical Jacobian.
+Board pose starts: PnP on the corners' water rays through the housing at its start pose (``_board_pose_start``;
+in air as a fallback). Solver: Levenberg-Marquardt on the reduced camera system (``problem.solve_blocks``),
+a few camera unknowns and six per view, so hundreds of views take seconds.
+
+Uncertainty: the covariance sigma^2 S^-1 of the estimated components at the solution (S = J^T J with the
+board poses eliminated, sigma^2 from the residuals), carried to the reported Euler angles (about X, Y, Z
+with R = Rz Ry Rx, degrees) and camera centre (mm) by a numerical Jacobian.
+
+Which views determine the pose: see ``simulate.housing_views``. For a camera in a cylinder the angles are
+the weak part (the pose shows only through the refraction pattern over the image); the back-projection
+error is then nearly as efficient as the reprojection error (the maximum-likelihood cost for pixel noise),
+whose refinement (``refine_reprojection``) changes the angles' spread by a few per cent.
 """
 
 from __future__ import annotations
@@ -188,21 +197,20 @@ def calibrate_housing(camera: Camera, detections, board: Board, housing: Housing
     if len(usable) < min_views:
         raise CalibrationError(f"housing calibration: only {len(usable)} usable board views, at least {min_views} "
                                f"needed{rejection_summary(detections)}")
-    # Board pose starts from the camera in air (the housing bends rays by little near the axis of view).
+    housed = dataclasses.replace(camera, housing=housing)
     starts = []
     for det in usable:
-        vp = init_mod.view_pose(camera.model, camera.params, camera.width, camera.height, det, board, ransac=True)
-        if vp is None or vp.inliers.mean() < init_mod.MIN_INLIER_SHARE:
-            det.rejected = "no board pose found from the in-air calibration (PnP failed)"
+        T = _board_pose_start(housed, det, board)
+        if T is None:
+            det.rejected = "no board pose found through the housing at its start pose nor in air (PnP failed)"
         else:
-            starts.append((det, vp.T_cam_board))
+            starts.append((det, T))
     if len(starts) < min_views:
         raise CalibrationError(f"housing calibration: only {len(starts)} views could be posed, at least {min_views} "
                                f"needed{rejection_summary(detections)}")
     used = [d for d, _ in starts]
     obs = Observations.from_detections(used, board)
     T_views = np.stack([T for _, T in starts])
-    housed = dataclasses.replace(camera, housing=housing)
     depth = float(np.median(np.linalg.norm(T_views[:, :3, 3], axis=1)))
     huber_m = huber_px * depth / float(camera.params[0])
     lens_fixed = np.zeros(len(camera.params), bool)
@@ -257,6 +265,26 @@ def calibrate_housing(camera: Camera, detections, board: Board, housing: Housing
                               gauge_names(housing), info)
 
 
+def _board_pose_start(housed: Camera, det, board: Board):
+    """A start for T_cam_board: PnP on the corners' water rays through the housing at its start pose, their
+    directions taken as bearings from the camera centre (the rays leave the housing millimetres from it,
+    the board is decimetres away); else PnP with the lens in air. None when both fail.
+
+    Through the housing first: a cylinder's wall is a strong cylindrical lens, and a board that fills the
+    image is tens of pixels from where the in-air model puts it at the image edges, past PnP's outlier
+    threshold."""
+    threshold = init_mod.RANSAC_THRESHOLD_PX / max(float(housed.params[0]), 1.0)
+    _, d, ok = housed.unproject(det.corners)
+    if ok.sum() >= 6:
+        res = init_mod.pnp_bearings(d[ok], board.object_points[det.ids][ok], threshold, ransac=True)
+        if res is not None and res[1].mean() * ok.mean() >= init_mod.MIN_INLIER_SHARE:
+            return res[0]
+    vp = init_mod.view_pose(housed.model, housed.params, housed.width, housed.height, det, board, ransac=True)
+    if vp is None or vp.inliers.mean() < init_mod.MIN_INLIER_SHARE:
+        return None
+    return vp.T_cam_board
+
+
 def _backprojection(cam: Camera, T_cam_board, obs: Observations) -> np.ndarray:
     """(M, 2) back-projection residuals (m; NaN where the ray fails or misses the board plane)."""
     o, d, ok = cam.unproject(obs.uv)
@@ -280,16 +308,17 @@ def _reprojection(cam: Camera, T_cam_board, obs: Observations) -> np.ndarray:
 
 
 def _uncertainty(problem: RefractiveProblem, sol, housing: Housing, T_ref):
-    """Standard deviations of the reported Euler angles (deg) and centre (mm); zero for gauge components."""
-    J = sol.jacobian
-    J = J.toarray() if hasattr(J, "toarray") else np.asarray(J)
+    """Standard deviations of the reported Euler angles (deg) and centre (mm); zero for gauge components.
+
+    The covariance of the camera unknowns is sigma^2 S^-1, S = J^T W J with the board poses eliminated
+    (the Schur complement, ``BlockNormalEquations.shared_information``), sigma^2 = |r|^2 / (m - n)."""
     r = sol.residuals
-    m, n = J.shape
+    m, n = r.size, problem.n
     if m <= n:
         return np.full(3, np.nan), np.full(3, np.nan)
     sigma2 = float(r @ r) / (m - n)
     try:
-        cov = sigma2 * np.linalg.pinv(J.T @ J)
+        cov = sigma2 * np.linalg.pinv(sol.normal.shared_information())
     except np.linalg.LinAlgError:
         return np.full(3, np.nan), np.full(3, np.nan)
     a, b = problem.n_lens, problem.view_offset

@@ -14,7 +14,9 @@ Two problems:
   of the Fukushima paper (its eq. 3: the corner's water ray, from ``Camera.unproject``, meets the board
   plane at X^; residual X^ - X in the board plane, metres) or the reprojection error through the housing
   (``Camera.project``, pixels). Jacobians are central differences (a few camera unknowns; each board
-  pose's columns are formed for all views at once since every residual depends on one view only).
+  pose's columns are formed for all views at once since every residual depends on one view only), kept
+  in block form (camera columns, and each row's own six view columns) for ``solve_blocks``, which solves
+  each Levenberg-Marquardt step on the reduced camera system (the views eliminated per 6x6 block).
 
 Poses are perturbed on the left with a rotation vector: R = exp([phi]x) R0 (R0 the start), t free, so
 d(R X + t)/dphi = -[R X]x J_l(phi) exactly (``se3.left_jacobian_so3``), d/dt = I.
@@ -446,45 +448,63 @@ class RefractiveProblem:
         return steps
 
     def _evaluate(self, x):
+        """-> (residuals (2M,), Jg (2M, view_offset) camera columns, Jv (2M, 6) each row's own view columns)."""
         if self._cache_x is not None and np.array_equal(x, self._cache_x):
             return self._cache
         cam_x = x[:self.view_offset].copy()
         views = x[self.view_offset:].reshape(-1, 6).copy()
         r0 = self._residual_at(cam_x, views)
         valid = ~np.all(r0 == self.invalid, axis=1)
-        rows, cols, vals = [], [], []
-        r_idx = np.stack([2 * np.arange(self.M), 2 * np.arange(self.M) + 1], axis=1)
+
+        def column(d):
+            d[~valid] = 0.0
+            d[~np.isfinite(d) | (np.abs(d) > 1e12)] = 0.0
+            return d.reshape(-1)
+
+        Jg = np.zeros((2 * self.M, self.view_offset))
         for j, h in enumerate(self._steps(x)):
             xp, xm = cam_x.copy(), cam_x.copy()
             xp[j] += h
             xm[j] -= h
-            d = (self._residual_at(xp, views) - self._residual_at(xm, views)) / (2 * h)
-            d[~valid] = 0.0
-            d[~np.isfinite(d) | (np.abs(d) > 1e12)] = 0.0
-            rows.append(r_idx.reshape(-1))
-            cols.append(np.full(2 * self.M, j))
-            vals.append(d.reshape(-1))
+            Jg[:, j] = column((self._residual_at(xp, views) - self._residual_at(xm, views)) / (2 * h))
+        Jv = np.zeros((2 * self.M, 6))
         for k in range(6):
             h = FD_STEP_ROT if k < 3 else FD_STEP_TRANS
             vp, vm = views.copy(), views.copy()
             vp[:, k] += h
             vm[:, k] -= h
-            d = (self._residual_at(cam_x, vp) - self._residual_at(cam_x, vm)) / (2 * h)
-            d[~valid] = 0.0
-            d[~np.isfinite(d) | (np.abs(d) > 1e12)] = 0.0
-            rows.append(r_idx.reshape(-1))
-            cols.append(np.repeat(self.view_offset + 6 * self.obs_view + k, 2))
-            vals.append(d.reshape(-1))
-        J = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(2 * self.M, self.n))
+            Jv[:, k] = column((self._residual_at(cam_x, vp) - self._residual_at(cam_x, vm)) / (2 * h))
         self._cache_x = x.copy()
-        self._cache = (r0.reshape(-1), J)
+        self._cache = (r0.reshape(-1), Jg, Jv)
         return self._cache
 
+    @property
+    def row_view(self) -> np.ndarray:
+        """(2M,) the view of each residual row."""
+        return np.repeat(self.obs_view, 2)
+
     def residuals(self, x) -> np.ndarray:
-        return self._evaluate(x)[0]
+        """The residuals alone (the Jacobian is formed by ``blocks`` or ``jacobian`` when asked for)."""
+        if self._cache_x is not None and np.array_equal(x, self._cache_x):
+            return self._cache[0]
+        return self._residual_at(x[:self.view_offset].copy(), x[self.view_offset:].reshape(-1, 6)).reshape(-1)
+
+    def blocks(self, x):
+        """(residuals, Jg, Jv) at x: the Jacobian in its block form (see ``jacobian``)."""
+        return self._evaluate(x)
 
     def jacobian(self, x):
-        return self._evaluate(x)[1]
+        """The sparse (2M, n) Jacobian: dense camera columns, six columns per view."""
+        _, Jg, Jv = self._evaluate(x)
+        return _block_jacobian(Jg, Jv, self.row_view, self.view_offset, self.n)
+
+
+def _block_jacobian(Jg, Jv, row_view, view_offset, n):
+    m = Jg.shape[0]
+    rows = np.concatenate([np.repeat(np.arange(m), Jg.shape[1]), np.repeat(np.arange(m), 6)])
+    cols = np.concatenate([np.tile(np.arange(Jg.shape[1]), m),
+                           (view_offset + 6 * row_view[:, None] + np.arange(6)[None, :]).reshape(-1)])
+    return sp.csr_matrix((np.concatenate([Jg.reshape(-1), Jv.reshape(-1)]), (rows, cols)), shape=(m, n))
 
 
 # ------------------------------------------------------------------------------------------------ solve
@@ -505,7 +525,8 @@ def single_threaded_blas():
 
 @dataclasses.dataclass
 class Solution:
-    """The solver's outcome: unknowns x, residual vector, cost (robust, as minimised), status, evaluations."""
+    """The solver's outcome: unknowns x, residual vector, cost (robust, as minimised), status, evaluations;
+    for block problems also the normal equations at the solution (``BlockNormalEquations``)."""
 
     x: np.ndarray
     residuals: np.ndarray
@@ -514,6 +535,7 @@ class Solution:
     message: str
     nfev: int
     jacobian: object
+    normal: object = None
 
     @property
     def converged(self) -> bool:
@@ -522,13 +544,20 @@ class Solution:
 
 def solve(problem, *, huber: float | None, label: str = "calibration", progress: bool = False,
           max_evaluations: int = MAX_EVALUATIONS, x0=None) -> Solution:
-    """Minimise the problem's residuals with scipy.optimize.least_squares (trust region, no bounds: the
-    lens domains are kept by ``LensParameterisation``; Huber loss of threshold ``huber`` in residual units, or plain least squares
-    when None). The only call of the solver in uw360's calibrations.
+    """Minimise the problem's residuals (Huber loss of threshold ``huber`` in residual units, or plain least
+    squares when None; no bounds: the lens domains are kept by ``LensParameterisation``). The only place
+    uw360's calibrations call a solver.
+
+    Problems with per-view blocks (``RefractiveProblem``: a few camera unknowns, six per view, each residual
+    on one view) go to ``solve_blocks``, Levenberg-Marquardt on the reduced camera system; the others to
+    scipy.optimize.least_squares (trust region reflective).
 
     Raises CalibrationError when the residuals or the solution are not finite.
     """
     x0 = problem.x0 if x0 is None else np.asarray(x0, dtype=np.float64)
+    if hasattr(problem, "blocks"):
+        return solve_blocks(problem, huber=huber, label=label, progress=progress, max_evaluations=max_evaluations,
+                            x0=x0)
     n = problem.n
     m = 2 * problem.M
     dense = n <= DENSE_MAX_UNKNOWNS and n * m <= DENSE_MAX_ENTRIES
@@ -563,3 +592,145 @@ def solve(problem, *, huber: float | None, label: str = "calibration", progress:
         raise CalibrationError(f"{label}: the optimisation diverged (non-finite parameters)")
     return Solution(result.x, result.fun, float(result.cost), int(result.status), str(result.message),
                     int(result.nfev), result.jac)
+
+
+# ------------------------------------------------------------------------------- block Levenberg-Marquardt
+
+# Levenberg-Marquardt damping (relative to the diagonal of J^T W J): start, and the largest before giving up.
+LM_DAMPING_START = 1e-4
+LM_DAMPING_MAX = 1e16
+# Diagonal entries below this share of the largest are raised to it when damping (unknowns without data).
+LM_DIAGONAL_FLOOR = 1e-12
+
+
+def huber_weights(r: np.ndarray, huber: float | None) -> np.ndarray:
+    """Per-residual IRLS weights of the Huber loss (1 inside the threshold, huber/|r| beyond)."""
+    if huber is None:
+        return np.ones_like(r)
+    a = np.abs(r)
+    return np.where(a <= huber, 1.0, huber / np.maximum(a, 1e-300))
+
+
+def robust_cost(r: np.ndarray, huber: float | None) -> float:
+    """0.5 * sum of rho(r): r^2 inside the threshold, 2 huber |r| - huber^2 beyond (scipy's Huber cost)."""
+    if huber is None:
+        return 0.5 * float(r @ r)
+    a = np.abs(r)
+    return 0.5 * float(np.sum(np.where(a <= huber, r * r, 2.0 * huber * a - huber * huber)))
+
+
+class BlockNormalEquations:
+    """Gauss-Newton normal equations H = J^T W J, g = J^T W r of a problem whose unknowns are a few shared
+    ones (columns Jg) and six per view (Jv, each row on its own view ``row_view``):
+    H = [[A, B], [B^T, D]] with D block-diagonal (V, 6, 6) and B (V, ng, 6) per view."""
+
+    def __init__(self, r, Jg, Jv, w, row_view, V):
+        m, ng = Jg.shape
+        self.ng, self.V = ng, V
+        wJg, wJv = Jg * w[:, None], Jv * w[:, None]
+        agg = sp.csr_matrix((np.ones(m), (row_view, np.arange(m))), shape=(V, m))
+        self.A = Jg.T @ wJg
+        self.ga = wJg.T @ r
+        self.D = np.asarray(agg @ np.einsum("ri,rj->rij", wJv, Jv).reshape(m, 36)).reshape(V, 6, 6)
+        self.B = np.asarray(agg @ np.einsum("ri,rj->rij", wJg, Jv).reshape(m, 6 * ng)).reshape(V, ng, 6)
+        self.gv = np.asarray(agg @ (wJv * r[:, None]))
+
+    def reduced(self, lam: float = 0.0):
+        """The camera system after eliminating the views: (S, rhs, D^-1) with S = A - B D^-1 B^T and
+        rhs = -ga + B D^-1 gv, each diagonal scaled by (1 + lam)."""
+        dA = np.diag(self.A).copy()
+        dD = np.diagonal(self.D, axis1=1, axis2=2).copy()
+        top = max(float(dA.max(initial=0.0)), float(dD.max(initial=0.0)), 1e-300)
+        A = self.A + lam * np.diag(np.maximum(dA, LM_DIAGONAL_FLOOR * top))
+        D = self.D + lam * np.einsum("vi,ij->vij", np.maximum(dD, LM_DIAGONAL_FLOOR * top), np.eye(6))
+        Dinv = np.linalg.inv(D)
+        BDi = self.B @ Dinv
+        S = A - np.einsum("vij,vkj->ik", BDi, self.B)
+        rhs = -self.ga + np.einsum("vij,vj->i", BDi, self.gv)
+        return S, rhs, Dinv
+
+    def step(self, lam: float):
+        """The damped Gauss-Newton step (d_shared (ng,), d_views (V, 6))."""
+        S, rhs, Dinv = self.reduced(lam)
+        if self.ng:
+            try:
+                dg = np.linalg.solve(S, rhs)
+            except np.linalg.LinAlgError:
+                dg = np.linalg.lstsq(S, rhs, rcond=None)[0]
+        else:
+            dg = np.zeros(0)
+        dv = -np.einsum("vij,vj->vi", Dinv, self.gv + np.einsum("vji,j->vi", self.B, dg))
+        return dg, dv
+
+    def shared_information(self) -> np.ndarray:
+        """J^T W J of the shared unknowns with the views eliminated (the inverse of their covariance / sigma^2)."""
+        return self.reduced(0.0)[0]
+
+
+def solve_blocks(problem, *, huber: float | None, label: str = "calibration", progress: bool = False,
+                 max_evaluations: int = MAX_EVALUATIONS, x0=None) -> Solution:
+    """Levenberg-Marquardt (Marquardt's diagonal scaling, Nielsen's damping update, Huber loss by iteratively
+    reweighted least squares) for a problem with ``blocks(x)`` -> (r, Jg, Jv), ``row_view``, ``V`` and
+    ``view_offset``: each step solves the small reduced camera system instead of the whole (ng + 6V) one.
+    Stops when a step lowers the cost by less than FTOL relative, or moves the unknowns by less than XTOL
+    relative, or at max_evaluations (status 0)."""
+    x = problem.x0 if x0 is None else np.asarray(x0, dtype=np.float64).copy()
+    row_view = problem.row_view
+    V, ng = problem.V, problem.view_offset
+    r, Jg, Jv = problem.blocks(x)
+    if not np.all(np.isfinite(r)):
+        raise CalibrationError(f"{label}: the residuals at the start are not finite")
+    nfev = 1
+    cost = robust_cost(r, huber)
+    lam, nu = LM_DAMPING_START, 2.0
+    status, msg = 0, "the maximum number of evaluations is exceeded"
+    last = time.perf_counter()
+    while nfev < max_evaluations:
+        if cost == 0.0:
+            status, msg = 1, "zero residuals"
+            break
+        w = huber_weights(r, huber)
+        normal = BlockNormalEquations(r, Jg, Jv, w, row_view, V)
+        accepted = False
+        while nfev < max_evaluations:
+            dg, dv = normal.step(lam)
+            h = np.concatenate([dg, dv.reshape(-1)])
+            small = np.linalg.norm(h) <= XTOL * (XTOL + np.linalg.norm(x))
+            x_new = x + h
+            r_new = problem.residuals(x_new)
+            nfev += 1
+            cost_new = robust_cost(r_new, huber) if np.all(np.isfinite(r_new)) else np.inf
+            Jh = Jg @ dg + np.sum(Jv * dv[row_view], axis=1)
+            predicted = -(normal.ga @ dg + np.sum(normal.gv * dv)) - 0.5 * float(np.sum(w * Jh * Jh))
+            actual = cost - cost_new
+            if actual > 0.0 and predicted > 0.0:
+                rho = actual / predicted
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                accepted = True
+                break
+            lam *= nu
+            nu *= 2.0
+            if small or lam > LM_DAMPING_MAX:
+                break
+        if not accepted:
+            if nfev < max_evaluations:
+                status, msg = 3, "`xtol` termination condition is satisfied."
+            break
+        x = x_new
+        previous = cost
+        cost = cost_new
+        r, Jg, Jv = problem.blocks(x)
+        if progress and time.perf_counter() - last > PROGRESS_INTERVAL_S:
+            last = time.perf_counter()
+            message(f"{label}: evaluation {nfev}, RMS residual {np.sqrt(np.mean(r ** 2) * 2):.4g}")
+        if previous - cost < FTOL * previous:
+            status, msg = 2, "`ftol` termination condition is satisfied."
+            break
+        if small:
+            status, msg = 3, "`xtol` termination condition is satisfied."
+            break
+    if not np.all(np.isfinite(x)):
+        raise CalibrationError(f"{label}: the optimisation diverged (non-finite parameters)")
+    return Solution(x, r, cost, status, msg, nfev, _block_jacobian(Jg, Jv, row_view, ng, problem.n),
+                    BlockNormalEquations(r, Jg, Jv, huber_weights(r, huber), row_view, V))

@@ -2,7 +2,7 @@
 
     python profiling/bench_calibration.py bench    # seconds to calibrate 4 cameras x 30 views on the CPU
     python profiling/bench_calibration.py table2   # UWA360CAM Table II: DS against TS through the tube
-    python profiling/bench_calibration.py table1   # Fukushima Table 1: housing pose from a wrong start
+    python profiling/bench_calibration.py table1 --refine   # Fukushima Table 1: housing pose from a wrong start
 
 Board observations are the exact-truth analogue of rendered board views: each corner projected through
 the exact camera model (lens and housing, Camera.project in float64) plus seeded Gaussian corner noise.
@@ -133,48 +133,102 @@ def table2(args) -> None:
     _write("table2", doc, "\n".join(md) + "\n")
 
 
+# Table 1 view designs: "spread" (boards over distances, directions and tilts, as for a lens calibration)
+# and "filling" (boards square to the camera, filling the image: simulate.housing_views).
+SPREAD = {"distance": (0.25, 0.8), "max_angle_deg": 22.0, "tilt_deg": 45.0}
+TABLE1_TOL_DEG, TABLE1_TOL_MM = 0.05, 0.2
+
+
+def _table1_views(design, cam, board, n, rng):
+    if design == "spread":
+        return simulate.camera_views(cam, board, n, rng, **SPREAD)
+    return simulate.housing_views(cam, board, n, rng)
+
+
 def table1(args) -> None:
     cam = presets.make("fukushima").cameras[0]
     air = dataclasses.replace(cam, housing=None)
     board = parse_board("chessboard:12x9:0.03")
     start = with_pose(cam.housing, se3.pose(se3.rotation_from_euler_xyz_deg([2.0, 1.5, -3.0]),
                                             np.array([2.0, -2.0, 30.0]) * 1e-3))
+    residuals = ("backprojection", "reprojection") if args.refine else ("backprojection",)
     runs = []
-    for n in args.views:
+    plan = [("spread", n) for n in args.spread_views] + [("filling", n) for n in args.views]
+    for design, n in plan:
         for seed in range(args.seeds):
-            rng = np.random.default_rng(1000 * n + seed)
-            poses = simulate.camera_views(cam, board, n, rng, distance=(0.25, 0.8), max_angle_deg=22, tilt_deg=45)
+            rng = np.random.default_rng(1000 * n + seed + (0 if design == "spread" else 500))
+            poses = _table1_views(design, cam, board, n, rng)
             dets = simulate.observe_views(cam, board, poses, 0.3, rng)
-            t = time.perf_counter()
-            res = calibrate_housing(air, dets, board, start, gauge_reference=cam.housing.T_housing_cam,
-                                    refine_reprojection=args.refine)
-            runs.append({"views": n, "seed": seed, "seconds": time.perf_counter() - t,
-                         "euler_deg": res.euler_deg, "centre_mm": res.centre_mm,
-                         "euler_error_deg": res.euler_deg - TABLE1_EULER_DEG,
-                         "centre_error_mm": res.centre_mm - TABLE1_CENTRE_MM,
-                         "euler_std_deg": res.std_euler_deg, "centre_std_mm": res.std_centre_mm,
-                         "within_tolerance": bool(np.all(np.abs(res.euler_deg - TABLE1_EULER_DEG) < 0.05)
-                                                  and np.all(np.abs(res.centre_mm - TABLE1_CENTRE_MM) < 0.2)),
-                         "backprojection_rms_mm": res.summary()["backprojection_error_mm"]["rms"],
-                         "reprojection_rms_px": res.summary()["reprojection_error_px"]["rms"]})
-            print(runs[-1]["views"], seed, np.round(runs[-1]["euler_error_deg"], 4), np.round(runs[-1]["centre_error_mm"], 4))
+            for residual in residuals:
+                t = time.perf_counter()
+                res = calibrate_housing(air, dets, board, start, gauge_reference=cam.housing.T_housing_cam,
+                                        refine_reprojection=residual == "reprojection")
+                e, c = res.euler_deg - TABLE1_EULER_DEG, res.centre_mm - TABLE1_CENTRE_MM
+                runs.append({"design": design, "views": n, "seed": seed, "residual": residual,
+                             "seconds": time.perf_counter() - t,
+                             "euler_deg": res.euler_deg, "centre_mm": res.centre_mm,
+                             "euler_error_deg": e, "centre_error_mm": c,
+                             "euler_std_deg": res.std_euler_deg, "centre_std_mm": res.std_centre_mm,
+                             "within_tolerance": bool(np.all(np.abs(e) < TABLE1_TOL_DEG)
+                                                      and np.all(np.abs(c) < TABLE1_TOL_MM)),
+                             "backprojection_rms_mm": res.summary()["backprojection_error_mm"]["rms"],
+                             "reprojection_rms_px": res.summary()["reprojection_error_px"]["rms"]})
+                print(design, n, seed, residual, np.round(e, 4), np.round(res.std_euler_deg, 4), np.round(c, 4),
+                      f"{runs[-1]['seconds']:.1f} s", flush=True)
+    groups = {}
+    for r in runs:
+        groups.setdefault((r["design"], r["views"], r["residual"]), []).append(r)
+    summary = []
+    for (design, n, residual), rs in groups.items():
+        e = np.array([r["euler_error_deg"] for r in rs])
+        summary.append({"design": design, "views": n, "residual": residual, "runs": len(rs),
+                        "rms_error_deg": np.sqrt(np.mean(e ** 2, axis=0)),
+                        "mean_std_deg": np.mean([r["euler_std_deg"] for r in rs], axis=0),
+                        "within_tolerance": int(sum(r["within_tolerance"] for r in rs)),
+                        "mean_seconds": float(np.mean([r["seconds"] for r in rs]))})
+    fill_d = simulate.filling_distance(cam, board)
     doc = {"setting": {"camera": "fukushima preset (pinhole 1280x960, f 1057 px, acrylic cylinder r 46/50 mm)",
-                       "board": board.spec, "noise_px": 0.3, "distance_m": [0.25, 0.8], "refine_reprojection": args.refine,
+                       "board": board.spec, "noise_px": 0.3, "tolerance": {"deg": TABLE1_TOL_DEG, "mm": TABLE1_TOL_MM},
+                       "designs": {"spread": {k: list(v) if isinstance(v, tuple) else v for k, v in SPREAD.items()},
+                                   "filling": {"function": "simulate.housing_views", "filling_distance_m": fill_d,
+                                               "distance_m": [fill_d, 1.2 * fill_d], "max_angle_deg": 8.0,
+                                               "tilt_deg": 3.0}},
                        "start": {"euler_deg": [2.0, 1.5, -3.0], "centre_mm": [2.0, -2.0, 30.0]},
                        "gauge": "position along the tube axis and angle about it taken from the truth (unobservable)"},
-           "truth": {"euler_deg": TABLE1_EULER_DEG, "centre_mm": TABLE1_CENTRE_MM}, "runs": runs, "host": _host_info()}
+           "truth": {"euler_deg": TABLE1_EULER_DEG, "centre_mm": TABLE1_CENTRE_MM}, "summary": summary, "runs": runs,
+           "host": _host_info()}
     md = ["# Fukushima Table 1 recovered: the camera-to-housing pose by back-projection error\n",
-          f"Board views ({board.spec}, 0.25-0.8 m, tilted up to 45 deg) through the housing at the paper's pose "
-          "(0.78, -0.66, -1.20 deg; 0.61, 1.39, 35.08 mm), 0.3 px corner noise, calibrated from a start 2-3 deg "
-          "and 2-5 mm off. The camera's position along the tube (tx) and its angle about the axis are not "
-          "observable through an infinite cylinder and come from the design; errors of the other components:\n",
-          "| views | seed | rx err | ry err | rz err | std (rx, ry, rz) deg | tx, ty, tz err mm | within 0.05 deg / 0.2 mm | s |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          f"Board views ({board.spec}) through the housing at the paper's pose (0.78, -0.66, -1.20 deg; 0.61, 1.39, "
+          "35.08 mm), 0.3 px corner noise, calibrated from a start 2-3 deg and 2-5 mm off; tolerance 0.05 deg per "
+          "angle and 0.2 mm per translation. The camera's position along the tube (tx) and its angle about the axis "
+          "are not observable through an infinite cylinder and come from the design; the reported rx is the "
+          "camera's rotation about the axis relative to the direction from the axis to its centre, which is.\n",
+          "Two view designs:\n",
+          f"- spread: boards at {SPREAD['distance'][0]}-{SPREAD['distance'][1]} m, within {SPREAD['max_angle_deg']:g} "
+          f"deg of the axis, tilted up to {SPREAD['tilt_deg']:g} deg (as for a lens calibration);",
+          f"- filling (`simulate.housing_views`): boards square to the camera (tilt up to 3 deg), within 8 deg of "
+          f"the axis, {fill_d:.3f}-{1.2 * fill_d:.3f} m (1-1.2 times the nearest distance at which the board is seen "
+          "whole), so that the corners cover the image.\n",
+          "Residual: backprojection (the paper's eq. 3, metres in the board plane) or reprojection (the same, then "
+          "refined by the reprojection error through the housing, the maximum-likelihood cost for pixel noise). "
+          "`tol/std`: the tolerance in reported standard deviations of the worst angle. Seconds: "
+          "`calibrate_housing` alone, on this CPU.\n",
+          "| design | views | residual | runs | RMS error (rx, ry, rz) deg | mean reported std (rx, ry, rz) deg | "
+          "within tolerance | mean s |", "|---|---|---|---|---|---|---|---|"]
+    for g in summary:
+        e, s_ = g["rms_error_deg"], g["mean_std_deg"]
+        md.append(f"| {g['design']} | {g['views']} | {g['residual']} | {g['runs']} | {e[0]:.4f}, {e[1]:.4f}, "
+                  f"{e[2]:.4f} | {s_[0]:.4f}, {s_[1]:.4f}, {s_[2]:.4f} | {g['within_tolerance']} of {g['runs']} | "
+                  f"{g['mean_seconds']:.1f} |")
+    md += ["\nEach run:\n",
+           "| design | views | seed | residual | rx err | ry err | rz err | std (rx, ry, rz) deg | tol/std | "
+           "tx, ty, tz err mm | within 0.05 deg / 0.2 mm | s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
-        e, s, c = r["euler_error_deg"], r["euler_std_deg"], r["centre_error_mm"]
-        md.append(f"| {r['views']} | {r['seed']} | {e[0]:+.3f} | {e[1]:+.3f} | {e[2]:+.3f} | "
-                  f"{s[0]:.3f}, {s[1]:.3f}, {s[2]:.3f} | {c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f} | "
-                  f"{'yes' if r['within_tolerance'] else 'no'} | {r['seconds']:.1f} |")
+        e, s_, c = r["euler_error_deg"], r["euler_std_deg"], r["centre_error_mm"]
+        md.append(f"| {r['design']} | {r['views']} | {r['seed']} | {r['residual']} | {e[0]:+.4f} | {e[1]:+.4f} | "
+                  f"{e[2]:+.4f} | {s_[0]:.4f}, {s_[1]:.4f}, {s_[2]:.4f} | {TABLE1_TOL_DEG / s_.max():.1f} | "
+                  f"{c[0]:+.4f}, {c[1]:+.4f}, {c[2]:+.4f} | {'yes' if r['within_tolerance'] else 'no'} | "
+                  f"{r['seconds']:.1f} |")
     _write("table1", doc, "\n".join(md) + "\n")
 
 
@@ -187,9 +241,10 @@ def main() -> None:
     t2 = sub.add_parser("table2")
     t2.add_argument("--views", type=int, default=15)
     t1 = sub.add_parser("table1")
-    t1.add_argument("--views", type=int, nargs="+", default=[30, 60, 120])
-    t1.add_argument("--seeds", type=int, default=3)
-    t1.add_argument("--refine", action="store_true")
+    t1.add_argument("--views", type=int, nargs="+", default=[60, 90, 120], help="views of the filling design")
+    t1.add_argument("--spread-views", type=int, nargs="*", default=[30, 60], help="views of the spread design")
+    t1.add_argument("--seeds", type=int, default=5)
+    t1.add_argument("--refine", action="store_true", help="also refine each run by the reprojection error")
     args = ap.parse_args()
     import warp as wp
 

@@ -81,6 +81,42 @@ def camera_views(camera, board: Board, n: int, rng, *, distance=(0.4, 1.0), max_
     return poses
 
 
+def filling_distance(camera, board: Board, *, near: float = 0.01, far: float = 100.0) -> float:
+    """The nearest distance (m) at which the board, centred on the camera's axis, square to it and to the
+    image's rows, is seen whole (bisection on ``visible``)."""
+    mid = 0.5 * (board.object_points.min(axis=0) + board.object_points.max(axis=0))
+
+    def seen(dist):
+        return bool(visible(camera, board, se3.pose(np.eye(3), np.array([0.0, 0.0, dist]) - mid)).all())
+
+    if not seen(far):
+        raise CalibrationError(f"board {board.spec} is not seen whole by camera {camera.name!r} even at {far} m")
+    for _ in range(60):
+        if far - near < 1e-4 * far:
+            break
+        m = 0.5 * (near + far)
+        near, far = (near, m) if seen(m) else (m, far)
+    return far
+
+
+def housing_views(camera, board: Board, n: int, rng, *, fill=(1.0, 1.2), max_angle_deg: float = 8.0,
+                  tilt_deg: float = 3.0):
+    """n board poses for a housing calibration: the board nearly square to the camera (within tilt_deg),
+    near the axis (within max_angle_deg) and as near as it can be while seen whole (fill: the range of
+    distances as multiples of ``filling_distance``), so that its corners cover the image.
+
+    Why: a housing's pose changes the images through the refraction pattern across the field of view;
+    the board pose absorbs what the pattern shares with a rigid motion, and a tilted board's perspective
+    absorbs more of it. Boards that fill the image square to the camera determine the rotation of a camera
+    in a cylinder several times better than boards spread over distances and tilts: for the fukushima
+    preset, a 12x9 chessboard and 0.3 px of corner noise, 60 views leave 0.019 deg of RMS error about the
+    tube's axis against 0.037 deg for 60 spread views (profiling/results/calibration-table1.md).
+    """
+    d = filling_distance(camera, board)
+    return camera_views(camera, board, n, rng, distance=(fill[0] * d, fill[1] * d), max_angle_deg=max_angle_deg,
+                        tilt_deg=tilt_deg)
+
+
 def rig_views(rig, board: Board, n: int, rng, *, distance=(0.5, 1.0), tilt_deg: float = 30.0, min_cameras: int = 2,
               min_visible: float | None = None, max_elevation_deg: float | None = None, centre=None):
     """n board poses T_rig_board around a rig, each seen by at least ``min_cameras`` cameras.

@@ -75,28 +75,59 @@ def test_noise_free_housing_pose_recovery(shape, rng):
 
 def test_table1_recovered_from_a_wrong_start(rng):
     """Table 1 of the Fukushima paper: rotation (0.78, -0.66, -1.20) deg, centre (0.61, 1.39, 35.08) mm,
-    0.3 px corner noise. The camera's position along the tube and its angle about the axis are not
-    observable through an infinite cylinder; they come from the design (here the truth), the other four
-    components from the images, starting 2-3 deg and 2-5 mm off."""
+    recovered from 0.3 px corner noise within the issue's tolerance, 0.05 deg per angle and 0.2 mm per
+    translation, starting 2-3 deg and 2-5 mm off. The camera's position along the tube and its angle about
+    the axis are not observable through an infinite cylinder; they come from the design (here the truth),
+    the other four components from the images.
+
+    The views: boards square to the camera that fill the image (simulate.housing_views), the design that
+    determines the angles best; 120 of them leave a standard deviation of about 0.011 deg on the worst
+    angle, so the tolerance is more than 3.5 standard deviations (profiling/results/calibration-table1.md
+    has the spread over seeds against the reported deviations)."""
     cam, air = fukushima()
     board = parse_board("chessboard:12x9:0.03")
-    poses = simulate.camera_views(cam, board, 30, rng, distance=(0.25, 0.8), max_angle_deg=22, tilt_deg=45)
+    poses = simulate.housing_views(cam, board, 120, rng)
     dets = simulate.observe_views(cam, board, poses, 0.3, rng)
     res = calibrate_housing(air, dets, board, with_pose(cam.housing, WRONG_START),
                             gauge_reference=cam.housing.T_housing_cam)
     assert res.gauge == ["rot_x", "trans_x"]
+    assert sum(d.ok for d in dets) == 120 and res.outlier.sum() == 0
     angle_err = np.abs(res.euler_deg - TABLE1_EULER_DEG)
     centre_err = np.abs(res.centre_mm - TABLE1_CENTRE_MM)
-    assert np.all(centre_err < 0.2), centre_err
-    # The angles are the weakly observable part: at 0.3 px noise 30 views of 108 corners leave a standard
-    # deviation of about 0.03-0.06 deg (stated in the report), the size of the Table 1 tolerance of
-    # 0.05 deg; meeting that tolerance reliably takes about four times the data (see
-    # profiling/results/calibration-table1.md). Here: within 3 standard deviations, and the deviations
-    # themselves of that size.
-    assert np.all(angle_err < 3 * res.std_euler_deg), (angle_err, res.std_euler_deg)
-    assert np.all(res.std_euler_deg < 0.08), res.std_euler_deg
+    assert np.all(angle_err < 0.05), (angle_err, res.std_euler_deg)
+    assert np.all(centre_err < 0.2), (centre_err, res.std_centre_mm)
+    # Met with margin, not by luck: each tolerance is at least 3.5 reported standard deviations.
+    assert np.all(3.5 * res.std_euler_deg < 0.05), res.std_euler_deg
+    assert np.all(3.5 * res.std_centre_mm < 0.2), res.std_centre_mm
     s = res.summary()
-    assert 0.2 < s["reprojection_error_px"]["rms"] < 0.6  # 0.42 for 0.3 px per axis
+    assert 0.35 < s["reprojection_error_px"]["rms"] < 0.5  # 0.42 for 0.3 px per axis
+
+
+def test_block_solver_matches_least_squares(rng):
+    """The reduced-camera-system Levenberg-Marquardt of RefractiveProblem reaches scipy's optimum."""
+    from scipy.optimize import least_squares
+
+    from pipeline.calibration.intrinsics import Observations
+    from pipeline.calibration.problem import RefractiveProblem, robust_cost, solve
+
+    cam, air = fukushima()
+    board = parse_board("chessboard:9x6:0.04")
+    poses = simulate.housing_views(cam, board, 6, rng)
+    dets = simulate.observe_views(cam, board, poses, 0.5, rng)
+    obs = Observations.from_detections(dets, board)
+    T0 = np.stack([se3.pose(se3.exp_so3(rng.normal(0, 0.01, 3)) @ T[:3, :3], T[:3, 3] + rng.normal(0, 0.003, 3))
+                   for T in poses])
+    start = dataclasses.replace(air, housing=with_pose(cam.housing, WRONG_START))
+    for residual, huber in (("backprojection", 2e-4), ("reprojection", 1.0)):
+        problem = RefractiveProblem(start, np.zeros(len(air.params), bool), (1, 2, 4, 5), T0, obs.view, obs.X,
+                                    obs.uv, residual)
+        sol = solve(problem, huber=huber)
+        ref = least_squares(problem.residuals, problem.x0, jac=lambda x: problem.jacobian(x).toarray(),
+                            loss="huber", f_scale=huber, x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12)
+        assert sol.converged
+        assert sol.cost <= ref.cost * (1 + 1e-7), (residual, sol.cost, ref.cost)
+        assert abs(robust_cost(sol.residuals, huber) - sol.cost) <= 1e-12 * sol.cost
+        np.testing.assert_allclose(sol.x[:4], ref.x[:4], atol=1e-6)
 
 
 def test_housing_spec_parsing():

@@ -6,7 +6,10 @@
    are the disocclusions.
 2. Inpaint the holes along the parallax direction: the great circle through the pixel's direction and the
    baseline from the panorama centre to the reference, taking the farther (background) of the first valid
-   distances found on either side.
+   distances found on either side. The march's path per pixel is planned once (``inpaint_path_plan``: a
+   cubic in the step where it follows the exact path within 0.1 px, with the box of panorama tiles it
+   reads), so that a frame's probe costs a few multiply-adds and a side with no distance in its tiles
+   (``tile_occupancy``) is not marched at all.
 3. Colours from every camera: the panorama point at its distance is projected through each camera's exact
    model; the colours are blended with plan weights that prefer cameras whose pixels move least with
    distance (the smallest parallax) and feather towards the edge of each lens's field of view.
@@ -114,33 +117,8 @@ def rasterise_reference(distance: wp.array2d(dtype=wp.float32), origin: wp.array
 
 
 @wp.func
-def _depth_at(depth: wp.array2d(dtype=wp.float32), d: wp.vec3):
-    """The depth buffer's distance at the panorama pixel nearest direction d, 0 where it holds none."""
-    height = depth.shape[0]
-    width = depth.shape[1]
-    p = dir_to_pixel(d, width, height)
-    col = int(wp.round(p[0])) % width
-    if col < 0:
-        col = col + width
-    row = wp.clamp(int(wp.round(p[1])), 0, height - 1)
-    v = depth[row, col]
-    if v < FAR_SENTINEL:
-        return v
-    return 0.0
-
-
-@wp.kernel(enable_backward=False)
-def inpaint_parallax(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
-                     axes: wp.array(dtype=wp.vec3), max_steps: int, out: wp.array2d(dtype=wp.float32)):
-    """Fill holes along the parallax direction of the reference facing the pixel; 0 where none found."""
-    y, x = wp.tid()
-    height = depth.shape[0]
-    width = depth.shape[1]
-    d0 = depth[y, x]
-    if d0 < FAR_SENTINEL:
-        out[y, x] = d0
-        return
-    g = pixel_to_dir(float(x), float(y), width, height)
+def _parallax_tangent(g: wp.vec3, baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.vec3)):
+    """Unit tangent at g of the parallax great circle of the reference facing g (zero vector if none)."""
     best = int(0)
     best_dot = float(-2.0)
     for r in range(baselines.shape[0]):
@@ -151,20 +129,297 @@ def inpaint_parallax(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dt
     b = baselines[best]
     t = b - wp.dot(b, g) * g
     if wp.length(t) < 1.0e-9:
-        out[y, x] = 0.0
-        return
-    t = wp.normalize(t)
-    step = 3.14159265 / float(height)  # about one panorama pixel of arc
+        return wp.vec3(0.0, 0.0, 0.0)
+    return wp.normalize(t)
+
+
+@wp.func
+def _path_pixel(g: wp.vec3, t: wp.vec3, k: float, width: int, height: int):
+    """Exact panorama pixel (col, row, not wrapped) of the parallax path k steps (one pixel of arc each) from g."""
+    step = 3.14159265 / float(height)
+    return dir_to_pixel(g + k * step * t, width, height)  # dir_to_pixel needs no unit vector
+
+
+@wp.func
+def _depth_at_pixel(depth: wp.array2d(dtype=wp.float32), p: wp.vec2):
+    """The depth buffer's distance at the panorama pixel nearest p (col wrapped, row clamped), 0 if none."""
+    height = depth.shape[0]
+    width = depth.shape[1]
+    col = int(wp.round(p[0])) % width
+    if col < 0:
+        col = col + width
+    row = wp.clamp(int(wp.round(p[1])), 0, height - 1)
+    v = depth[row, col]
+    if v < FAR_SENTINEL:
+        return v
+    return 0.0
+
+
+@wp.func
+def _march_exact(depth: wp.array2d(dtype=wp.float32), g: wp.vec3, t: wp.vec3, max_steps: int):
     found_pos = float(0.0)
     found_neg = float(0.0)
+    width = depth.shape[1]
+    height = depth.shape[0]
     for k in range(1, max_steps + 1):
         if found_pos > 0.0 and found_neg > 0.0:
             break
         if found_pos == 0.0:
-            found_pos = _depth_at(depth, wp.normalize(g + float(k) * step * t))
+            found_pos = _depth_at_pixel(depth, _path_pixel(g, t, float(k), width, height))
         if found_neg == 0.0:
-            found_neg = _depth_at(depth, wp.normalize(g - float(k) * step * t))
+            found_neg = _depth_at_pixel(depth, _path_pixel(g, t, -float(k), width, height))
+    return wp.max(found_pos, found_neg)
+
+
+@wp.kernel(enable_backward=False)
+def inpaint_parallax(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
+                     axes: wp.array(dtype=wp.vec3), max_steps: int, out: wp.array2d(dtype=wp.float32)):
+    """Fill holes along the parallax direction of the reference facing the pixel; 0 where none found.
+    The exact path, every probe through dir_to_pixel (the reference of ``inpaint_parallax_planned``)."""
+    y, x = wp.tid()
+    height = depth.shape[0]
+    width = depth.shape[1]
+    d0 = depth[y, x]
+    if d0 < FAR_SENTINEL:
+        out[y, x] = d0
+        return
+    g = pixel_to_dir(float(x), float(y), width, height)
+    t = _parallax_tangent(g, baselines, axes)
+    if wp.length(t) == 0.0:
+        out[y, x] = 0.0
+        return
+    out[y, x] = _march_exact(depth, g, t, max_steps)
+
+
+# Path plan of the inpainting: per pixel and side, the march's pixel offsets as a cubic in the step k
+# (interpolating the exact path at k = s/3, 2s/3, s for s = max_steps), checked against the exact path
+# at every PATH_CHECK_STRIDE-th step; pixels where it strays by more than PATH_MAX_ERROR_PX (paths
+# through the poles or across the seam within a few steps) march the exact path.
+PATH_MAX_ERROR_PX = wp.constant(0.1)
+PATH_CHECK_STRIDE = wp.constant(2)
+PATH_EXACT = wp.constant(wp.uint8(1))
+PATH_NONE = wp.constant(wp.uint8(2))
+TILE_BOX_MAX = wp.constant(64)  # largest box of occupancy tiles a side is tested on (else it is marched)
+
+
+@wp.func
+def _cubic_through(p1: wp.vec2, p2: wp.vec2, p3: wp.vec2, h: float, coord: int):
+    """Coefficients (c1, c2, c3) of coordinate ``coord`` of q(k) = c1 k + c2 k^2 + c3 k^3 with q(0) = 0 and
+    q(h) = p1, q(2h) = p2, q(3h) = p3 (offsets from the pixel itself)."""
+    # Divided differences on nodes 0, h, 2h, 3h (Newton form), expanded to the monomial basis.
+    d1 = p1 / h
+    d2 = (p2 - 2.0 * p1) / (2.0 * h * h)
+    d3 = (p3 - 3.0 * p2 + 3.0 * p1) / (6.0 * h * h * h)
+    # q(k) = d1 k + d2 k (k - h) + d3 k (k - h)(k - 2h)
+    return wp.vec3(d1[coord] - d2[coord] * h + d3[coord] * (2.0 * h * h), d2[coord] - d3[coord] * (3.0 * h), d3[coord])
+
+
+@wp.func
+def _cubic_at(cx: wp.vec3, cy: wp.vec3, k: float):
+    return wp.vec2(k * (cx[0] + k * (cx[1] + k * cx[2])), k * (cy[0] + k * (cy[1] + k * cy[2])))
+
+
+@wp.func
+def _unwrap(p: wp.vec2, ref: wp.vec2, width: int):
+    w = float(width)
+    return wp.vec2(p[0] - w * wp.round((p[0] - ref[0]) / w), p[1])
+
+
+@wp.func
+def _probe_cell(p: wp.vec2, width: int, height: int):
+    """The (col, row) panorama pixel a probe at p reads (as _depth_at_pixel)."""
+    col = int(wp.round(p[0])) % width
+    if col < 0:
+        col = col + width
+    return wp.vec2i(col, wp.clamp(int(wp.round(p[1])), 0, height - 1))
+
+
+@wp.func
+def _col_offset(col: int, x: int, width: int):
+    """col - x taken in [-width/2, width/2)."""
+    off = (col - x + width + width / 2) % width
+    return off - width / 2
+
+
+@wp.func
+def _tile_box(x: int, lo: wp.vec2i, hi: wp.vec2i, width: int, tile: int):
+    """The tiles (first col tile wrapped, col tiles, first row tile, row tiles) holding the pixels x + lo[0]
+    .. x + hi[0] (wrapping) by rows lo[1] .. hi[1]; zero tiles (never skip) when that is more than
+    TILE_BOX_MAX tiles or wraps around the panorama."""
+    tiles_x = width / tile
+    if hi[0] - lo[0] >= width / 2:
+        return wp.vec4us(wp.uint16(0), wp.uint16(0), wp.uint16(0), wp.uint16(0))
+    c0 = x + lo[0]
+    c1 = x + hi[0]
+    t0 = (c0 + width) / tile - tiles_x  # floor division for c0 >= -width
+    t1 = (c1 + width) / tile - tiles_x
+    r0 = lo[1] / tile
+    r1 = hi[1] / tile
+    nx = t1 - t0 + 1
+    ny = r1 - r0 + 1
+    if nx * ny > TILE_BOX_MAX:
+        return wp.vec4us(wp.uint16(0), wp.uint16(0), wp.uint16(0), wp.uint16(0))
+    return wp.vec4us(wp.uint16((t0 + tiles_x) % tiles_x), wp.uint16(nx), wp.uint16(r0), wp.uint16(ny))
+
+
+@wp.func
+def _march_box(g: wp.vec3, t: wp.vec3, cx: wp.vec3, cy: wp.vec3, exact: bool, sgn: float, x: int, y: int,
+               max_steps: int, width: int, height: int, tile: int):
+    """The occupancy-tile box of every pixel one side of the march reads (cubic or exact path)."""
+    p0 = wp.vec2(float(x), float(y))
+    lo = wp.vec2i(1073741824, 1073741824)
+    hi = wp.vec2i(-1073741824, -1073741824)
+    for k in range(1, max_steps + 1):
+        p = p0 + _cubic_at(cx, cy, float(k))  # each side's cubic runs in k > 0
+        if exact:
+            p = _path_pixel(g, t, sgn * float(k), width, height)
+        c = _probe_cell(p, width, height)
+        off = _col_offset(c[0], x, width)
+        lo = wp.vec2i(wp.min(lo[0], off), wp.min(lo[1], c[1]))
+        hi = wp.vec2i(wp.max(hi[0], off), wp.max(hi[1], c[1]))
+    return _tile_box(x, lo, hi, width, tile)
+
+
+@wp.kernel(enable_backward=False)
+def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.vec3), max_steps: int,
+                      tile: int, coeffs: wp.array3d(dtype=wp.vec3), boxes: wp.array3d(dtype=wp.vec4us),
+                      mode: wp.array2d(dtype=wp.uint8)):
+    """Per panorama pixel: the cubic path of each side (coeffs[2 side + coordinate], side 0 the + side,
+    coordinate 0 the column), the mode (0: cubic paths, PATH_EXACT: march the exact path, PATH_NONE: no
+    parallax direction), and per side the box of occupancy tiles (``tile`` pixels a side) that holds
+    every pixel the march of that mode reads (boxes[side]; see _tile_box)."""
+    y, x = wp.tid()
+    height = mode.shape[0]
+    width = mode.shape[1]
+    g = pixel_to_dir(float(x), float(y), width, height)
+    t = _parallax_tangent(g, baselines, axes)
+    if wp.length(t) == 0.0:
+        mode[y, x] = PATH_NONE
+        return
+    p0 = wp.vec2(float(x), float(y))
+    h = float(max_steps) / 3.0
+    worst = float(0.0)
+    for side in range(2):
+        sgn = 1.0 - 2.0 * float(side)
+        p1 = _unwrap(_path_pixel(g, t, sgn * h, width, height), p0, width) - p0
+        p2 = _unwrap(_path_pixel(g, t, sgn * 2.0 * h, width, height), p0, width) - p0
+        p3 = _unwrap(_path_pixel(g, t, sgn * 3.0 * h, width, height), p0, width) - p0
+        cx = _cubic_through(p1, p2, p3, h, 0)
+        cy = _cubic_through(p1, p2, p3, h, 1)
+        coeffs[2 * side, y, x] = cx
+        coeffs[2 * side + 1, y, x] = cy
+        prev = wp.vec2(p0[0], p0[1])
+        for k in range(1, max_steps + 1):
+            exact = _unwrap(_path_pixel(g, t, sgn * float(k), width, height), prev, width)
+            prev = exact
+            if k % PATH_CHECK_STRIDE == 0 or k == 1:
+                worst = wp.max(worst, wp.length(exact - p0 - _cubic_at(cx, cy, float(k))))
+    use_exact = worst > PATH_MAX_ERROR_PX or wp.isnan(worst)
+    if use_exact:
+        mode[y, x] = PATH_EXACT
+    else:
+        mode[y, x] = wp.uint8(0)
+    for side in range(2):
+        sgn = 1.0 - 2.0 * float(side)
+        boxes[side, y, x] = _march_box(g, t, coeffs[2 * side, y, x], coeffs[2 * side + 1, y, x], use_exact, sgn,
+                                       x, y, max_steps, width, height, tile)
+
+
+@wp.kernel(enable_backward=False)
+def tile_occupancy(depth: wp.array2d(dtype=wp.float32), tile: int, occupied: wp.array2d(dtype=wp.uint8)):
+    """occupied[ty, tx] = 1 where a tile of the depth buffer holds a distance, else 0."""
+    ty, tx = wp.tid()
+    height = depth.shape[0]
+    y1 = wp.min((ty + 1) * tile, height)
+    any_found = int(0)
+    for yy in range(ty * tile, y1):
+        for xx in range(tx * tile, (tx + 1) * tile):
+            if depth[yy, xx] < FAR_SENTINEL:
+                any_found = 1
+                break
+        if any_found == 1:
+            break
+    occupied[ty, tx] = wp.uint8(any_found)
+
+
+@wp.func
+def _box_occupied(occupied: wp.array2d(dtype=wp.uint8), box: wp.vec4us):
+    """Whether any tile of the box holds a distance (True for the empty box: never skip)."""
+    nx = int(box[1])
+    if nx == 0:
+        return True
+    tiles_x = occupied.shape[1]
+    tx0 = int(box[0])
+    ty0 = int(box[2])
+    ty1 = wp.min(ty0 + int(box[3]), occupied.shape[0])
+    for ty in range(ty0, ty1):
+        for i in range(nx):
+            if occupied[ty, (tx0 + i) % tiles_x] != wp.uint8(0):
+                return True
+    return False
+
+
+@wp.kernel(enable_backward=False)
+def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
+                             axes: wp.array(dtype=wp.vec3), max_steps: int, coeffs: wp.array3d(dtype=wp.vec3),
+                             boxes: wp.array3d(dtype=wp.vec4us), mode: wp.array2d(dtype=wp.uint8),
+                             occupied: wp.array2d(dtype=wp.uint8), out: wp.array2d(dtype=wp.float32)):
+    """``inpaint_parallax`` with the path plan (``inpaint_path_plan``): the probes of a cubic path cost a
+    few multiply-adds, and a side whose tiles hold no distance (``tile_occupancy``) is not marched."""
+    y, x = wp.tid()
+    d0 = depth[y, x]
+    if d0 < FAR_SENTINEL:
+        out[y, x] = d0
+        return
+    m = mode[y, x]
+    if m == PATH_NONE:
+        out[y, x] = 0.0
+        return
+    todo_pos = bool(_box_occupied(occupied, boxes[0, y, x]))
+    todo_neg = bool(_box_occupied(occupied, boxes[1, y, x]))
+    if not todo_pos and not todo_neg:
+        out[y, x] = 0.0
+        return
+    height = depth.shape[0]
+    width = depth.shape[1]
+    g = wp.vec3(0.0, 0.0, 0.0)
+    t = wp.vec3(0.0, 0.0, 0.0)
+    if m == PATH_EXACT:
+        g = pixel_to_dir(float(x), float(y), width, height)
+        t = _parallax_tangent(g, baselines, axes)
+    p0 = wp.vec2(float(x), float(y))
+    cpx = coeffs[0, y, x]
+    cpy = coeffs[1, y, x]
+    cnx = coeffs[2, y, x]
+    cny = coeffs[3, y, x]
+    found_pos = float(0.0)
+    found_neg = float(0.0)
+    for k in range(1, max_steps + 1):
+        if not todo_pos and not todo_neg:
+            break
+        if todo_pos:
+            p = p0 + _cubic_at(cpx, cpy, float(k))
+            if m == PATH_EXACT:
+                p = _path_pixel(g, t, float(k), width, height)
+            found_pos = _depth_at_pixel(depth, p)
+            if found_pos > 0.0:
+                todo_pos = False
+        if todo_neg:
+            p = p0 + _cubic_at(cnx, cny, float(k))
+            if m == PATH_EXACT:
+                p = _path_pixel(g, t, -float(k), width, height)
+            found_neg = _depth_at_pixel(depth, p)
+            if found_neg > 0.0:
+                todo_neg = False
     out[y, x] = wp.max(found_pos, found_neg)
+
+
+def occupancy_tile(width: int) -> int:
+    """The occupancy tile size for a panorama width: the largest of 16, 8, 4, 2, 1 that divides it."""
+    for t in (16, 8, 4, 2, 1):
+        if width % t == 0:
+            return t
+    return 1
 
 
 def _make_blend_kernels(lens: str, shape: str) -> dict:

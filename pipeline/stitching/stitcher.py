@@ -154,6 +154,18 @@ class Stitcher:
         axes = np.array([T[r][:3, 2] for r in cfg.references])
         self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
         self.axes = wp.array(axes.astype(np.float32), dtype=wp.vec3, device=dev)
+        # The inpainting's march, per panorama pixel: its path as cubics in the step (or the exact path
+        # where they stray), so that a frame's probes cost a few multiply-adds each.
+        # Each frame first marks the panorama tiles that hold a distance; a side of the march whose box of
+        # tiles holds none is not marched.
+        self.tile = stitch.occupancy_tile(W)
+        self.inpaint_coeffs = wp.empty((4, H, W), dtype=wp.vec3, device=dev)
+        self.inpaint_boxes = wp.empty((2, H, W), dtype=wp.vec4us, device=dev)
+        self.inpaint_mode = wp.empty((H, W), dtype=wp.uint8, device=dev)
+        self.occupied = wp.empty(((H + self.tile - 1) // self.tile, W // self.tile), dtype=wp.uint8, device=dev)
+        wp.launch(stitch.inpaint_path_plan, dim=(H, W), device=dev,
+                  inputs=[self.baselines, self.axes, cfg.inpaint_steps, self.tile],
+                  outputs=[self.inpaint_coeffs, self.inpaint_boxes, self.inpaint_mode])
         self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)
@@ -339,8 +351,11 @@ class Stitcher:
                 wp.launch(stitch.rasterise_reference, dim=(M, M), device=dev,
                           inputs=[ref["distance"], ref["origin"], ref["direction"], _mat33(T[:3, :3]), _vec3(T[:3, 3]),
                                   centre, cfg.max_depth_ratio, cfg.max_quad_span_px], outputs=[self.depth_buffer])
-            wp.launch(stitch.inpaint_parallax, dim=(H, W), device=dev,
-                      inputs=[self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps], outputs=[self.pano_distance])
+            wp.launch(stitch.tile_occupancy, dim=self.occupied.shape, device=dev,
+                      inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
+            wp.launch(stitch.inpaint_parallax_planned, dim=(H, W), device=dev,
+                      inputs=[self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps, self.inpaint_coeffs,
+                              self.inpaint_boxes, self.inpaint_mode, self.occupied], outputs=[self.pano_distance])
 
         def blend():
             if self.blend_table is not None:

@@ -78,3 +78,60 @@ def upsample_mix(fine, fine_guide, coarse, coarse_guide, sigma_i, sigma_s):
             lam = np.exp(-(d @ d) / (2 * sigma_s**2))
             out[..., y, x] = (1 - lam) * fine[..., y, x] + lam * up
     return out
+
+
+def pano_directions(col, row, width, height):
+    """(N, 3) unit directions of panorama pixels (col, row) (centres at integers)."""
+    phi = 2.0 * np.pi * (np.asarray(col, float) + 0.5) / width - np.pi
+    theta = 0.5 * np.pi - np.pi * (np.asarray(row, float) + 0.5) / height
+    return np.stack([np.cos(theta) * np.sin(phi), -np.sin(theta), np.cos(theta) * np.cos(phi)], -1)
+
+
+def pano_pixels(d, width, height):
+    """(N, 2) panorama (col, row) of directions d (N, 3), not wrapped."""
+    phi = np.arctan2(d[..., 0], d[..., 2])
+    theta = np.arctan2(-d[..., 1], np.hypot(d[..., 0], d[..., 2]))
+    return np.stack([(phi + np.pi) / (2.0 * np.pi) * width - 0.5, (0.5 * np.pi - theta) / np.pi * height - 0.5], -1)
+
+
+def parallax_tangents(g, baselines, axes):
+    """(N, 3) unit tangents at g of the parallax great circle of the reference facing g (zero if none)."""
+    best = np.argmax(g @ np.asarray(axes, float).T, axis=1)
+    b = np.asarray(baselines, float)[best]
+    t = b - np.sum(b * g, axis=1, keepdims=True) * g
+    n = np.linalg.norm(t, axis=1, keepdims=True)
+    return np.where(n < 1e-9, 0.0, t / np.where(n == 0, 1.0, n))
+
+
+def march_pixels(g, t, k, width, height):
+    """(N, 2) the parallax path's panorama pixel k steps (one pixel of arc, pi / height) from g."""
+    return pano_pixels(g + (np.asarray(k, float) * np.pi / height)[..., None] * t, width, height)
+
+
+def inpaint_parallax(depth, baselines, axes, max_steps, far=3.0e38):
+    """Holes of depth (entries >= far, or NaN) filled with the farther of the first distances found along
+    the parallax path on either side within max_steps; 0 where none is found."""
+    height, width = depth.shape
+    out = np.where(depth < far, depth, 0.0).astype(np.float64)
+    rows, cols = np.nonzero(~(depth < far))
+    g = pano_directions(cols, rows, width, height)
+    t = parallax_tangents(g, baselines, axes)
+    has = np.linalg.norm(t, axis=1) > 0
+    found = np.zeros((2, len(rows)))
+    for k in range(1, max_steps + 1):
+        for side, sgn in enumerate((1.0, -1.0)):
+            todo = has & (found[side] == 0.0)
+            if not todo.any():
+                continue
+            p = march_pixels(g[todo], t[todo], np.full(todo.sum(), sgn * k), width, height)
+            c = np.mod(round_half_away(p[:, 0]), width)
+            r = np.clip(round_half_away(p[:, 1]), 0, height - 1)
+            v = depth[r, c].astype(np.float64)
+            found[side, np.nonzero(todo)[0]] = np.where(v < far, v, 0.0)
+    out[rows, cols] = np.maximum(found[0], found[1])
+    return out
+
+
+def round_half_away(x):
+    """Nearest integer, halves away from zero (C's round, as wp.round)."""
+    return (np.sign(x) * np.floor(np.abs(x) + 0.5)).astype(int)

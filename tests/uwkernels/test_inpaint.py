@@ -1,0 +1,169 @@
+"""The parallax inpainting of the stitcher against a float64 NumPy reference: the exact march, the path
+plan (cubics in the step where they follow the exact path within PATH_MAX_ERROR_PX) and the planned
+march, over the whole sphere (poles and the longitude seam included), with NaN and empty buffers."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from tests.reference import stitch_ref
+from uwkernels import stitch
+
+H, W, STEPS = 160, 320, 12  # 13.5 deg of arc, as the 11 deg of 64 steps at 2048x1024
+
+
+def _rig(rng):
+    """Two references back to back with random baselines (a few centimetres), as the uwa360 rig's."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    baselines = np.stack([rng.normal(0, 0.05, 3), rng.normal(0, 0.05, 3)])
+    return baselines.astype(np.float32), np.stack([axis, -axis]).astype(np.float32)
+
+
+def _depth(rng, fill=0.3, block=8):
+    """A depth buffer of random blocks of distances in a sea of holes (FAR_SENTINEL)."""
+    d = np.full((H, W), 3.0e38, np.float32)
+    m = np.kron(rng.random((H // block, W // block)) < fill, np.ones((block, block), bool))
+    d[m] = rng.uniform(0.6, 8.0, m.sum())
+    return d
+
+
+TILE = stitch.occupancy_tile(W)
+
+
+def _plan(baselines, axes, device):
+    """(coeffs, boxes, mode) of inpaint_path_plan."""
+    coeffs = wp.empty((4, H, W), dtype=wp.vec3, device=device)
+    boxes = wp.empty((2, H, W), dtype=wp.vec4us, device=device)
+    mode = wp.empty((H, W), dtype=wp.uint8, device=device)
+    wp.launch(stitch.inpaint_path_plan, dim=(H, W), device=device,
+              inputs=[wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device),
+                      STEPS, TILE], outputs=[coeffs, boxes, mode])
+    return coeffs, boxes, mode
+
+
+def _occupancy(dep, device):
+    occ = wp.empty(((H + TILE - 1) // TILE, W // TILE), dtype=wp.uint8, device=device)
+    wp.launch(stitch.tile_occupancy, dim=occ.shape, device=device, inputs=[dep, TILE], outputs=[occ])
+    return occ
+
+
+def _inpaint(kernel, depth_np, baselines, axes, device, plan=None):
+    dep = wp.array(depth_np, dtype=wp.float32, device=device)
+    out = wp.empty((H, W), dtype=wp.float32, device=device)
+    inputs = [dep, wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device), STEPS]
+    if plan is not None:
+        inputs += [*plan, _occupancy(dep, device)]
+    wp.launch(kernel, dim=(H, W), device=device, inputs=inputs, outputs=[out])
+    return out.numpy()
+
+
+def test_exact_march_matches_reference(device, rng):
+    baselines, axes = _rig(rng)
+    dep = _depth(rng)
+    got = _inpaint(stitch.inpaint_parallax, dep, baselines, axes, device)
+    ref = stitch_ref.inpaint_parallax(dep, baselines, axes, STEPS)
+    filled = (dep >= 3.0e38) & (ref > 0)
+    assert filled.mean() > 0.2  # the test has holes to fill
+    assert np.array_equal(got[dep < 3.0e38], dep[dep < 3.0e38])
+    # float32 against float64 probes: the same pixel except where a probe lies within rounding of a pixel edge
+    assert np.mean(got == ref) > 0.995, np.mean(got == ref)
+
+
+def test_path_plan_follows_the_exact_path(device, rng):
+    """Where the plan uses cubics (mode 0) they stay within PATH_MAX_ERROR_PX of the float64 path at every
+    step; they are used on most of the sphere, and the exact march where the path bends (near the poles)."""
+    baselines, axes = _rig(rng)
+    coeffs, _, mode = _plan(baselines, axes, device)
+    c, m = coeffs.numpy().astype(np.float64), mode.numpy()
+    assert set(np.unique(m)) <= {0, 1, 2}
+    lat = np.degrees(np.pi / 2 - np.pi * (np.arange(H) + 0.5) / H)
+    assert np.all(m[np.abs(lat) < 30] == 0)
+    assert 0.6 < np.mean(m == 0) < 1.0
+    rows, cols = np.nonzero(m == 0)
+    pick = rng.choice(len(rows), 400, replace=False)
+    rows, cols = rows[pick], cols[pick]
+    g = stitch_ref.pano_directions(cols, rows, W, H)
+    t = stitch_ref.parallax_tangents(g, baselines, axes)
+    p0 = np.stack([cols, rows], -1).astype(float)
+    worst = 0.0
+    for side, sgn in enumerate((1.0, -1.0)):
+        cx, cy = c[2 * side, rows, cols], c[2 * side + 1, rows, cols]
+        prev = p0
+        for k in range(1, STEPS + 1):
+            exact = stitch_ref.march_pixels(g, t, np.full(len(rows), sgn * k), W, H)
+            exact[:, 0] -= W * np.round((exact[:, 0] - prev[:, 0]) / W)  # continuous across the seam
+            prev = exact
+            cubic = p0 + np.stack([k * (cx[:, 0] + k * (cx[:, 1] + k * cx[:, 2])),
+                                   k * (cy[:, 0] + k * (cy[:, 1] + k * cy[:, 2]))], -1)
+            worst = max(worst, float(np.abs(cubic - exact).max()))
+    assert worst < float(stitch.PATH_MAX_ERROR_PX) + 0.02, worst
+
+
+def test_planned_march_matches_reference(device, rng):
+    baselines, axes = _rig(rng)
+    plan = _plan(baselines, axes, device)
+    for fill in (0.3, 0.05):
+        dep = _depth(rng, fill)
+        got = _inpaint(stitch.inpaint_parallax_planned, dep, baselines, axes, device, plan)
+        exact = _inpaint(stitch.inpaint_parallax, dep, baselines, axes, device)
+        ref = stitch_ref.inpaint_parallax(dep, baselines, axes, STEPS)
+        assert np.array_equal(got[dep < 3.0e38], dep[dep < 3.0e38])
+        assert np.mean(got == ref) > 0.99, np.mean(got == ref)
+        assert np.mean(got == exact) > 0.99
+        # where a probe lands on a neighbouring pixel the fill is still a distance found nearby, or none
+        assert np.all((got == 0) | np.isin(got, dep[dep < 3.0e38]))
+        assert abs(np.mean(got > 0) - np.mean(ref > 0)) < 0.005
+
+
+def test_inpainting_without_distances_and_with_nan(device, rng):
+    baselines, axes = _rig(rng)
+    plan = _plan(baselines, axes, device)
+    empty = np.full((H, W), 3.0e38, np.float32)
+    for kernel, extra in ((stitch.inpaint_parallax, None), (stitch.inpaint_parallax_planned, plan)):
+        assert np.all(_inpaint(kernel, empty, baselines, axes, device, extra) == 0.0)
+        dep = _depth(rng)
+        dep[rng.random((H, W)) < 0.05] = np.nan  # NaN distances count as holes, never spread
+        got = _inpaint(kernel, dep, baselines, axes, device, extra)
+        assert np.all(np.isfinite(got))
+        ref = stitch_ref.inpaint_parallax(np.where(np.isnan(dep), 3.0e38, dep), baselines, axes, STEPS)
+        assert np.mean(got == ref) > 0.99
+
+
+def test_tile_occupancy_and_march_boxes(device, rng):
+    """Occupancy marks exactly the tiles that hold a distance (NaN is none); every pixel a side's march
+    reads lies in that side's box of tiles (so a side whose tiles are empty can be skipped exactly)."""
+    dep = _depth(rng, 0.2, block=4)
+    dep[rng.random((H, W)) < 0.05] = np.nan
+    occ = _occupancy(wp.array(dep, dtype=wp.float32, device=device), device).numpy()
+    filled = dep < 3.0e38
+    want = filled.reshape(H // TILE, TILE, W // TILE, TILE).any(axis=(1, 3))
+    assert np.array_equal(occ.astype(bool), want) and 0 < want.mean() < 1
+    baselines, axes = _rig(rng)
+    coeffs, boxes, mode = _plan(baselines, axes, device)
+    c, b, m = coeffs.numpy().astype(np.float64), boxes.numpy().astype(int), mode.numpy()
+    rows, cols = np.nonzero(m != 2)
+    pick = rng.choice(len(rows), 500, replace=False)
+    rows, cols = rows[pick], cols[pick]
+    g = stitch_ref.pano_directions(cols, rows, W, H)
+    t = stitch_ref.parallax_tangents(g, baselines, axes)
+    p0 = np.stack([cols, rows], -1).astype(float)
+    boxed = 0
+    for side, sgn in enumerate((1.0, -1.0)):
+        box = b[side, rows, cols]
+        has = box[:, 1] > 0
+        boxed += has.sum()
+        cx, cy = c[2 * side, rows, cols], c[2 * side + 1, rows, cols]
+        for k in range(1, STEPS + 1):
+            cubic = p0 + np.stack([k * (cx[:, 0] + k * (cx[:, 1] + k * cx[:, 2])),
+                                   k * (cy[:, 0] + k * (cy[:, 1] + k * cy[:, 2]))], -1)
+            exact = stitch_ref.march_pixels(g, t, np.full(len(rows), sgn * k), W, H)
+            p = np.where((m[rows, cols] == 1)[:, None], exact, cubic)
+            col = np.mod(stitch_ref.round_half_away(p[:, 0]), W)
+            row = np.clip(stitch_ref.round_half_away(p[:, 1]), 0, H - 1)
+            tx, ty = col // TILE, row // TILE
+            inside_x = np.mod(tx - box[:, 0], W // TILE) < box[:, 1]
+            inside_y = (ty >= box[:, 2]) & (ty < box[:, 2] + box[:, 3])
+            ok = (inside_x & inside_y) | ~has
+            assert np.mean(ok) > 0.995, (side, k, np.mean(ok))
+    assert boxed > 0.8 * 2 * len(rows)  # most sides have a box to test

@@ -62,7 +62,8 @@ def textured_frames(rig, seed: int = 0) -> np.ndarray:
     return np.stack(out)
 
 
-def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3, cost_precision: str = "single"):
+def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3, cost_precision: str = "single",
+        row_bands: int | None = None):
     from pipeline.stitching import StitchConfig, Stitcher
 
     setting = SETTINGS[setting_name]
@@ -71,7 +72,7 @@ def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3, cost
                        pano_width=setting["pano"][0], pano_height=setting["pano"][1],
                        cost_precision=cost_precision)
     timer = StageTimer(device, warmup=warmup, repeats=repeats)
-    stitcher = Stitcher(rig, cfg, device)
+    stitcher = Stitcher(rig, cfg, device, row_bands=row_bands)
     import time
 
     t0 = time.perf_counter()
@@ -96,7 +97,7 @@ def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3, cost
         timer.time(name, fn)
     info = dict(setting=setting_name, inputs=f"{len(rig.cameras)}x{rig.cameras[0].width}x{rig.cameras[0].height}",
                 matching=cfg.matching_size, candidates=cfg.candidates, pano=f"{cfg.pano_width}x{cfg.pano_height}",
-                cost_precision=cfg.cost_precision, plan_build_s=round(plan_s, 3),
+                cost_precision=cfg.cost_precision, row_bands=stitcher.row_bands, plan_build_s=round(plan_s, 3),
                 frame_total_ms=total.results()[0]["median_ms"],
                 frame_total_p90_ms=total.results()[0]["p90_ms"], frame_graph_ms=total.results()[1]["median_ms"],
                 frame_graph_p90_ms=total.results()[1]["p90_ms"])
@@ -110,10 +111,13 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--cost-precision", choices=("half", "single"), default="single",
                     help="storage of the cost volume (StitchConfig.cost_precision)")
+    ap.add_argument("--row-bands", type=int, default=None,
+                    help="CPU threads for the banded per-frame kernels (default: the CPU count)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     setting = args.setting or ("published" if wp.get_device(args.device).is_cuda else "cpu")
-    timer, info = run(args.device, setting, args.repeats, cost_precision=args.cost_precision)
+    timer, info = run(args.device, setting, args.repeats, cost_precision=args.cost_precision,
+                      row_bands=args.row_bands)
     print(timer.table())
     print(json.dumps(info))
     kind = "cpu" if args.device == "cpu" else wp.get_device(args.device).name.replace(" ", "-").lower()

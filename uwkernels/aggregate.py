@@ -18,6 +18,8 @@ from typing import Any
 
 import warp as wp
 
+from .bands import launch_rows
+
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
 SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
 
@@ -62,11 +64,12 @@ def downsample_guide(fine: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float, coa
 
 @wp.kernel(enable_backward=False)
 def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
-                    coarse: wp.array3d(dtype=Any)):
+                    row0: int, coarse: wp.array3d(dtype=Any)):
     """eq. 19 on every cost slice: (N, h, w) -> (N, ceil(h/2), ceil(w/2)). One thread per coarse cell
     computes the nine weights once and applies them to all N slices. Cost arrays are float32 or float16
-    (accumulation in float32 either way)."""
+    (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``)."""
     y, x = wp.tid()
+    y = y + row0
     n = fine.shape[0]
     hf = fine.shape[1]
     wf = fine.shape[2]
@@ -143,10 +146,12 @@ def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), i: in
 @wp.kernel(enable_backward=False)
 def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.vec3),
                  coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3),
-                 inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=Any)):
+                 inv_two_sigma_i2: float, inv_two_sigma_s2: float, row0: int, out: wp.array3d(dtype=Any)):
     """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
-    One thread per fine cell: the four guidance weights and the scale weight once, then all N slices."""
+    One thread per fine cell: the four guidance weights and the scale weight once, then all N slices.
+    row0: the first row of the launch."""
     y, x = wp.tid()
+    y = y + row0
     cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
     for i in range(fine.shape[0]):
         out[i, y, x] = out.dtype(mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up))
@@ -159,12 +164,14 @@ class Pyramid:
     compute. ``run(cost, guide)`` returns the aggregated (N, M, M) volume (an internal buffer);
     ``run_to_level1`` stops before the last (full-resolution) upsampling, for callers that fuse it with
     what consumes the volume (``uwkernels.depth.aggregate_and_select``: no full-resolution aggregated
-    volume is ever written). ``dtype`` is the storage of the coarse levels (float32 or float16).
+    volume is ever written). ``dtype`` is the storage of the coarse levels (float32 or float16);
+    ``row_bands`` CPU threads run the cost kernels (``bands.launch_rows``; one launch on CUDA).
     """
 
     def __init__(self, n: int, height: int, width: int, device, sigma_i: float = SIGMA_I, sigma_s: float = SIGMA_S,
-                 min_size: int = 4, dtype=wp.float32):
+                 min_size: int = 4, dtype=wp.float32, row_bands: int = 1):
         self.device = device
+        self.row_bands = row_bands
         self.dtype = dtype
         self.inv_i = 1.0 / (2.0 * sigma_i * sigma_i)
         self.inv_s = 1.0 / (2.0 * sigma_s * sigma_s)
@@ -190,13 +197,13 @@ class Pyramid:
         for l in range(1, len(self.shapes)):
             wp.launch(downsample_guide, dim=self.shapes[l], inputs=[self.guides[l - 1], self.inv_i],
                       outputs=[self.guides[l]], device=self.device)
-            wp.launch(downsample_cost, dim=self.shapes[l],
-                      inputs=[self.costs[l - 1], self.guides[l - 1], self.inv_i], outputs=[self.costs[l]], device=self.device)
+            launch_rows(downsample_cost, self.shapes[l], [self.costs[l - 1], self.guides[l - 1], self.inv_i],
+                        [self.costs[l]], self.device, self.row_bands)
         upper = self.costs[-1]
         for l in range(len(self.shapes) - 2, 0, -1):
-            wp.launch(upsample_mix, dim=self.shapes[l],
-                      inputs=[self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s],
-                      outputs=[self.mixed[l]], device=self.device)
+            launch_rows(upsample_mix, self.shapes[l],
+                        [self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s],
+                        [self.mixed[l]], self.device, self.row_bands)
             upper = self.mixed[l]
         return upper
 
@@ -206,7 +213,6 @@ class Pyramid:
         upper = self.run_to_level1(cost, guide)
         if self.mixed[0] is None:
             self.mixed[0] = wp.empty(cost.shape, dtype=cost.dtype, device=self.device)
-        wp.launch(upsample_mix, dim=self.shapes[0],
-                  inputs=[cost, guide, upper, self.guides[1], self.inv_i, self.inv_s],
-                  outputs=[self.mixed[0]], device=self.device)
+        launch_rows(upsample_mix, self.shapes[0], [cost, guide, upper, self.guides[1], self.inv_i, self.inv_s],
+                    [self.mixed[0]], self.device, self.row_bands)
         return self.mixed[0]

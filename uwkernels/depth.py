@@ -10,6 +10,7 @@ from typing import Any
 import warp as wp
 
 from .aggregate import Pyramid, mixed_cost, upsample_stencil
+from .bands import launch_rows
 from .sweep import INVALID_COST
 
 
@@ -65,12 +66,13 @@ def winner_takes_all(cost: wp.array3d(dtype=Any), selected: wp.array2d(dtype=wp.
 def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.vec3),
                               coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3),
                               inv_two_sigma_i2: float, inv_two_sigma_s2: float, selected: wp.array2d(dtype=wp.int32),
-                              valid: wp.array2d(dtype=wp.uint8), inv_near: float, inv_far: float,
+                              valid: wp.array2d(dtype=wp.uint8), inv_near: float, inv_far: float, row0: int,
                               distance: wp.array2d(dtype=wp.float32)):
     """The last guided upsampling (``aggregate.upsample_mix``) and the winner-takes-all in one pass: each
     candidate's aggregated cost is formed in registers and only the winner and its two neighbours are
-    kept, with the same result as the two kernels in sequence."""
+    kept, with the same result as the two kernels in sequence. row0: the first row of the launch."""
     y, x = wp.tid()
+    y = y + row0
     n = fine.shape[0]
     if selected[y, x] < 0 or valid[y, x] == wp.uint8(0):
         distance[y, x] = 0.0
@@ -97,15 +99,15 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2
 
 
 def aggregate_and_select(pyramid: Pyramid, cost: wp.array, guide: wp.array, selected: wp.array, valid: wp.array,
-                         inv_near: float, inv_far: float, distance: wp.array) -> None:
+                         inv_near: float, inv_far: float, distance: wp.array, row_bands: int = 1) -> None:
     """Pyramid aggregation of ``cost`` (N, M, M) guided by ``guide`` and the winner-takes-all into
-    ``distance`` (M, M), the last upsampling fused with the selection."""
+    ``distance`` (M, M), the last upsampling fused with the selection (in ``row_bands`` CPU threads)."""
     dev = pyramid.device
     if pyramid.levels == 1:
         wp.launch(winner_takes_all, dim=distance.shape, device=dev,
                   inputs=[cost, selected, valid, inv_near, inv_far], outputs=[distance])
         return
     upper = pyramid.run_to_level1(cost, guide)
-    wp.launch(upsample_winner_takes_all, dim=distance.shape, device=dev,
-              inputs=[cost, guide, upper, pyramid.guides[1], pyramid.inv_i, pyramid.inv_s, selected, valid,
-                      inv_near, inv_far], outputs=[distance])
+    launch_rows(upsample_winner_takes_all, distance.shape,
+                [cost, guide, upper, pyramid.guides[1], pyramid.inv_i, pyramid.inv_s, selected, valid, inv_near,
+                 inv_far], [distance], dev, row_bands)

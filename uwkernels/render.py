@@ -64,12 +64,12 @@ x in [-s, cols*s] and y in [-s, rows*s] with the square (-1, -1) dark; outside t
 from __future__ import annotations
 
 import dataclasses
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warp as wp
 
 from . import housing as housing_mod
+from .bands import launch_rows
 from . import lens as lens_mod
 from .camera import KERNELS, KernelCamera, device_params, mask_ok
 from .equirect import pixel_to_dir
@@ -563,25 +563,6 @@ def _check_pose(T, what):
     return wp.mat33f(*T[:3, :3].reshape(-1)), wp.vec3f(*T[:3, 3])
 
 
-def _launch_bands(kernel, height, width, inputs_before, outputs, device, row_bands):
-    """Launch over rows in ``row_bands`` bands; on the CPU from threads (each CPU launch runs on one core
-    and releases the GIL), on CUDA as one launch."""
-    dev = wp.get_device(device)
-    bands = 1 if dev.is_cuda else max(1, min(int(row_bands), height))
-    if bands == 1:
-        wp.launch(kernel, dim=(height, width), inputs=[*inputs_before, 0], outputs=outputs, device=dev)
-        return
-    edges = np.linspace(0, height, bands + 1).round().astype(int)
-
-    def band(b):
-        r0, r1 = int(edges[b]), int(edges[b + 1])
-        if r1 > r0:
-            wp.launch(kernel, dim=(r1 - r0, width), inputs=[*inputs_before, r0], outputs=outputs, device=dev)
-
-    with ThreadPoolExecutor(max_workers=bands) as pool:
-        list(pool.map(band, range(bands)))
-
-
 def render_camera(cam: KernelCamera, T_world_cam, scene: SceneArrays, options: RenderOptions, *,
                   mask: wp.array | None = None, out: FrameBuffers | None = None, device="cpu",
                   row_bands: int = 1) -> FrameBuffers:
@@ -605,8 +586,8 @@ def render_camera(cam: KernelCamera, T_world_cam, scene: SceneArrays, options: R
     k, h = device_params(cam, "float32")
     kernel = CAMERA_KERNELS[(cam.lens, cam.housing)]
     inputs = [k, h, wp.float32(cam.cos_half_fov), mask_arr, use_mask, R, t, scene.device, options.device_struct()]
-    _launch_bands(kernel, cam.height, cam.width, inputs,
-                  [out.image, out.distance, out.point, out.material, out.valid, out.domain], device, row_bands)
+    launch_rows(kernel, (cam.height, cam.width), inputs,
+                [out.image, out.distance, out.point, out.material, out.valid, out.domain], device, row_bands)
     return out
 
 
@@ -624,8 +605,8 @@ def render_panorama(centre_world, R_world_pano, width: int, height: int, scene: 
     if tuple(out.image.shape) != (height, width):
         raise ValueError(f"panorama buffers must be ({height}, {width}), got {tuple(out.image.shape)}")
     inputs = [wp.vec3f(*c), wp.mat33f(*R.reshape(-1)), scene.device, options.device_struct(panorama=True)]
-    _launch_bands(render_panorama_kernel, height, width, inputs,
-                  [out.image, out.distance, out.point, out.material, out.valid], device, row_bands)
+    launch_rows(render_panorama_kernel, (height, width), inputs,
+                [out.image, out.distance, out.point, out.material, out.valid], device, row_bands)
     return out
 
 

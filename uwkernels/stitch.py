@@ -363,10 +363,12 @@ def _box_occupied(occupied: wp.array2d(dtype=wp.uint8), box: wp.vec4us):
 def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
                              axes: wp.array(dtype=wp.vec3), max_steps: int, coeffs: wp.array3d(dtype=wp.vec3),
                              boxes: wp.array3d(dtype=wp.vec4us), mode: wp.array2d(dtype=wp.uint8),
-                             occupied: wp.array2d(dtype=wp.uint8), out: wp.array2d(dtype=wp.float32)):
+                             occupied: wp.array2d(dtype=wp.uint8), row0: int, out: wp.array2d(dtype=wp.float32)):
     """``inpaint_parallax`` with the path plan (``inpaint_path_plan``): the probes of a cubic path cost a
-    few multiply-adds, and a side whose tiles hold no distance (``tile_occupancy``) is not marched."""
+    few multiply-adds, and a side whose tiles hold no distance (``tile_occupancy``) is not marched.
+    row0: the first row of the launch (``bands.launch_rows``)."""
     y, x = wp.tid()
+    y = y + row0
     d0 = depth[y, x]
     if d0 < FAR_SENTINEL:
         out[y, x] = d0
@@ -535,11 +537,13 @@ def _table_pixel(table: wp.array4d(dtype=wp.vec2), cam: int, y: int, x: int, t: 
 @wp.kernel(enable_backward=False)
 def accumulate_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
                             distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=wp.vec3),
-                            mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32),
+                            mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32), row0: int,
                             acc: wp.array2d(dtype=wp.vec4)):
     """All cameras' colours at the panorama point, pixels interpolated (Catmull-Rom in inverse distance)
-    from the plan's blend table; one thread per panorama pixel, no housing solve per frame."""
+    from the plan's blend table; one thread per panorama pixel, no housing solve per frame. row0: the
+    first row of the launch."""
     y, x = wp.tid()
+    y = y + row0
     d = distance[y, x]
     t = float(1.0)
     if d > 0.0:
@@ -587,10 +591,11 @@ def clear_accumulator(acc: wp.array2d(dtype=wp.vec4)):
 
 @wp.kernel(enable_backward=False)
 def finish_panorama(acc: wp.array2d(dtype=wp.vec4), distance: wp.array2d(dtype=wp.float32), centre: wp.vec3,
-                    rgb: wp.array3d(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3)):
+                    row0: int, rgb: wp.array3d(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3)):
     """Normalise the blended colours into an 8-bit RGB panorama; 3-D points in the rig frame (NaN-free:
-    invalid pixels get the centre and distance 0)."""
+    invalid pixels get the centre and distance 0). row0: the first row of the launch."""
     y, x = wp.tid()
+    y = y + row0
     a = acc[y, x]
     c = wp.vec3(0.0)
     if a[3] > 0.0:

@@ -210,10 +210,12 @@ def reference_colours(images: wp.array3d(dtype=wp.vec3), cam: int, grid_uv: wp.a
 @wp.kernel(enable_backward=False)
 def matching_cost(images: wp.array3d(dtype=wp.vec3), guide: wp.array2d(dtype=wp.vec3),
                   selected: wp.array2d(dtype=wp.int32), sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float,
-                  cost: wp.array3d(dtype=Any)):
+                  row0: int, cost: wp.array3d(dtype=Any)):
     """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale).
-    sweep_uv: the packed sweep grid (pack_pixel with 1 / inv_scale); cost float32 or float16."""
+    sweep_uv: the packed sweep grid (pack_pixel with 1 / inv_scale); cost float32 or float16; row0: the
+    first row of the launch (``bands.launch_rows``)."""
     i, y, x = wp.tid()
+    y = y + row0
     cam = selected[y, x]
     value = float(INVALID_COST)
     if cam >= 0:

@@ -12,7 +12,7 @@ import warp as wp
 
 from ..errors import CalibrationError, Uw360Error
 from ..geometry import kernel_camera, load_mask
-from uwkernels import aggregate, depth, sample, stitch, sweep
+from uwkernels import aggregate, bands, depth, sample, stitch, sweep
 from uwkernels.camera import device_params
 
 
@@ -96,10 +96,13 @@ def _vec3(t):
 class Stitcher:
     """Build once per rig (``build``), then call once per frame with (ncam, H, W, 3) uint8 BGR frames."""
 
-    def __init__(self, rig, config: StitchConfig | None = None, device: str = "cpu"):
+    def __init__(self, rig, config: StitchConfig | None = None, device: str = "cpu", row_bands: int | None = None):
+        """row_bands: CPU threads for the per-frame kernels that run in row bands (default: the CPU count;
+        ignored on CUDA)."""
         self.rig = rig
         self.config = config or StitchConfig()
         self.device = device
+        self.row_bands = bands.default_bands(device) if row_bands is None else max(1, int(row_bands))
         self.config.validate(len(rig.cameras))
         sizes = {(c.width, c.height) for c in rig.cameras}
         if len(sizes) != 1:
@@ -149,7 +152,8 @@ class Stitcher:
             ref["guide"] = wp.empty((M, M), dtype=wp.vec3, device=dev)
             ref["cost"] = wp.empty((n, M, M), dtype=cost_dtype, device=dev)
             ref["distance"] = wp.empty((M, M), dtype=wp.float32, device=dev)
-        self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size, cost_dtype)
+        self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size, cost_dtype,
+                                         self.row_bands)
         baselines = np.array([T[r][:3, 3] - self.centre for r in cfg.references])
         axes = np.array([T[r][:3, 2] for r in cfg.references])
         self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
@@ -323,6 +327,7 @@ class Stitcher:
         n = cfg.candidates
         H, W = cfg.pano_height, cfg.pano_width
         centre = _vec3(self.centre)
+        nb = self.row_bands
 
         def prepare():
             wp.launch(sample.prepare_images, dim=self.images.shape, device=dev,
@@ -333,16 +338,16 @@ class Stitcher:
             for ref in self.refs:
                 wp.launch(sweep.reference_colours, dim=(M, M), device=dev,
                           inputs=[self.images, ref["index"], ref["grid_uv"], ref["valid"]], outputs=[ref["guide"]])
-                wp.launch(sweep.matching_cost, dim=(n, M, M), device=dev,
-                          inputs=[self.images, ref["guide"], ref["selected"], ref["sweep_uv"], 1.0 / self.pack_scale],
-                          outputs=[ref["cost"]])
+                bands.launch_rows(sweep.matching_cost, (n, M, M),
+                                  [self.images, ref["guide"], ref["selected"], ref["sweep_uv"], 1.0 / self.pack_scale],
+                                  [ref["cost"]], dev, nb, row_axis=1)
 
         def aggregate_and_select():
             for ref in self.refs:
                 # The pyramid's buffers are shared by the references: each result is consumed by the
                 # winner-takes-all before the next reference runs.
                 depth.aggregate_and_select(self.pyramid, ref["cost"], ref["guide"], ref["selected"], ref["valid"],
-                                           self.inv_near, self.inv_far, ref["distance"])
+                                           self.inv_near, self.inv_far, ref["distance"], nb)
 
         def rasterise():
             wp.launch(stitch.clear_depth, dim=(H, W), device=dev, outputs=[self.depth_buffer])
@@ -353,17 +358,17 @@ class Stitcher:
                                   centre, cfg.max_depth_ratio, cfg.max_quad_span_px], outputs=[self.depth_buffer])
             wp.launch(stitch.tile_occupancy, dim=self.occupied.shape, device=dev,
                       inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
-            wp.launch(stitch.inpaint_parallax_planned, dim=(H, W), device=dev,
-                      inputs=[self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps, self.inpaint_coeffs,
-                              self.inpaint_boxes, self.inpaint_mode, self.occupied], outputs=[self.pano_distance])
+            bands.launch_rows(stitch.inpaint_parallax_planned, (H, W),
+                              [self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps, self.inpaint_coeffs,
+                               self.inpaint_boxes, self.inpaint_mode, self.occupied], [self.pano_distance], dev, nb)
 
         def blend():
             if self.blend_table is not None:
-                wp.launch(stitch.accumulate_colour_table, dim=(H, W), device=dev,
-                          inputs=[self.blend_table, self.inv_near, self.inv_far, self.pano_distance, self.images,
-                                  self.masks, self.weights], outputs=[self.acc])
-                wp.launch(stitch.finish_panorama, dim=(H, W), device=dev, inputs=[self.acc, self.pano_distance, centre],
-                          outputs=[self.rgb, self.points])
+                bands.launch_rows(stitch.accumulate_colour_table, (H, W),
+                                  [self.blend_table, self.inv_near, self.inv_far, self.pano_distance, self.images,
+                                   self.masks, self.weights], [self.acc], dev, nb)
+                bands.launch_rows(stitch.finish_panorama, (H, W), [self.acc, self.pano_distance, centre],
+                                  [self.rgb, self.points], dev, nb)
                 return
             wp.launch(stitch.clear_accumulator, dim=(H, W), device=dev, outputs=[self.acc])
             for c, cam in enumerate(self.rig.cameras):
@@ -374,8 +379,8 @@ class Stitcher:
                           inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]), _vec3(T_c_rig[:3, 3]),
                                   centre, cfg.max_dist, self.pano_distance, self.images, self.masks, self.weights],
                           outputs=[self.acc])
-            wp.launch(stitch.finish_panorama, dim=(H, W), device=dev, inputs=[self.acc, self.pano_distance, centre],
-                      outputs=[self.rgb, self.points])
+            bands.launch_rows(stitch.finish_panorama, (H, W), [self.acc, self.pano_distance, centre],
+                              [self.rgb, self.points], dev, nb)
 
         return [("prepare", prepare), ("match", match), ("aggregate_wta", aggregate_and_select),
                 ("rasterise_inpaint", rasterise), ("blend", blend)]

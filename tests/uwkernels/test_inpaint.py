@@ -7,7 +7,7 @@ import pytest
 import warp as wp
 
 from tests.reference import stitch_ref
-from uwkernels import stitch
+from uwkernels import bands, stitch
 
 H, W, STEPS = 160, 320, 12  # 13.5 deg of arc, as the 11 deg of 64 steps at 2048x1024
 
@@ -52,9 +52,10 @@ def _inpaint(kernel, depth_np, baselines, axes, device, plan=None):
     dep = wp.array(depth_np, dtype=wp.float32, device=device)
     out = wp.empty((H, W), dtype=wp.float32, device=device)
     inputs = [dep, wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device), STEPS]
-    if plan is not None:
-        inputs += [*plan, _occupancy(dep, device)]
-    wp.launch(kernel, dim=(H, W), device=device, inputs=inputs, outputs=[out])
+    if plan is None:
+        wp.launch(kernel, dim=(H, W), device=device, inputs=inputs, outputs=[out])
+    else:  # in three row bands, as the stitcher launches it on the CPU
+        bands.launch_rows(kernel, (H, W), [*inputs, *plan, _occupancy(dep, device)], [out], device, 3)
     return out.numpy()
 
 

@@ -5,7 +5,7 @@ import pytest
 import warp as wp
 
 from tests.reference import stitch_ref
-from uwkernels import aggregate, depth, equirect, sample, sweep
+from uwkernels import aggregate, bands, depth, equirect, sample, sweep
 
 
 def _stack(images):
@@ -54,15 +54,16 @@ def test_matching_cost_of_a_known_shift(device, rng):
     scale = sweep.pack_scale(w, h)
     packed = wp.array(sweep.pack_pixels(uv, scale), dtype=wp.uint32, device=device)
     cost = wp.zeros((n, h, w), dtype=wp.float32, device=device)
-    wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,
-              inputs=[images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
-                      wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale],
-              outputs=[cost])
+    # in three row bands (threads on the CPU, one launch on CUDA): the same cells as one launch
+    bands.launch_rows(sweep.matching_cost, (n, h, w),
+                      [images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
+                       wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale], [cost], device, 3,
+                      row_axis=1)
     c = cost.numpy()
     half = wp.zeros((n, h, w), dtype=wp.float16, device=device)
     wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,
               inputs=[images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
-                      wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale],
+                      wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale, 0],
               outputs=[half])
     np.testing.assert_allclose(half.numpy().astype(np.float32), c, rtol=1e-3, atol=1e-2)
     samp = np.stack([stitch_ref.bilinear(shifted[:, :w], uv[i, ..., 0], uv[i, ..., 1]) for i in range(n)])
@@ -118,9 +119,9 @@ def test_pyramid_downsample_matches_reference(device, rng):
     cost = rng.uniform(0, 50, size=(n, h, w))
     out = wp.zeros((n, (h + 1) // 2, (w + 1) // 2), dtype=wp.float32, device=device)
     inv = 1.0 / (2 * 10.0**2)
-    wp.launch(aggregate.downsample_cost, dim=out.shape[1:], device=device,
-              inputs=[wp.array(cost.astype(np.float32), device=device), wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device), inv],
-              outputs=[out])
+    bands.launch_rows(aggregate.downsample_cost, out.shape[1:],
+                      [wp.array(cost.astype(np.float32), device=device),
+                       wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device), inv], [out], device, 2)
     np.testing.assert_allclose(out.numpy(), stitch_ref.downsample(cost, guide, 10.0), rtol=1e-4, atol=1e-4)
     g = wp.zeros(((h + 1) // 2, (w + 1) // 2), dtype=wp.vec3, device=device)
     wp.launch(aggregate.downsample_guide, dim=g.shape, device=device,
@@ -234,7 +235,7 @@ def test_pyramid_upsample_matches_reference(device, rng):
                       wp.array(fine_guide.astype(np.float32), dtype=wp.vec3, device=device),
                       wp.array(coarse.astype(np.float32), device=device),
                       wp.array(coarse_guide.astype(np.float32), dtype=wp.vec3, device=device),
-                      1 / (2 * si**2), 1 / (2 * ss**2)], outputs=[out])
+                      1 / (2 * si**2), 1 / (2 * ss**2), 0], outputs=[out])
     ref = stitch_ref.upsample_mix(fine, fine_guide, coarse, coarse_guide, si, ss)
     np.testing.assert_allclose(out.numpy(), ref, rtol=1e-4, atol=1e-3)
 
@@ -261,6 +262,11 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, d
     pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype)
     fused = wp.zeros((m, m), dtype=wp.float32, device=device)
     depth.aggregate_and_select(pyr, c, g, sel, val, inv_near, inv_far, fused)
+    banded = wp.zeros((m, m), dtype=wp.float32, device=device)
+    # every cost kernel in three row bands (threads on the CPU): the same distances
+    banded_pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype, row_bands=3)
+    depth.aggregate_and_select(banded_pyr, c, g, sel, val, inv_near, inv_far, banded, row_bands=3)
+    assert np.array_equal(banded.numpy(), fused.numpy())
     volume = pyr.run(c, g)
     assert volume.dtype == dtype
     two = wp.zeros((m, m), dtype=wp.float32, device=device)

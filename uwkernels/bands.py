@@ -1,0 +1,62 @@
+"""Row-band launches for the CPU backend.
+
+Warp runs each CPU launch on one core (and releases the GIL while it runs), so a kernel over an image is
+split into bands of rows launched from threads, one per core. The kernel takes the band's first row as
+its last input (``row0``) and adds it to its row index; on CUDA it is one launch with row0 = 0. Only for
+kernels whose threads write their own cells (no scatter, no atomics across rows).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import warp as wp
+
+
+# Kernels (with the argument types of generic ones) already launched on a device: the first launch of one
+# adds its overload to the module and loads it, which must not run in several threads at once.
+_launched: set = set()
+_first_launch = threading.Lock()
+
+
+def _signature(kernel, args, dev) -> tuple:
+    return (id(kernel), dev.alias, tuple(getattr(a, "dtype", type(a)) for a in args))
+
+
+def default_bands(device) -> int:
+    """The CPU count on the CPU, 1 on CUDA."""
+    return 1 if wp.get_device(device).is_cuda else (os.cpu_count() or 1)
+
+
+def launch_rows(kernel, dim, inputs, outputs, device, bands: int, row_axis: int = 0) -> None:
+    """wp.launch(kernel, dim, inputs + [row0], outputs) over ``bands`` bands of dim[row_axis]."""
+    dev = wp.get_device(device)
+    dim = tuple(int(d) for d in dim)
+    rows = dim[row_axis]
+    # One launch on CUDA, and while a graph is captured (a CPU capture records the calling thread's launches).
+    n = 1 if dev.is_cuda or dev.is_capturing else max(1, min(int(bands), rows))
+    if n == 1:
+        wp.launch(kernel, dim=dim, inputs=[*inputs, 0], outputs=outputs, device=dev)
+        return
+    edges = np.linspace(0, rows, n + 1).round().astype(int)
+
+    def band(b):
+        r0, r1 = int(edges[b]), int(edges[b + 1])
+        if r1 > r0:
+            d = list(dim)
+            d[row_axis] = r1 - r0
+            wp.launch(kernel, dim=tuple(d), inputs=[*inputs, r0], outputs=outputs, device=dev)
+
+    first = 0
+    key = _signature(kernel, [*inputs, *outputs], dev)
+    if key not in _launched:
+        with _first_launch:
+            if key not in _launched:
+                band(0)
+                _launched.add(key)
+                first = 1
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        list(pool.map(band, range(first, n)))

@@ -19,6 +19,7 @@ import warp as wp
 
 from . import housing as housing_mod
 from . import lens as lens_mod
+from .bands import launch_rows
 from .camera import KERNELS, KernelCamera, _params, in_image
 from .types import float_types
 
@@ -148,16 +149,5 @@ def dense_triangulate(cam: KernelCamera, flow: wp.array, R, t, sigma_rad: float,
     args = [k, h, S(cam.cos_half_fov), cam.width, cam.height, flow, Rw, tw, S(sigma_rad), S(max_error),
             S(float(np.cos(min_parallax)))]
 
-    def launch(r0, r1):
-        wp.launch(kernel, dim=(int(r1 - r0), cam.width), device=device, inputs=[*args, int(r0), out[0], out[1], out[2]])
-
-    bands = 1 if wp.get_device(device).is_cuda else max(1, min(int(row_bands), cam.height))
-    if bands == 1:
-        launch(0, cam.height)
-    else:
-        from concurrent.futures import ThreadPoolExecutor
-
-        edges = np.linspace(0, cam.height, bands + 1).astype(int)
-        with ThreadPoolExecutor(bands) as pool:
-            list(pool.map(lambda e: launch(*e), zip(edges[:-1], edges[1:])))
+    launch_rows(kernel, (cam.height, cam.width), args, list(out), device, row_bands)
     return out

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import CalibrationError
 from .boards import Board
-from .progress import Progress
+from ..progress import Progress
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 # A view needs this many corners (and at least this share of a chessboard) to constrain a pose well.

@@ -29,7 +29,7 @@ from .boards import Board
 from .intrinsics import (DIVERGED_RMS_PX, HUBER_PX, MIN_VIEWS, bound_warnings, calibrate_camera, free_mask,
                          robust_outliers)
 from .problem import AirProblem, Lens, solve
-from .progress import message
+from ..progress import message
 from .report import error_stats, view_table
 
 # Two frame estimates of a camera pair's relative pose agree within this rotation and translation (the

@@ -44,7 +44,7 @@ from . import se3
 from .boards import Board
 from .intrinsics import HUBER_PX, MIN_VIEWS, Observations, rejection_summary, robust_outliers
 from .problem import HOUSING_DOF, RefractiveProblem, housing_perturbation, solve
-from .progress import message
+from ..progress import message
 from .report import error_stats, view_table
 
 # Estimated components of T_housing_cam per shape (indices into problem.HOUSING_DOF).

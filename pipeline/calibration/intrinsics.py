@@ -30,7 +30,7 @@ from ..rig import Camera
 from . import init as init_mod
 from .boards import Board
 from .problem import AirProblem, Lens, lens_bounds, solve
-from .progress import message
+from ..progress import message
 from .report import error_stats, view_table
 
 MODELS = ("ds", "ts", "kb4", "pinhole")

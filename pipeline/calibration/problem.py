@@ -38,7 +38,7 @@ from scipy.optimize import least_squares
 
 from ..errors import CalibrationError
 from . import se3
-from .progress import message
+from ..progress import message
 
 # Residual value for corners that cannot be evaluated at the current parameters (pixels, or metres for
 # back-projection residuals scaled by BACKPROJECTION_INVALID_M).

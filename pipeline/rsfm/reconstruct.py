@@ -35,7 +35,7 @@ from . import absolute as absolute_mod
 from . import bundle as bundle_mod
 from . import features
 from .errors import InsufficientMatchesError, ReconstructionError, ReconstructionWarning
-from .progress import Progress
+from ..progress import Progress
 from .refine import refine_pose, sampson_angular
 from .robust import relative_pose
 from .triangulation import point_sigma, reprojection_errors_px, triangulate

@@ -21,7 +21,6 @@ import json
 import math
 import os
 import shutil
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -29,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FormatError, Uw360Error
+from ..progress import Progress
 
 # Water types (per-channel attenuation beta in 1/m, R G B, and the veiling light B). Representative values
 # in the shape of the Jerlov water types (red attenuated most; clear water blue-green, turbid water
@@ -279,38 +279,6 @@ class SceneRenderer:
 
 
 # ------------------------------------------------------------------------------------------------ output
-
-
-class Progress:
-    """A one-line progress bar on stderr: redrawn in place on a terminal; elsewhere (logs, pipes) a line at
-    every tenth of the work."""
-
-    def __init__(self, total: int, label: str, enabled: bool = True, stream=None):
-        self.total = max(int(total), 1)
-        self.label = label
-        self.enabled = enabled
-        self.stream = stream or sys.stderr
-        self.done = 0
-        self.start = time.perf_counter()
-        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
-
-    def step(self, what: str = "") -> None:
-        self.done += 1
-        if not self.enabled:
-            return
-        elapsed = time.perf_counter() - self.start
-        eta = elapsed / self.done * (self.total - self.done)
-        width = 24
-        filled = int(round(width * self.done / self.total))
-        line = (f"{self.label} [{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} "
-                f"{elapsed:6.1f} s, {eta:6.1f} s left {what}")
-        if self.tty:
-            self.stream.write("\r" + line.ljust(100)[:100])
-            if self.done == self.total:
-                self.stream.write("\n")
-        elif self.done == self.total or int(10 * self.done / self.total) > int(10 * (self.done - 1) / self.total):
-            self.stream.write(line.rstrip() + "\n")
-        self.stream.flush()
 
 
 def to_png8(image: np.ndarray) -> np.ndarray:

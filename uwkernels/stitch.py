@@ -141,15 +141,19 @@ def _path_pixel(g: wp.vec3, t: wp.vec3, k: float, width: int, height: int):
 
 
 @wp.func
-def _depth_at_pixel(depth: wp.array2d(dtype=wp.float32), p: wp.vec2):
-    """The depth buffer's distance at the panorama pixel nearest p (col wrapped, row clamped), 0 if none."""
-    height = depth.shape[0]
-    width = depth.shape[1]
+def _probe_cell(p: wp.vec2, width: int, height: int):
+    """The (col, row) panorama pixel nearest p: col wrapped, row clamped."""
     col = int(wp.round(p[0])) % width
     if col < 0:
         col = col + width
-    row = wp.clamp(int(wp.round(p[1])), 0, height - 1)
-    v = depth[row, col]
+    return wp.vec2i(col, wp.clamp(int(wp.round(p[1])), 0, height - 1))
+
+
+@wp.func
+def _depth_at_pixel(depth: wp.array2d(dtype=wp.float32), p: wp.vec2):
+    """The depth buffer's distance at the panorama pixel nearest p (``_probe_cell``), 0 if none."""
+    c = _probe_cell(p, depth.shape[1], depth.shape[0])
+    v = depth[c[1], c[0]]
     if v < FAR_SENTINEL:
         return v
     return 0.0
@@ -226,15 +230,6 @@ def _unwrap(p: wp.vec2, ref: wp.vec2, width: int):
 
 
 @wp.func
-def _probe_cell(p: wp.vec2, width: int, height: int):
-    """The (col, row) panorama pixel a probe at p reads (as _depth_at_pixel)."""
-    col = int(wp.round(p[0])) % width
-    if col < 0:
-        col = col + width
-    return wp.vec2i(col, wp.clamp(int(wp.round(p[1])), 0, height - 1))
-
-
-@wp.func
 def _col_offset(col: int, x: int, width: int):
     """col - x taken in [-width/2, width/2)."""
     off = (col - x + width + width / 2) % width
@@ -263,6 +258,16 @@ def _tile_box(x: int, lo: wp.vec2i, hi: wp.vec2i, width: int, tile: int):
 
 
 @wp.func
+def _side_pixel(exact: bool, g: wp.vec3, t: wp.vec3, cx: wp.vec3, cy: wp.vec3, p0: wp.vec2, sgn: float, k: int,
+                width: int, height: int):
+    """The pixel (not wrapped) of step k of one side (sgn +-1) of the march: the exact path, or the side's
+    cubic (which runs in k > 0 on either side)."""
+    if exact:
+        return _path_pixel(g, t, sgn * float(k), width, height)
+    return p0 + _cubic_at(cx, cy, float(k))
+
+
+@wp.func
 def _march_box(g: wp.vec3, t: wp.vec3, cx: wp.vec3, cy: wp.vec3, exact: bool, sgn: float, x: int, y: int,
                max_steps: int, width: int, height: int, tile: int):
     """The occupancy-tile box of every pixel one side of the march reads (cubic or exact path)."""
@@ -270,10 +275,7 @@ def _march_box(g: wp.vec3, t: wp.vec3, cx: wp.vec3, cy: wp.vec3, exact: bool, sg
     lo = wp.vec2i(1073741824, 1073741824)
     hi = wp.vec2i(-1073741824, -1073741824)
     for k in range(1, max_steps + 1):
-        p = p0 + _cubic_at(cx, cy, float(k))  # each side's cubic runs in k > 0
-        if exact:
-            p = _path_pixel(g, t, sgn * float(k), width, height)
-        c = _probe_cell(p, width, height)
+        c = _probe_cell(_side_pixel(exact, g, t, cx, cy, p0, sgn, k, width, height), width, height)
         off = _col_offset(c[0], x, width)
         lo = wp.vec2i(wp.min(lo[0], off), wp.min(lo[1], c[1]))
         hi = wp.vec2i(wp.max(hi[0], off), wp.max(hi[1], c[1]))
@@ -384,9 +386,10 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
         return
     height = depth.shape[0]
     width = depth.shape[1]
+    exact = m == PATH_EXACT
     g = wp.vec3(0.0, 0.0, 0.0)
     t = wp.vec3(0.0, 0.0, 0.0)
-    if m == PATH_EXACT:
+    if exact:
         g = pixel_to_dir(float(x), float(y), width, height)
         t = _parallax_tangent(g, baselines, axes)
     p0 = wp.vec2(float(x), float(y))
@@ -400,17 +403,11 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
         if not todo_pos and not todo_neg:
             break
         if todo_pos:
-            p = p0 + _cubic_at(cpx, cpy, float(k))
-            if m == PATH_EXACT:
-                p = _path_pixel(g, t, float(k), width, height)
-            found_pos = _depth_at_pixel(depth, p)
+            found_pos = _depth_at_pixel(depth, _side_pixel(exact, g, t, cpx, cpy, p0, 1.0, k, width, height))
             if found_pos > 0.0:
                 todo_pos = False
         if todo_neg:
-            p = p0 + _cubic_at(cnx, cny, float(k))
-            if m == PATH_EXACT:
-                p = _path_pixel(g, t, -float(k), width, height)
-            found_neg = _depth_at_pixel(depth, p)
+            found_neg = _depth_at_pixel(depth, _side_pixel(exact, g, t, cnx, cny, p0, -1.0, k, width, height))
             if found_neg > 0.0:
                 todo_neg = False
     out[y, x] = wp.max(found_pos, found_neg)

@@ -31,7 +31,7 @@ class StitchConfig:
     sigma_s: float = aggregate.SIGMA_S
     pyramid_min_size: int = 4
     # Storage of the cost volume and its pyramid: "single" (float32) or "half" (float16: half the bytes of
-    # the matching and aggregation passes; moves the sub-candidate fit where the cost is flat, see PERFORMANCE.md).
+    # the matching and aggregation passes; it moved one evaluation case's metrics by 1.4 %, see PERFORMANCE.md).
     cost_precision: str = "single"
     max_depth_ratio: float = 1.25      # quads whose corner distances differ more are disocclusions
     max_quad_span_px: float = 32.0
@@ -159,9 +159,8 @@ class Stitcher:
         self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
         self.axes = wp.array(axes.astype(np.float32), dtype=wp.vec3, device=dev)
         # The inpainting's march, per panorama pixel: its path as cubics in the step (or the exact path
-        # where they stray), so that a frame's probes cost a few multiply-adds each.
-        # Each frame first marks the panorama tiles that hold a distance; a side of the march whose box of
-        # tiles holds none is not marched.
+        # where they stray) and the box of tiles each side reads; each frame marks the tiles that hold a
+        # distance, and a side whose box holds none is not marched.
         self.tile = stitch.occupancy_tile(W)
         self.inpaint_coeffs = wp.empty((4, H, W), dtype=wp.vec3, device=dev)
         self.inpaint_boxes = wp.empty((2, H, W), dtype=wp.vec4us, device=dev)

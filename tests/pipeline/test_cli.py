@@ -150,38 +150,36 @@ def test_rig_convert_warns_about_dropped_housings(tmp_path, capsys):
     assert len(load_rig(out)) == 4
 
 
-def test_bench_raytables_prints_stages(tmp_path, capsys):
+def _run_bench(tmp_path, capsys, argv):
+    """``uw360 bench ... --json --rerun`` on the CPU: (captured output, JSON document, stages by name);
+    checks the exit code, the CPU note and that the Rerun recording was written."""
     js, rrd = tmp_path / "bench.json", tmp_path / "bench.rrd"
-    rc = cli.main(["bench", "raytables", "--device", "cpu", "--scale", "0.05", "--repeats", "2",
-                   "--json", str(js), "--rerun", str(rrd)])
+    rc = cli.main(["bench", *argv, "--device", "cpu", "--repeats", "2", "--json", str(js), "--rerun", str(rrd)])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
-    assert "raytables_uwa360" in captured.out and "raytable_cam3" in captured.out
     assert "ratios only" in captured.err
+    assert rrd.stat().st_size > 0
     doc = json.loads(js.read_text())
-    stages = {s["stage"]: s for s in doc["stages"]}
+    return captured, doc, {s["stage"]: s for s in doc["stages"]}
+
+
+def test_bench_raytables_prints_stages(tmp_path, capsys):
+    captured, doc, stages = _run_bench(tmp_path, capsys, ["raytables", "--scale", "0.05"])
+    assert "raytables_uwa360" in captured.out and "raytable_cam3" in captured.out
     w, h = _size(FULL_W, 0.05), _size(FULL_H, 0.05)
     assert stages["raytables_uwa360"]["bytes_moved"] == 4 * w * h * 37
     assert stages["raytable_cam0"]["bytes_moved"] == w * h * 37
     assert doc["setting"]["width"] == w and doc["setting"]["scale"] == 0.05
-    assert rrd.stat().st_size > 0
 
 
 def test_bench_stitch_prints_the_stage_table(tmp_path, capsys):
-    js, rrd = tmp_path / "stitch.json", tmp_path / "stitch.rrd"
-    rc = cli.main(["bench", "stitch", "--device", "cpu", "--setting", "tiny", "--repeats", "2",
-                   "--json", str(js), "--rerun", str(rrd)])
-    captured = capsys.readouterr()
-    assert rc == 0, captured.err
+    captured, doc, stages = _run_bench(tmp_path, capsys, ["stitch", "--setting", "tiny"])
     for stage in ("prepare", "match", "aggregate_wta", "rasterise_inpaint", "blend"):
         assert stage in captured.out
-    assert "replayed as one graph" in captured.out and "ratios only" in captured.err
-    doc = json.loads(js.read_text())
-    stages = {s["stage"]: s for s in doc["stages"]}
+    assert "replayed as one graph" in captured.out
     assert set(stages) == {"prepare", "match", "aggregate_wta", "rasterise_inpaint", "blend"}
     assert all(s["median_ms"] > 0 for s in stages.values())
     assert doc["setting"]["setting"] == "tiny" and doc["setting"]["frame_graph_ms"] > 0
-    assert rrd.stat().st_size > 0
 
 
 def test_unknown_rig_file_is_one_line_error(tmp_path, capsys):

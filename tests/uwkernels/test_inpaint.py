@@ -59,6 +59,23 @@ def _inpaint(kernel, depth_np, baselines, axes, device, plan=None):
     return out.numpy()
 
 
+def _sample_pixels(rng, where, n, baselines, axes):
+    """n random panorama pixels where ``where``: rows, cols, float64 directions g, parallax tangents t,
+    and the pixels p0 as (col, row)."""
+    rows, cols = np.nonzero(where)
+    pick = rng.choice(len(rows), n, replace=False)
+    rows, cols = rows[pick], cols[pick]
+    g = stitch_ref.pano_directions(cols, rows, W, H)
+    return rows, cols, g, stitch_ref.parallax_tangents(g, baselines, axes), np.stack([cols, rows], -1).astype(float)
+
+
+def _cubic_pixels(c, side, rows, cols, p0, k):
+    """The plan's cubic pixel of step k of one side at the sampled pixels (coefficients c (4, H, W, 3))."""
+    cx, cy = c[2 * side, rows, cols], c[2 * side + 1, rows, cols]
+    return p0 + np.stack([k * (cx[:, 0] + k * (cx[:, 1] + k * cx[:, 2])),
+                          k * (cy[:, 0] + k * (cy[:, 1] + k * cy[:, 2]))], -1)
+
+
 def test_exact_march_matches_reference(device, rng):
     baselines, axes = _rig(rng)
     dep = _depth(rng)
@@ -81,22 +98,15 @@ def test_path_plan_follows_the_exact_path(device, rng):
     lat = np.degrees(np.pi / 2 - np.pi * (np.arange(H) + 0.5) / H)
     assert np.all(m[np.abs(lat) < 30] == 0)
     assert 0.6 < np.mean(m == 0) < 1.0
-    rows, cols = np.nonzero(m == 0)
-    pick = rng.choice(len(rows), 400, replace=False)
-    rows, cols = rows[pick], cols[pick]
-    g = stitch_ref.pano_directions(cols, rows, W, H)
-    t = stitch_ref.parallax_tangents(g, baselines, axes)
-    p0 = np.stack([cols, rows], -1).astype(float)
+    rows, cols, g, t, p0 = _sample_pixels(rng, m == 0, 400, baselines, axes)
     worst = 0.0
     for side, sgn in enumerate((1.0, -1.0)):
-        cx, cy = c[2 * side, rows, cols], c[2 * side + 1, rows, cols]
         prev = p0
         for k in range(1, STEPS + 1):
             exact = stitch_ref.march_pixels(g, t, np.full(len(rows), sgn * k), W, H)
             exact[:, 0] -= W * np.round((exact[:, 0] - prev[:, 0]) / W)  # continuous across the seam
             prev = exact
-            cubic = p0 + np.stack([k * (cx[:, 0] + k * (cx[:, 1] + k * cx[:, 2])),
-                                   k * (cy[:, 0] + k * (cy[:, 1] + k * cy[:, 2]))], -1)
+            cubic = _cubic_pixels(c, side, rows, cols, p0, k)
             worst = max(worst, float(np.abs(cubic - exact).max()))
     assert worst < float(stitch.PATH_MAX_ERROR_PX) + 0.02, worst
 
@@ -143,21 +153,14 @@ def test_tile_occupancy_and_march_boxes(device, rng):
     baselines, axes = _rig(rng)
     coeffs, boxes, mode = _plan(baselines, axes, device)
     c, b, m = coeffs.numpy().astype(np.float64), boxes.numpy().astype(int), mode.numpy()
-    rows, cols = np.nonzero(m != 2)
-    pick = rng.choice(len(rows), 500, replace=False)
-    rows, cols = rows[pick], cols[pick]
-    g = stitch_ref.pano_directions(cols, rows, W, H)
-    t = stitch_ref.parallax_tangents(g, baselines, axes)
-    p0 = np.stack([cols, rows], -1).astype(float)
+    rows, cols, g, t, p0 = _sample_pixels(rng, m != 2, 500, baselines, axes)
     boxed = 0
     for side, sgn in enumerate((1.0, -1.0)):
         box = b[side, rows, cols]
         has = box[:, 1] > 0
         boxed += has.sum()
-        cx, cy = c[2 * side, rows, cols], c[2 * side + 1, rows, cols]
         for k in range(1, STEPS + 1):
-            cubic = p0 + np.stack([k * (cx[:, 0] + k * (cx[:, 1] + k * cx[:, 2])),
-                                   k * (cy[:, 0] + k * (cy[:, 1] + k * cy[:, 2]))], -1)
+            cubic = _cubic_pixels(c, side, rows, cols, p0, k)
             exact = stitch_ref.march_pixels(g, t, np.full(len(rows), sgn * k), W, H)
             p = np.where((m[rows, cols] == 1)[:, None], exact, cubic)
             col = np.mod(stitch_ref.round_half_away(p[:, 0]), W)

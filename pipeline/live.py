@@ -393,7 +393,8 @@ def build_runtime(rig, streams, stitcher, sinks, config, on_set=None, graph=None
     """The runtime around a built stitcher (for the command, the demo, tests and benchmarks)."""
     from .runtime import Runtime, StitchStage
 
-    stage = StitchStage(stitcher, graph=graph)
+    stage = StitchStage(stitcher, graph=graph)  # compiles every per-frame kernel before any reader starts
+    log.info(f"per-frame kernels ready in {stage.warm_up_s:.1f} s")
     info = {"rig": rig, "ncam": len(rig.cameras), "device": stitcher.device,
             "panorama": f"{stitcher.config.pano_width}x{stitcher.config.pano_height}",
             "cameras": f"{len(rig.cameras)} x {stitcher.width}x{stitcher.height}"}

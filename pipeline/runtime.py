@@ -361,9 +361,14 @@ class StitchStage:
     """The per-set device work around a built ``Stitcher``: upload the frames into its fixed frame
     buffer (through a pinned host buffer on CUDA), run the kernel sequence (captured as a graph when
     ``graph``; default on CUDA), and copy the panorama back. Times each step with the device synchronised.
+
+    ``warm_up`` (default) stitches the frame buffer once at construction, on the constructing thread: every
+    per-frame kernel is compiled (and the graph captured) before the runtime starts its reader threads,
+    so no module is built while a source renders or decodes, and the first set's latency holds no
+    compilation. ``warm_up_s`` is the time that took.
     """
 
-    def __init__(self, stitcher, graph: bool | None = None):
+    def __init__(self, stitcher, graph: bool | None = None, warm_up: bool = True):
         import warp as wp
 
         if not stitcher.built:
@@ -381,6 +386,26 @@ class StitchStage:
         else:
             self._staging = stitcher.frame_buffer  # the CPU frame buffer itself: no copy needed
         self._staging_np = self._staging.numpy()
+        self.warm_up_s = 0.0
+        if warm_up:
+            t0 = time.perf_counter()
+            self._stitch()
+            self.warm_up_s = time.perf_counter() - t0
+
+    def _stitch(self):
+        """The kernel sequence on the frame buffer (a captured graph when ``graph``), device synchronised."""
+        wp = self._wp
+        if self.graph:
+            try:
+                out = self.stitcher.run_graph()
+            except Exception as exc:  # a device or driver that cannot capture: plain launches from now on
+                log.warning(f"graph capture failed on {self.device} ({exc}); launching the kernels one by one")
+                self.graph = False
+                self.stitcher._graph = None
+        if not self.graph:
+            out = self.stitcher(self.stitcher.frame_buffer)
+        wp.synchronize_device(self.device)
+        return out
 
     def process(self, images, want_points: bool = False) -> tuple:
         """images: per camera (H, W, 3) uint8 BGR. Returns (rgb, distance, points or None, timings)."""
@@ -392,16 +417,7 @@ class StitchStage:
             wp.copy(self.stitcher.frame_buffer, self._staging)
             wp.synchronize_device(self.device)
         t1 = time.perf_counter()
-        if self.graph:
-            try:
-                out = self.stitcher.run_graph()
-            except Exception as exc:  # a device or driver that cannot capture: plain launches from now on
-                log.warning(f"graph capture failed on {self.device} ({exc}); launching the kernels one by one")
-                self.graph = False
-                self.stitcher._graph = None
-        if not self.graph:
-            out = self.stitcher(self.stitcher.frame_buffer)
-        wp.synchronize_device(self.device)
+        out = self._stitch()
         t2 = time.perf_counter()
         rgb = out.rgb.numpy()
         distance = out.distance.numpy()

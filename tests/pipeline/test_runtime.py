@@ -499,9 +499,11 @@ def test_stitch_stage_matches_the_stitcher_with_and_without_a_captured_graph(rng
     stitcher = Stitcher(_rig(), _tiny_config(), device).build()
     sets = _soak_sets(rng, 3)
     plain, graph = StitchStage(stitcher, graph=False), StitchStage(stitcher, graph=True)
+    cold = StitchStage(stitcher, graph=False, warm_up=False)
+    assert plain.warm_up_s > 0 and graph.warm_up_s > 0 and cold.warm_up_s == 0
     for images in sets:
         ref = stitcher.stitch_numpy(images)
-        for stage in (plain, graph):
+        for stage in (plain, graph, cold):
             rgb, distance, points, timings = stage.process(images, want_points=True)
             np.testing.assert_array_equal(rgb, ref["rgb"][..., ::-1])
             np.testing.assert_array_equal(distance, ref["distance"])

@@ -670,8 +670,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_device(b)
     b.add_argument("--setting", choices=("published", "full", "cpu", "tiny"), default=None,
                    help="benchmark setting (default: published on CUDA, cpu on the CPU)")
-    b.add_argument("--cost-precision", choices=("single", "half"), default="single",
-                   help="storage of the cost volume and its pyramid (default: single)")
+    b.add_argument("--cost-precision", choices=("single", "half", "fixed16"), default="fixed16",
+                   help="storage of the cost volume and its pyramid (default: fixed16)")
     b.add_argument("--repeats", type=_positive_int, default=20, metavar="N", help="timed runs per stage (default: 20)")
     b.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON to FILE")
     b.add_argument("--rerun", default=None, metavar="FILE.rrd",

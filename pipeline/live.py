@@ -180,6 +180,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="nearest candidate in metres (default: 0.55)")
     g.add_argument("--max-dist", type=_positive_float, default=100.0, metavar="M",
                    help="farthest candidate in metres (default: 100)")
+    g.add_argument("--cost-precision", choices=("single", "half", "fixed16"), default=None,
+                   help="storage of the cost volume and its pyramid: float32, float16 or 16-bit fixed point "
+                        "(default: fixed16)")
     g.add_argument("--references", type=int, nargs="+", default=[0, 1], metavar="I",
                    help="reference camera indices (default: 0 1, the uwa360 rig's two top cameras)")
     g.add_argument("--plan-cache", default=None, metavar="DIR",
@@ -312,7 +315,7 @@ def stitch_config(device: str, base: dict, args=None):
         references=tuple(get("references") or (0, 1)), candidates=get("candidates") or base["candidates"],
         min_dist=get("min_dist") or 0.55, max_dist=get("max_dist") or 100.0,
         matching_size=get("matching_size") or base["matching_size"], pano_width=pano[0], pano_height=pano[1],
-        blend_nodes=base.get("blend_nodes", 16))
+        blend_nodes=base.get("blend_nodes", 16), cost_precision=get("cost_precision") or StitchConfig.cost_precision)
 
 
 def _rig_for_synthetic(rig, size, scale, workdir: Path):

@@ -103,7 +103,7 @@ def main(argv=None) -> int:
     ap.add_argument("--candidates", type=int, default=32)
     ap.add_argument("--pano", default=None, help="WxH (default 512x256 CPU, 2048x1024 CUDA)")
     ap.add_argument("--supersample", type=int, default=2)
-    ap.add_argument("--cost-precision", choices=("half", "single"), default="single",
+    ap.add_argument("--cost-precision", choices=("single", "half", "fixed16"), default="fixed16",
                     help="storage of the cost volume (StitchConfig.cost_precision)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)

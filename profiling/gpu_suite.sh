@@ -13,13 +13,13 @@ python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider 2
 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json" 2>&1 | tail -9
 for s in published full; do
   python -m profiling.profile_kernels --setting $s --frames tank --json "$OUT_DIR/kernels-$s-cuda.json" 2>&1 | tail -30
-  for p in single half; do
+  for p in single half fixed16; do
     python -m profiling.bench_stitch --device cuda:0 --setting $s --cost-precision $p --repeats 30 \
       --json "$OUT_DIR/stitch-$s-$p-cuda.json" 2>&1 | tail -10
   done
 done
 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json" 2>&1 | tail -10
-for p in single half; do
+for p in single half fixed16; do
   python -m profiling.eval_stitch --device cuda:0 --cost-precision $p --out "$OUT_DIR/stitch-accuracy-$p-cuda.json" 2>&1 | tail -9
 done
 python -m profiling.bench_pipeline --device cuda:0 --setting full --json "$OUT_DIR/pipeline-full-cuda.json" 2>&1 | tail -10

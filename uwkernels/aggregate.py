@@ -19,6 +19,7 @@ from typing import Any
 import warp as wp
 
 from .bands import launch_rows
+from .coststore import load_cost, store_cost
 
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
 SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
@@ -66,8 +67,8 @@ def downsample_guide(fine: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float, coa
 def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
                     row0: int, coarse: wp.array3d(dtype=Any)):
     """eq. 19 on every cost slice: (N, h, w) -> (N, ceil(h/2), ceil(w/2)). One thread per coarse cell
-    computes the nine weights once and applies them to all N slices. Cost arrays are float32 or float16
-    (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``)."""
+    computes the nine weights once and applies them to all N slices. Cost arrays in any ``coststore``
+    storage (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``)."""
     y, x = wp.tid()
     y = y + row0
     n = fine.shape[0]
@@ -90,8 +91,8 @@ def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3
         acc = float(0.0)
         for n9 in range(9):
             if wgt[n9] > 0.0:
-                acc = acc + wgt[n9] * float(fine[i, cy + n9 / 3 - 1, cx + n9 % 3 - 1])
-        coarse[i, y, x] = coarse.dtype(acc * inv_tau)
+                acc = acc + wgt[n9] * load_cost(fine, i, cy + n9 / 3 - 1, cx + n9 % 3 - 1)
+        store_cost(coarse, i, y, x, acc * inv_tau)
 
 
 @wp.func
@@ -135,11 +136,11 @@ def upsample_stencil(fine_guide: wp.array2d(dtype=wp.vec3), coarse_guide: wp.arr
 def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), i: int, y: int, x: int, cells: wp.vec4i,
                w: wp.vec4, lam: float, use_up: bool):
     """C'(p) = (1 - lambda) C(p) + lambda U(p) for candidate slice i (see the module docstring)."""
-    f = float(fine[i, y, x])
+    f = load_cost(fine, i, y, x)
     up = f
     if use_up:
-        up = (w[0] * float(coarse[i, cells[0], cells[1]]) + w[1] * float(coarse[i, cells[0], cells[3]])
-              + w[2] * float(coarse[i, cells[2], cells[1]]) + w[3] * float(coarse[i, cells[2], cells[3]]))
+        up = (w[0] * load_cost(coarse, i, cells[0], cells[1]) + w[1] * load_cost(coarse, i, cells[0], cells[3])
+              + w[2] * load_cost(coarse, i, cells[2], cells[1]) + w[3] * load_cost(coarse, i, cells[2], cells[3]))
     return (1.0 - lam) * f + lam * up
 
 
@@ -154,7 +155,7 @@ def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.ve
     y = y + row0
     cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
     for i in range(fine.shape[0]):
-        out[i, y, x] = out.dtype(mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up))
+        store_cost(out, i, y, x, mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up))
 
 
 class Pyramid:
@@ -164,7 +165,7 @@ class Pyramid:
     compute. ``run(cost, guide)`` returns the aggregated (N, M, M) volume (an internal buffer);
     ``run_to_level1`` stops before the last (full-resolution) upsampling, for callers that fuse it with
     what consumes the volume (``uwkernels.depth.aggregate_and_select``: no full-resolution aggregated
-    volume is ever written). ``dtype`` is the storage of the coarse levels (float32 or float16);
+    volume is ever written). ``dtype`` is the storage of the coarse levels (a ``coststore`` dtype);
     ``row_bands`` CPU threads run the cost kernels (``bands.launch_rows``; one launch on CUDA).
     """
 

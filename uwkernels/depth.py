@@ -11,6 +11,7 @@ import warp as wp
 
 from .aggregate import Pyramid, mixed_cost, upsample_stencil
 from .bands import launch_rows
+from .coststore import load_cost
 from .sweep import INVALID_COST
 
 
@@ -48,17 +49,17 @@ def winner_takes_all(cost: wp.array3d(dtype=Any), selected: wp.array2d(dtype=wp.
         distance[y, x] = 0.0
         return
     best = int(0)
-    cbest = float(cost[0, y, x])
+    cbest = load_cost(cost, 0, y, x)
     for i in range(1, n):
-        c = float(cost[i, y, x])
+        c = load_cost(cost, i, y, x)
         if c < cbest:
             cbest = c
             best = i
     c_minus = float(0.0)
     c_plus = float(0.0)
     if best > 0 and best < n - 1:
-        c_minus = float(cost[best - 1, y, x])
-        c_plus = float(cost[best + 1, y, x])
+        c_minus = load_cost(cost, best - 1, y, x)
+        c_plus = load_cost(cost, best + 1, y, x)
     distance[y, x] = winner_distance(best, cbest, c_minus, c_plus, n, inv_near, inv_far)
 
 

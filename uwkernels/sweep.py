@@ -27,6 +27,7 @@ import numpy as np
 import warp as wp
 
 from . import camera as camera_mod
+from .coststore import store_cost
 from .sample import bilinear
 
 # Cost of a candidate the selected camera cannot see: a poor but bounded match on the 0-255 scale, so that
@@ -212,7 +213,7 @@ def matching_cost(images: wp.array3d(dtype=wp.vec3), guide: wp.array2d(dtype=wp.
                   selected: wp.array2d(dtype=wp.int32), sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float,
                   row0: int, cost: wp.array3d(dtype=Any)):
     """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale).
-    sweep_uv: the packed sweep grid (pack_pixel with 1 / inv_scale); cost float32 or float16; row0: the
+    sweep_uv: the packed sweep grid (pack_pixel with 1 / inv_scale); cost in any ``coststore`` storage; row0: the
     first row of the launch (``bands.launch_rows``)."""
     i, y, x = wp.tid()
     y = y + row0
@@ -225,7 +226,7 @@ def matching_cost(images: wp.array3d(dtype=wp.vec3), guide: wp.array2d(dtype=wp.
             if ok:
                 diff = c - guide[y, x]
                 value = (wp.abs(diff[0]) + wp.abs(diff[1]) + wp.abs(diff[2])) / 3.0
-    cost[i, y, x] = cost.dtype(value)
+    store_cost(cost, i, y, x, value)
 
 
 def half_fov_radians(fov_deg: float | None) -> float:

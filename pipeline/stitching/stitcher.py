@@ -12,7 +12,7 @@ import warp as wp
 
 from ..errors import CalibrationError, Uw360Error
 from ..geometry import kernel_camera, load_mask
-from uwkernels import aggregate, bands, depth, sample, stitch, sweep
+from uwkernels import aggregate, bands, coststore, depth, sample, stitch, sweep
 from uwkernels.camera import device_params
 
 
@@ -30,9 +30,11 @@ class StitchConfig:
     sigma_i: float = aggregate.SIGMA_I
     sigma_s: float = aggregate.SIGMA_S
     pyramid_min_size: int = 4
-    # Storage of the cost volume and its pyramid: "single" (float32) or "half" (float16: half the bytes of
-    # the matching and aggregation passes; it moved one evaluation case's metrics by 1.4 %, see PERFORMANCE.md).
-    cost_precision: str = "single"
+    # Storage of the cost volume and its pyramid (uwkernels.coststore): "fixed16" (uint16, 1/256 of a colour
+    # level), "half" (float16) or "single" (float32); the 16-bit ones halve the bytes of the matching and
+    # aggregation passes. fixed16 keeps every stitching metric within 0.6 % of float32, float16 moves some
+    # by up to 1.8 % (profiling/PERFORMANCE.md).
+    cost_precision: str = "fixed16"
     max_depth_ratio: float = 1.25      # quads whose corner distances differ more are disocclusions
     max_quad_span_px: float = 32.0
     inpaint_steps: int = 64            # how far (panorama pixels) the parallax inpainting searches
@@ -56,8 +58,9 @@ class StitchConfig:
             problems.append(f"matching_size must be >= 8, got {self.matching_size}")
         if self.blend_nodes != 0 and self.blend_nodes < 4:
             problems.append(f"blend_nodes must be 0 (exact per-frame solve) or >= 4, got {self.blend_nodes}")
-        if self.cost_precision not in ("half", "single"):
-            problems.append(f"cost_precision must be 'half' or 'single', got {self.cost_precision!r}")
+        if self.cost_precision not in coststore.PRECISIONS:
+            problems.append(f"cost_precision must be one of {', '.join(map(repr, coststore.PRECISIONS))}, "
+                            f"got {self.cost_precision!r}")
         if self.pano_width < 8 or self.pano_height < 4:
             problems.append(f"panorama size {self.pano_width}x{self.pano_height} is too small")
         if ncam < 2:
@@ -145,7 +148,7 @@ class Stitcher:
         M = cfg.matching_size
         n = cfg.candidates
         H, W = cfg.pano_height, cfg.pano_width
-        cost_dtype = wp.float16 if cfg.cost_precision == "half" else wp.float32
+        cost_dtype = coststore.dtype_of(cfg.cost_precision)
         for r, ref in zip(cfg.references, self.refs):
             ref["index"] = r
             ref["T_rig_ref"] = T[r]

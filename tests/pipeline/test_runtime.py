@@ -648,7 +648,7 @@ def test_sigterm_stops_cleanly_and_completes_the_outputs(tmp_path, small_rig_fil
     cmd = [sys.executable, "-m", "pipeline.cli", "run", "--rig", str(small_rig_file), "--source", "synthetic",
            "--size", f"{W}x{H}", "--fps", "20", "--device", "cpu", "--matching-size", "16", "--candidates", "4",
            "--pano-size", "32x16", "--rerun", str(rrd), "--record", str(rec), "--status-every", "0.5",
-           "--no-plan-cache"]
+           "--no-plan-cache", "--cost-precision", "fixed16"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lines = []

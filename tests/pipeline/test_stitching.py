@@ -100,14 +100,24 @@ def test_blend_table_matches_exact_projection(scene, stitched):
     assert np.mean(diff <= 2) > 0.99
 
 
-def test_half_cost_storage_keeps_the_distances(scene, stitched):
-    """cost_precision="half" stores the cost volume and pyramid in float16 (arithmetic stays float32): the
-    distances stay those of the float32 path within a small share of the candidate spacing."""
+@pytest.fixture(scope="module")
+def stitched_single(scene):
+    """The stitcher with float32 cost storage and its output for the scene."""
     rig, frames, _ = scene
-    st, a = stitched
-    assert st.config.cost_precision == "single"
-    half = Stitcher(rig, _config(cost_precision="half"), "cpu").build()
-    assert half.refs[0]["cost"].dtype == wp.float16 and st.refs[0]["cost"].dtype == wp.float32
+    st = Stitcher(rig, _config(cost_precision="single"), "cpu").build()
+    return st, st.stitch_numpy(frames)
+
+
+@pytest.mark.parametrize("precision,dtype", [("half", wp.float16), ("fixed16", wp.uint16)])
+def test_16_bit_cost_storage_keeps_the_distances(scene, stitched, stitched_single, precision, dtype):
+    """cost_precision "half" (float16) or "fixed16" (1/256 fixed point, the default) stores the cost volume
+    and pyramid in 16 bits (arithmetic stays float32): the distances stay those of the float32 path within
+    a small share of the candidate spacing."""
+    rig, frames, _ = scene
+    assert stitched[0].config.cost_precision == "fixed16"
+    st, a = stitched_single
+    half = Stitcher(rig, _config(cost_precision=precision), "cpu").build()
+    assert half.refs[0]["cost"].dtype == dtype and st.refs[0]["cost"].dtype == wp.float32
     b = half.stitch_numpy(frames)
     both = (a["distance"] > 0) & (b["distance"] > 0)
     assert both.mean() > 0.95 * (a["distance"] > 0).mean()

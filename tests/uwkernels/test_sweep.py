@@ -5,7 +5,7 @@ import pytest
 import warp as wp
 
 from tests.reference import stitch_ref
-from uwkernels import aggregate, bands, depth, equirect, sample, sweep
+from uwkernels import aggregate, bands, coststore, depth, equirect, sample, sweep
 
 
 def _stack(images):
@@ -60,12 +60,13 @@ def test_matching_cost_of_a_known_shift(device, rng):
                        wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale], [cost], device, 3,
                       row_axis=1)
     c = cost.numpy()
-    half = wp.zeros((n, h, w), dtype=wp.float16, device=device)
-    wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,
-              inputs=[images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
-                      wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale, 0],
-              outputs=[half])
-    np.testing.assert_allclose(half.numpy().astype(np.float32), c, rtol=1e-3, atol=1e-2)
+    for precision in ("half", "fixed16"):  # the 16-bit storages hold the float32 cost as coststore encodes it
+        stored = wp.zeros((n, h, w), dtype=coststore.dtype_of(precision), device=device)
+        wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,
+                  inputs=[images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
+                          wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale, 0],
+                  outputs=[stored])
+        np.testing.assert_allclose(coststore.decode(stored.numpy()), c, rtol=1e-3, atol=2.0 / coststore.FIXED_STEPS)
     samp = np.stack([stitch_ref.bilinear(shifted[:, :w], uv[i, ..., 0], uv[i, ..., 1]) for i in range(n)])
     ref = np.abs(samp - ref_img[None, :, :w]).mean(axis=-1)
     ref[np.isnan(ref)] = float(sweep.INVALID_COST)
@@ -113,16 +114,26 @@ def test_packed_sweep_pixels_round_trip(device, rng):
     assert np.isnan(sweep.unpack_pixels(host, scale)[~seen]).all()
 
 
-def test_pyramid_downsample_matches_reference(device, rng):
+# Tolerance of a pyramid kernel's stored output against the float64 reference, per storage: float32
+# arithmetic, then the storage's rounding (float16: 2^-11 relative; fixed16: 1/512 absolute).
+_STORE_TOL = {"single": dict(rtol=1e-4, atol=1e-3), "half": dict(rtol=1e-3, atol=1e-3),
+              "fixed16": dict(rtol=1e-4, atol=1e-3 + 0.5 / coststore.FIXED_STEPS)}
+
+
+@pytest.mark.parametrize("precision", ["single", "half", "fixed16"])
+def test_pyramid_downsample_matches_reference(device, rng, precision):
     h, w, n = 13, 18, 3
     guide = rng.uniform(0, 255, size=(h, w, 3))
-    cost = rng.uniform(0, 50, size=(n, h, w))
-    out = wp.zeros((n, (h + 1) // 2, (w + 1) // 2), dtype=wp.float32, device=device)
+    stored = coststore.encode(rng.uniform(0, 120, size=(n, h, w)), precision)
+    cost = coststore.decode(stored).astype(np.float64)  # what the kernel reads
+    dtype = coststore.dtype_of(precision)
+    out = wp.zeros((n, (h + 1) // 2, (w + 1) // 2), dtype=dtype, device=device)
     inv = 1.0 / (2 * 10.0**2)
     bands.launch_rows(aggregate.downsample_cost, out.shape[1:],
-                      [wp.array(cost.astype(np.float32), device=device),
+                      [wp.array(stored, dtype=dtype, device=device),
                        wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device), inv], [out], device, 2)
-    np.testing.assert_allclose(out.numpy(), stitch_ref.downsample(cost, guide, 10.0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(coststore.decode(out.numpy()), stitch_ref.downsample(cost, guide, 10.0),
+                               **_STORE_TOL[precision])
     g = wp.zeros(((h + 1) // 2, (w + 1) // 2), dtype=wp.vec3, device=device)
     wp.launch(aggregate.downsample_guide, dim=g.shape, device=device,
               inputs=[wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device), inv], outputs=[g])
@@ -220,30 +231,34 @@ def test_equirect_round_trip(device, rng):
     np.testing.assert_allclose(equirect.directions(w, h)[h // 2, w // 2], [0, 0, 1], atol=0.07)
 
 
-def test_pyramid_upsample_matches_reference(device, rng):
+@pytest.mark.parametrize("precision", ["single", "half", "fixed16"])
+def test_pyramid_upsample_matches_reference(device, rng, precision):
     h, w, n = 11, 14, 3
     hc, wc = (h + 1) // 2, (w + 1) // 2
     fine_guide = rng.uniform(0, 255, size=(h, w, 3))
     coarse_guide = rng.uniform(0, 255, size=(hc, wc, 3))
     coarse_guide[::2] = fine_guide[::2, ::2][: len(coarse_guide[::2])]  # some cells alike, some not
-    fine = rng.uniform(0, 50, size=(n, h, w))
-    coarse = rng.uniform(0, 50, size=(n, hc, wc))
-    out = wp.zeros((n, h, w), dtype=wp.float32, device=device)
+    dtype = coststore.dtype_of(precision)
+    fine_s = coststore.encode(rng.uniform(0, 120, size=(n, h, w)), precision)
+    coarse_s = coststore.encode(rng.uniform(0, 120, size=(n, hc, wc)), precision)
+    out = wp.zeros((n, h, w), dtype=dtype, device=device)
     si, ss = 30.0, 25.0
     wp.launch(aggregate.upsample_mix, dim=(h, w), device=device,
-              inputs=[wp.array(fine.astype(np.float32), device=device),
+              inputs=[wp.array(fine_s, dtype=dtype, device=device),
                       wp.array(fine_guide.astype(np.float32), dtype=wp.vec3, device=device),
-                      wp.array(coarse.astype(np.float32), device=device),
+                      wp.array(coarse_s, dtype=dtype, device=device),
                       wp.array(coarse_guide.astype(np.float32), dtype=wp.vec3, device=device),
                       1 / (2 * si**2), 1 / (2 * ss**2), 0], outputs=[out])
-    ref = stitch_ref.upsample_mix(fine, fine_guide, coarse, coarse_guide, si, ss)
-    np.testing.assert_allclose(out.numpy(), ref, rtol=1e-4, atol=1e-3)
+    ref = stitch_ref.upsample_mix(coststore.decode(fine_s).astype(np.float64), fine_guide,
+                                  coststore.decode(coarse_s).astype(np.float64), coarse_guide, si, ss)
+    np.testing.assert_allclose(coststore.decode(out.numpy()), ref, **_STORE_TOL[precision])
 
 
-@pytest.mark.parametrize("dtype", [wp.float32, wp.float16])
-def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, dtype):
+@pytest.mark.parametrize("precision", ["single", "half", "fixed16"])
+def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, precision):
     """aggregate_and_select (last upsampling fused with the selection) gives the distances of the
-    pyramid's full volume followed by winner_takes_all, in both storage precisions."""
+    pyramid's full volume followed by winner_takes_all, in every cost storage."""
+    dtype = coststore.dtype_of(precision)
     n, m = 12, 40
     inv_near, inv_far = 1 / 0.55, 1 / 100.0
     guide = rng.uniform(0, 255, size=(m, m, 3)).astype(np.float32)
@@ -255,7 +270,7 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, d
     selected[5, 5] = -1
     valid = np.ones((m, m), dtype=np.uint8)
     valid[6, 7] = 0
-    c = wp.array(cost.astype(np.float32), dtype=dtype, device=device)
+    c = wp.array(coststore.encode(cost, precision), dtype=dtype, device=device)
     g = wp.array(guide, dtype=wp.vec3, device=device)
     sel = wp.array(selected, device=device)
     val = wp.array(valid, device=device)
@@ -277,6 +292,6 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, d
     if dtype == wp.float32:
         np.testing.assert_allclose(f, t, rtol=1e-5)
     else:
-        # The two-pass path rounds the aggregated volume to half precision before selecting; the fused
-        # path selects in single precision: equal except where two candidates are within rounding.
+        # The two-pass path rounds the aggregated volume to 16 bits before selecting; the fused path
+        # selects in single precision: equal except where two candidates are within rounding.
         assert np.mean(np.abs(f - t) <= 1e-3 * t + 1e-6) > 0.97

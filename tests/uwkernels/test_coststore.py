@@ -1,0 +1,55 @@
+"""Cost storage (uwkernels.coststore): the kernels' stores and loads against the NumPy twins."""
+
+from typing import Any
+
+import numpy as np
+import pytest
+import warp as wp
+
+from uwkernels import coststore, sweep
+
+
+@wp.kernel
+def _round_trip(src: wp.array3d(dtype=wp.float32), stored: wp.array3d(dtype=Any), back: wp.array3d(dtype=wp.float32)):
+    i, y, x = wp.tid()
+    coststore.store_cost(stored, i, y, x, src[i, y, x])
+    back[i, y, x] = coststore.load_cost(stored, i, y, x)
+
+
+@pytest.mark.parametrize("precision", sorted(coststore.PRECISIONS))
+def test_store_and_load_match_numpy(device, rng, precision):
+    """Random costs over the whole 0-255 range, the invalid cost, the ends of the range and values beyond
+    it: the kernel stores what ``encode`` gives and loads what ``decode`` gives; a 16-bit fixed-point
+    cost is within half a step (1/512) of the float32 one on [0, 256), clamped outside it."""
+    v = rng.uniform(0, 255, size=(3, 17, 29)).astype(np.float32)
+    edges = [0.0, 1e-6, 1 / 512, 3 / 512, float(sweep.INVALID_COST), 255.0, 255.998, 256.5, 400.0, -3.0]
+    v[0, 0, :len(edges)] = edges
+    src = wp.array(v, device=device)
+    dtype = coststore.dtype_of(precision)
+    stored = wp.zeros(v.shape, dtype=dtype, device=device)
+    back = wp.zeros(v.shape, dtype=wp.float32, device=device)
+    wp.launch(_round_trip, dim=v.shape, inputs=[src], outputs=[stored, back], device=device)
+    enc = coststore.encode(v, precision)
+    assert enc.dtype == stored.numpy().dtype
+    np.testing.assert_array_equal(stored.numpy(), enc)
+    np.testing.assert_array_equal(back.numpy(), coststore.decode(enc))
+    b = back.numpy()
+    assert b[0, 0, 4] == float(sweep.INVALID_COST)  # the invalid cost is exact in every storage
+    inside = (v >= 0) & (v < 256 - 1 / 512)
+    err = np.abs(b - v)[inside]
+    if precision == "single":
+        assert err.max() == 0
+    elif precision == "half":
+        assert (err <= np.abs(v[inside]) * 2.0**-11 + 1e-7).all()
+    else:
+        assert err.max() <= 0.5 / coststore.FIXED_STEPS + 1e-5
+        assert b[0, 0, 9] == 0.0 and b[0, 0, 8] == pytest.approx(65535 / 256)  # clamped below and above
+        # above a cost of 4 the fixed-point step is finer than float16's
+        big = v[inside] > 8
+        half_err = np.abs(v[inside][big].astype(np.float16).astype(np.float32) - v[inside][big])
+        assert err[big].mean() < 0.5 * half_err.mean()
+
+
+def test_unknown_precision_is_named():
+    with pytest.raises(ValueError, match="fixed16"):
+        coststore.dtype_of("double")

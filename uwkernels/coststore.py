@@ -1,0 +1,81 @@
+"""Storage of the matching cost volume and its pyramid: float32, float16 or 16-bit fixed point.
+
+Costs are mean absolute colour differences on the 0-255 scale (``sweep.INVALID_COST`` = 100 for a
+candidate no camera sees), always computed and aggregated in float32; only their storage changes:
+
+- ``single``: float32 (4 bytes);
+- ``half``: float16 (2 bytes), a relative step of 2^-11: 1/64 of a colour level at 16-32 and 1/16 at
+  64-128, where the costs of poorly matched cells (raw, unbalanced cameras) lie;
+- ``fixed16``: uint16 counting 1/256 of a colour level over [0, 256) (2 bytes), rounded to nearest: an
+  absolute step of 1/256 everywhere, as fine as float16 at a cost of 4 and finer above it.
+
+``load_cost(array, i, y, x)`` and ``store_cost(array, i, y, x, value)`` are overloaded on the array's
+dtype, so one generic kernel serves every storage.
+"""
+
+import numpy as np
+import warp as wp
+
+FIXED_STEPS = wp.constant(256.0)  # fixed16 steps per colour level
+_FIXED_MAX = wp.constant(65535.0)
+
+PRECISIONS = {"single": wp.float32, "half": wp.float16, "fixed16": wp.uint16}
+
+
+def dtype_of(precision: str):
+    """The Warp dtype storing costs of ``precision`` ("single", "half" or "fixed16")."""
+    try:
+        return PRECISIONS[precision]
+    except KeyError:
+        raise ValueError(f"cost precision must be one of {', '.join(PRECISIONS)}, got {precision!r}") from None
+
+
+@wp.func
+def load_cost(a: wp.array3d(dtype=wp.float32), i: int, y: int, x: int):
+    return a[i, y, x]
+
+
+@wp.func
+def load_cost(a: wp.array3d(dtype=wp.float16), i: int, y: int, x: int):
+    return float(a[i, y, x])
+
+
+@wp.func
+def load_cost(a: wp.array3d(dtype=wp.uint16), i: int, y: int, x: int):
+    return float(a[i, y, x]) * (1.0 / FIXED_STEPS)
+
+
+@wp.func
+def store_cost(a: wp.array3d(dtype=wp.float32), i: int, y: int, x: int, v: float):
+    a[i, y, x] = v
+
+
+@wp.func
+def store_cost(a: wp.array3d(dtype=wp.float16), i: int, y: int, x: int, v: float):
+    a[i, y, x] = wp.float16(v)
+
+
+@wp.func
+def store_cost(a: wp.array3d(dtype=wp.uint16), i: int, y: int, x: int, v: float):
+    a[i, y, x] = wp.uint16(wp.clamp(v * FIXED_STEPS + 0.5, 0.0, _FIXED_MAX))
+
+
+def encode(values: np.ndarray, precision: str) -> np.ndarray:
+    """NumPy twin of ``store_cost``: float costs as stored in ``precision``."""
+    v = np.asarray(values, dtype=np.float32)
+    if precision == "single":
+        return v.copy()
+    if precision == "half":
+        return v.astype(np.float16)
+    if precision == "fixed16":
+        return np.clip(np.floor(v * np.float32(FIXED_STEPS) + np.float32(0.5)), 0, _FIXED_MAX).astype(np.uint16)
+    dtype_of(precision)  # raises with the valid names
+    raise AssertionError(precision)
+
+
+def decode(stored: np.ndarray) -> np.ndarray:
+    """NumPy twin of ``load_cost``: stored costs (float32, float16 or fixed16 uint16) as float32."""
+    s = np.asarray(stored)
+    if s.dtype == np.uint16:
+        return s.astype(np.float32) * np.float32(1.0 / FIXED_STEPS)
+    return s.astype(np.float32)

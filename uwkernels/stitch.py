@@ -45,7 +45,17 @@ def _edge(a: wp.vec2, b: wp.vec2, p: wp.vec2):
 
 
 @wp.func
-def _raster_triangle(depth: wp.array2d(dtype=wp.float32), a: wp.vec2, b: wp.vec2, c: wp.vec2,
+def depth_min(depth_bits: wp.array2d(dtype=wp.int32), y: int, x: int, d: float):
+    """The depth test: depth[y, x] = min(depth[y, x], d) for a distance d > 0, on the depth buffer's bits
+    (the float32 buffer viewed as int32). Positive floats order as their bit patterns do, so this is one
+    native integer atomic min, where a float atomic min is a load and compare-and-swap loop. d <= 0 or
+    NaN is not written."""
+    if d > 0.0:
+        wp.atomic_min(depth_bits, y, x, wp.cast(d, wp.int32))
+
+
+@wp.func
+def _raster_triangle(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2,
                      da: float, db: float, dc: float, width: int, height: int):
     area = _edge(a, b, c)
     if wp.abs(area) < 1.0e-12:
@@ -68,13 +78,14 @@ def _raster_triangle(depth: wp.array2d(dtype=wp.float32), a: wp.vec2, b: wp.vec2
                 col = xx % width
                 if col < 0:
                     col = col + width
-                wp.atomic_min(depth, yy, col, 1.0 / inv)
+                depth_min(depth, yy, col, 1.0 / inv)
 
 
 @wp.kernel(enable_backward=False)
 def rasterise_reference(distance: wp.array2d(dtype=wp.float32), origin: wp.array2d(dtype=wp.vec3),
                         direction: wp.array2d(dtype=wp.vec3), R_rig_ref: wp.mat33, t_rig_ref: wp.vec3,
-                        centre: wp.vec3, max_ratio: float, max_span: float, depth: wp.array2d(dtype=wp.float32)):
+                        centre: wp.vec3, max_ratio: float, max_span: float, depth: wp.array2d(dtype=wp.int32)):
+    """Draw the reference's grid quads into the depth buffer (viewed as int32, see ``depth_min``)."""
     y, x = wp.tid()
     m = distance.shape[0]
     if x + 1 >= distance.shape[1] or y + 1 >= m:

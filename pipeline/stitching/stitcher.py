@@ -173,6 +173,7 @@ class Stitcher:
                   inputs=[self.baselines, self.axes, cfg.inpaint_steps, self.tile],
                   outputs=[self.inpaint_coeffs, self.inpaint_boxes, self.inpaint_mode])
         self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
+        self.depth_bits = self.depth_buffer.view(wp.int32)  # the rasteriser's depth test (stitch.depth_min)
         self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)
         self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
@@ -357,7 +358,7 @@ class Stitcher:
                 T = ref["T_rig_ref"]
                 wp.launch(stitch.rasterise_reference, dim=(M, M), device=dev,
                           inputs=[ref["distance"], ref["origin"], ref["direction"], _mat33(T[:3, :3]), _vec3(T[:3, 3]),
-                                  centre, cfg.max_depth_ratio, cfg.max_quad_span_px], outputs=[self.depth_buffer])
+                                  centre, cfg.max_depth_ratio, cfg.max_quad_span_px], outputs=[self.depth_bits])
             wp.launch(stitch.tile_occupancy, dim=self.occupied.shape, device=dev,
                       inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
             bands.launch_rows(stitch.inpaint_parallax_planned, (H, W),

@@ -94,3 +94,31 @@ def test_blend_weights_match_a_float64_computation(cam, device):
     agree = np.isclose(got, ref, rtol=2e-3, atol=1e-6)
     assert (ref > 0).sum() > 100
     assert agree.mean() > 0.995, f"{(~agree).sum()} weights differ"
+
+
+@wp.kernel
+def _depth_writes(cells: wp.array(dtype=wp.vec2i), d: wp.array(dtype=wp.float32), depth_bits: wp.array2d(dtype=wp.int32)):
+    i = wp.tid()
+    stitch.depth_min(depth_bits, cells[i][1], cells[i][0], d[i])
+
+
+def test_depth_test_on_the_bits_is_a_float_min(device, rng):
+    """stitch.depth_min (integer atomic min on the float buffer's bits) leaves every cell at the smallest
+    positive distance written to it, over the whole float range, the sentinel where none was; zero,
+    negative and NaN distances are not written. Many threads write the same cells (contention)."""
+    h, w, n = 7, 9, 20000
+    cells = np.column_stack([rng.integers(0, w - 1, n), rng.integers(0, h, n)]).astype(np.int32)  # last column never
+    d = np.exp(rng.uniform(np.log(1e-30), np.log(1e30), n)).astype(np.float32)
+    d[:50] = rng.uniform(0.5, 2.0, 50)
+    d[50:60] = 0.0
+    d[60:70] = -rng.uniform(0.1, 10, 10)
+    d[70:80] = np.nan
+    depth = wp.full((h, w), float(stitch.FAR_SENTINEL), dtype=wp.float32, device=device)
+    wp.launch(_depth_writes, dim=n, device=device,
+              inputs=[wp.array(cells, dtype=wp.vec2i, device=device), wp.array(d, device=device)],
+              outputs=[depth.view(wp.int32)])
+    ref = np.full((h, w), np.float32(stitch.FAR_SENTINEL), dtype=np.float32)
+    ok = d > 0
+    np.minimum.at(ref, (cells[ok, 1], cells[ok, 0]), d[ok])
+    np.testing.assert_array_equal(depth.numpy(), ref)
+    assert (depth.numpy()[:, -1] == np.float32(stitch.FAR_SENTINEL)).all() and (ref[:, :-1] < 1e29).all()

@@ -357,10 +357,21 @@ class StitchResult:
         return self.frameset.degraded
 
 
+UPLOADS = ("auto", "pinned", "direct")
+_UPLOAD_TRIALS = 3  # uploads timed per method when the stage chooses
+
+
 class StitchStage:
     """The per-set device work around a built ``Stitcher``: upload the frames into its fixed frame
-    buffer (through a pinned host buffer on CUDA), run the kernel sequence (captured as a graph when
-    ``graph``; default on CUDA), and copy the panorama back. Times each step with the device synchronised.
+    buffer, run the kernel sequence (captured as a graph when ``graph``; default on CUDA), and copy the
+    panorama back. Times each step with the device synchronised.
+
+    ``upload`` (CUDA): "pinned" copies each camera's image into a page-locked host buffer and starts its
+    asynchronous transfer before copying the next one (host copy and transfer overlap); "direct" hands
+    the decoder's own (pageable) memory to the driver, with no host copy of ours; "auto" (default) times
+    both at construction and keeps the faster (``upload_method``, ``upload_trials_s``), since which wins
+    depends on the host's memory bandwidth and the bus. On the CPU the images are copied into the frame
+    buffer itself.
 
     ``warm_up`` (default) stitches the frame buffer once at construction, on the constructing thread: every
     per-frame kernel is compiled (and the graph captured) before the runtime starts its reader threads,
@@ -368,9 +379,11 @@ class StitchStage:
     compilation. ``warm_up_s`` is the time that took.
     """
 
-    def __init__(self, stitcher, graph: bool | None = None, warm_up: bool = True):
+    def __init__(self, stitcher, graph: bool | None = None, warm_up: bool = True, upload: str = "auto"):
         import warp as wp
 
+        if upload not in UPLOADS:
+            raise ValueError(f"upload must be one of {', '.join(UPLOADS)}, got {upload!r}")
         if not stitcher.built:
             stitcher.build()
         self.stitcher = stitcher
@@ -381,16 +394,55 @@ class StitchStage:
         ncam = len(stitcher.rig.cameras)
         self.frame_shape = (stitcher.height, stitcher.width, 3)
         self.pano_shape = (stitcher.config.pano_height, stitcher.config.pano_width)
+        self._targets = [stitcher.frame_buffer[c] for c in range(ncam)]
         if self.is_cuda:
             self._staging = wp.empty((ncam, *self.frame_shape), dtype=wp.uint8, device="cpu", pinned=True)
+            self._staging_views = [self._staging[c] for c in range(ncam)]
         else:
             self._staging = stitcher.frame_buffer  # the CPU frame buffer itself: no copy needed
         self._staging_np = self._staging.numpy()
+        self.upload_method = "pinned" if self.is_cuda else "host"
+        self.upload_trials_s = {}
+        if self.is_cuda and upload != "auto":
+            self.upload_method = upload
+        elif self.is_cuda:
+            self._choose_upload(ncam)
         self.warm_up_s = 0.0
         if warm_up:
             t0 = time.perf_counter()
             self._stitch()
             self.warm_up_s = time.perf_counter() - t0
+
+    def _choose_upload(self, ncam: int) -> None:
+        """Time ``_UPLOAD_TRIALS`` uploads of a set of (pageable, freshly allocated) frames per method;
+        keep the faster by median."""
+        rng = np.random.default_rng(0)
+        images = [rng.integers(0, 256, self.frame_shape, dtype=np.uint8) for _ in range(ncam)]
+        for method in ("pinned", "direct"):
+            self.upload_method = method
+            times = []
+            for _ in range(_UPLOAD_TRIALS + 1):  # the first one pays the drivers' first-use costs
+                t0 = time.perf_counter()
+                self._upload(images)
+                times.append(time.perf_counter() - t0)
+            self.upload_trials_s[method] = float(np.median(times[1:]))
+        self.upload_method = min(self.upload_trials_s, key=self.upload_trials_s.get)
+
+    def _upload(self, images) -> None:
+        """The set's images into the frame buffer; returns when they are there."""
+        wp = self._wp
+        if not self.is_cuda:
+            for c, img in enumerate(images):
+                np.copyto(self._staging_np[c], img)
+            return
+        for c, img in enumerate(images):
+            if (self.upload_method == "direct" and img.shape == self.frame_shape and img.dtype == np.uint8
+                    and img.flags.c_contiguous):
+                wp.copy(self._targets[c], wp.array(img, dtype=wp.uint8, device="cpu", copy=False))
+            else:
+                np.copyto(self._staging_np[c], img)
+                wp.copy(self._targets[c], self._staging_views[c])  # from pinned memory: asynchronous
+        wp.synchronize_device(self.device)
 
     def _stitch(self):
         """The kernel sequence on the frame buffer (a captured graph when ``graph``), device synchronised."""
@@ -409,13 +461,8 @@ class StitchStage:
 
     def process(self, images, want_points: bool = False) -> tuple:
         """images: per camera (H, W, 3) uint8 BGR. Returns (rgb, distance, points or None, timings)."""
-        wp = self._wp
         t0 = time.perf_counter()
-        for c, img in enumerate(images):
-            np.copyto(self._staging_np[c], img)
-        if self.is_cuda:
-            wp.copy(self.stitcher.frame_buffer, self._staging)
-            wp.synchronize_device(self.device)
+        self._upload(images)
         t1 = time.perf_counter()
         out = self._stitch()
         t2 = time.perf_counter()

@@ -160,7 +160,8 @@ def run(device: str, setting_name: str, frames: int | None = None, fps: float | 
     info = dict(setting=setting_name, inputs=f"{len(rig.cameras)}x{cam.width}x{cam.height}",
                 matching=cfg.matching_size, candidates=cfg.candidates, pano=f"{cfg.pano_width}x{cfg.pano_height}",
                 frames=frames, live_fps=fps, plan_build_s=round(plan_s, 3), device=device_name(device),
-                stage_median_ms=timer.results()[0]["median_ms"], **results)
+                stage_median_ms=timer.results()[0]["median_ms"], upload_method=stage.upload_method,
+                upload_trials_ms={k: round(v * 1e3, 3) for k, v in stage.upload_trials_s.items()}, **results)
     return timer, info
 
 
@@ -213,6 +214,12 @@ def main(argv=None) -> int:
             nan = float("nan")
             print(f"{key:22s} {r['sets_per_s']:7.2f} sets/s  latency p50 {r.get('latency_p50_ms', nan):8.1f} ms  "
                   f"p99 {r.get('latency_p99_ms', nan):8.1f} ms  dropped {r['dropped']}/{r['sets_received']}")
+    print(f"upload: {info['upload_method']} (trials, median ms: {info['upload_trials_ms'] or 'none on the CPU'})")
+    r = info.get("throughput_in_memory") or {}
+    parts = [f"{k} {r['stages_ms'][k]['p50_ms']:.2f}" for k in ("upload", "stitch", "download", "queue")
+             if k in r.get("stages_ms", {}) and "p50_ms" in r["stages_ms"][k]]
+    if parts:
+        print("throughput_in_memory per set, p50 ms: " + ", ".join(parts))
     kind = "cpu" if device == "cpu" else wp.get_device(device).name.replace(" ", "-").lower()
     path = Path(args.json) if args.json else RESULTS_DIR / f"pipeline-{setting}-{kind}.json"
     timer.to_json(path, json.loads(json.dumps(info, default=str)))

@@ -501,9 +501,22 @@ def test_stitch_stage_matches_the_stitcher_with_and_without_a_captured_graph(rng
     plain, graph = StitchStage(stitcher, graph=False), StitchStage(stitcher, graph=True)
     cold = StitchStage(stitcher, graph=False, warm_up=False)
     assert plain.warm_up_s > 0 and graph.warm_up_s > 0 and cold.warm_up_s == 0
+    stages = [plain, graph, cold]
+    if device == "cpu":
+        assert plain.upload_method == "host" and plain.upload_trials_s == {}
+    else:  # both upload paths, and the one the stage chose after timing both
+        assert plain.upload_method in ("pinned", "direct") and set(plain.upload_trials_s) == {"pinned", "direct"}
+        stages += [StitchStage(stitcher, upload="pinned"), StitchStage(stitcher, upload="direct")]
+        assert [s.upload_method for s in stages[-2:]] == ["pinned", "direct"]
+    with pytest.raises(ValueError, match="direct"):
+        StitchStage(stitcher, upload="dma")
+    # a camera image that is a view into a larger buffer (a mosaic's quarter): copied, not handed over
+    wide = np.concatenate([sets[0][0], sets[0][0]], axis=1)
+    sets[0][0] = wide[:, : sets[0][0].shape[1]]
+    assert not sets[0][0].flags.c_contiguous
     for images in sets:
         ref = stitcher.stitch_numpy(images)
-        for stage in (plain, graph, cold):
+        for stage in stages:
             rgb, distance, points, timings = stage.process(images, want_points=True)
             np.testing.assert_array_equal(rgb, ref["rgb"][..., ::-1])
             np.testing.assert_array_equal(distance, ref["distance"])

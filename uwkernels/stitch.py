@@ -295,13 +295,15 @@ def _march_box(g: wp.vec3, t: wp.vec3, cx: wp.vec3, cy: wp.vec3, exact: bool, sg
 
 @wp.kernel(enable_backward=False)
 def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.vec3), max_steps: int,
-                      tile: int, coeffs: wp.array3d(dtype=wp.vec3), boxes: wp.array3d(dtype=wp.vec4us),
+                      tile: int, row0: int, coeffs: wp.array3d(dtype=wp.vec3), boxes: wp.array3d(dtype=wp.vec4us),
                       mode: wp.array2d(dtype=wp.uint8)):
     """Per panorama pixel: the cubic path of each side (coeffs[2 side + coordinate], side 0 the + side,
     coordinate 0 the column), the mode (0: cubic paths, PATH_EXACT: march the exact path, PATH_NONE: no
     parallax direction), and per side the box of occupancy tiles (``tile`` pixels a side) that holds
-    every pixel the march of that mode reads (boxes[side]; see _tile_box)."""
+    every pixel the march of that mode reads (boxes[side]; see _tile_box). row0: the first row of the
+    launch (``bands.launch_rows``)."""
     y, x = wp.tid()
+    y = y + row0
     height = mode.shape[0]
     width = mode.shape[1]
     g = pixel_to_dir(float(x), float(y), width, height)

@@ -71,7 +71,7 @@ class StitchConfig:
 
 # The configuration fields the plan depends on (the others only change the per-frame kernels).
 _PLAN_FIELDS = ("references", "candidates", "min_dist", "max_dist", "matching_size", "pano_width", "pano_height",
-                "motion_px", "feather_deg", "blend_nodes")
+                "motion_px", "feather_deg", "blend_nodes", "inpaint_steps")
 
 
 @dataclasses.dataclass
@@ -138,6 +138,11 @@ class Stitcher:
         self.inv_far = 1.0 / cfg.max_dist
         self.centre = rig.panorama_centre(cfg.references)
         self.pack_scale = sweep.pack_scale(self.width, self.height)
+        baselines = np.array([T[r][:3, 3] - self.centre for r in cfg.references])
+        axes = np.array([T[r][:3, 2] for r in cfg.references])
+        self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
+        self.axes = wp.array(axes.astype(np.float32), dtype=wp.vec3, device=dev)
+        self.tile = stitch.occupancy_tile(cfg.pano_width)
         path = None
         if cache_dir is not None:
             path = Path(cache_dir) / f"plan-{self._plan_key(masks)}.npz"
@@ -157,21 +162,8 @@ class Stitcher:
             ref["distance"] = wp.empty((M, M), dtype=wp.float32, device=dev)
         self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size, cost_dtype,
                                          self.row_bands)
-        baselines = np.array([T[r][:3, 3] - self.centre for r in cfg.references])
-        axes = np.array([T[r][:3, 2] for r in cfg.references])
-        self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
-        self.axes = wp.array(axes.astype(np.float32), dtype=wp.vec3, device=dev)
-        # The inpainting's march, per panorama pixel: its path as cubics in the step (or the exact path
-        # where they stray) and the box of tiles each side reads; each frame marks the tiles that hold a
-        # distance, and a side whose box holds none is not marched.
-        self.tile = stitch.occupancy_tile(W)
-        self.inpaint_coeffs = wp.empty((4, H, W), dtype=wp.vec3, device=dev)
-        self.inpaint_boxes = wp.empty((2, H, W), dtype=wp.vec4us, device=dev)
-        self.inpaint_mode = wp.empty((H, W), dtype=wp.uint8, device=dev)
+        # Each frame marks the panorama tiles that hold a distance (the inpainting plan's boxes refer to them).
         self.occupied = wp.empty(((H + self.tile - 1) // self.tile, W // self.tile), dtype=wp.uint8, device=dev)
-        wp.launch(stitch.inpaint_path_plan, dim=(H, W), device=dev,
-                  inputs=[self.baselines, self.axes, cfg.inpaint_steps, self.tile],
-                  outputs=[self.inpaint_coeffs, self.inpaint_boxes, self.inpaint_mode])
         self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.depth_bits = self.depth_buffer.view(wp.int32)  # the rasteriser's depth test (stitch.depth_min)
         self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
@@ -257,6 +249,14 @@ class Stitcher:
                       inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]), _vec3(T_c_rig[:3, 3]),
                               _vec3(self.centre), cfg.min_dist, cfg.max_dist, cfg.motion_px, math.radians(cfg.feather_deg),
                               self.masks], outputs=[self.weights])
+        # The inpainting's march, per panorama pixel: its path as cubics in the step (or the exact path
+        # where they stray) and the box of tiles each side reads; a side whose box holds no distance in a
+        # frame is not marched.
+        self.inpaint_coeffs = wp.zeros((4, H, W), dtype=wp.vec3, device=dev)  # zeros where no path: files repeat
+        self.inpaint_boxes = wp.zeros((2, H, W), dtype=wp.vec4us, device=dev)
+        self.inpaint_mode = wp.empty((H, W), dtype=wp.uint8, device=dev)
+        bands.launch_rows(stitch.inpaint_path_plan, (H, W), [self.baselines, self.axes, cfg.inpaint_steps, self.tile],
+                          [self.inpaint_coeffs, self.inpaint_boxes, self.inpaint_mode], dev, self.row_bands)
         self.blend_table = None
         if cfg.blend_nodes:
             self.blend_table = wp.full((ncam, cfg.blend_nodes, H, W), wp.vec2(-1.0e9, -1.0e9), dtype=wp.vec2, device=dev)
@@ -270,7 +270,8 @@ class Stitcher:
                                               self.weights], outputs=[self.blend_table])
 
     _PLAN_REF_KEYS = ("grid_uv", "origin", "direction", "valid", "selected", "sweep_uv")
-    _PLAN_VERSION = 2  # 2: packed sweep grid
+    _PLAN_VERSION = 3  # 2: packed sweep grid; 3: with the inpainting plan
+    _PLAN_INPAINT = {"inpaint_coeffs": wp.vec3, "inpaint_boxes": wp.vec4us, "inpaint_mode": wp.uint8}
 
     def _plan_key(self, masks) -> str:
         import hashlib
@@ -284,6 +285,7 @@ class Stitcher:
 
     def _save_plan(self, path) -> None:
         arrays = {"weights": self.weights.numpy()}
+        arrays.update({k: getattr(self, k).numpy() for k in self._PLAN_INPAINT})
         if self.blend_table is not None:
             arrays["blend_table"] = self.blend_table.numpy()
         for i, ref in enumerate(self.refs):
@@ -306,6 +308,7 @@ class Stitcher:
                 refs.append({k: wp.array(data[f"ref{i}_{k}"], dtype=dtypes[k], device=self.device)
                              for k in self._PLAN_REF_KEYS})
             weights = wp.array(data["weights"], dtype=wp.float32, device=self.device)
+            inpaint = {k: wp.array(data[k], dtype=t, device=self.device) for k, t in self._PLAN_INPAINT.items()}
             table = None
             if self.config.blend_nodes:
                 table = wp.array(data["blend_table"], dtype=wp.vec2, device=self.device)
@@ -313,6 +316,8 @@ class Stitcher:
             warnings.warn(f"{path}: cached stitching plan unreadable ({exc}); computing it again")
             return False
         self.refs, self.weights, self.blend_table = refs, weights, table
+        for k, v in inpaint.items():
+            setattr(self, k, v)
         return True
 
     # -------------------------------------------------------------------------------------- per frame

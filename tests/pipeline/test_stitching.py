@@ -212,18 +212,23 @@ def test_gains_and_vignetting_estimated_from_overlaps(scene):
     assert fixed < 0.7 * raw, (raw, fixed)
 
 
-def test_plan_cache_round_trip(scene, stitched, tmp_path):
+def test_plan_cache_round_trip(scene, stitched, tmp_path, monkeypatch):
     rig, frames, _ = scene
     _, ref = stitched
     a = Stitcher(rig, _config(), "cpu").build(cache_dir=tmp_path)
     files = list(tmp_path.glob("plan-*.npz"))
     assert len(files) == 1
-    b = Stitcher(rig, _config(), "cpu").build(cache_dir=tmp_path)  # read back, not recomputed
+    with monkeypatch.context() as m:  # read back, not recomputed (the inpainting plan included)
+        m.setattr(Stitcher, "_compute_plan", lambda self, T: pytest.fail("plan recomputed"))
+        b = Stitcher(rig, _config(), "cpu").build(cache_dir=tmp_path)
+    for k in ("inpaint_coeffs", "inpaint_boxes", "inpaint_mode"):
+        assert np.array_equal(getattr(b, k).numpy(), getattr(a, k).numpy(), equal_nan=k == "inpaint_coeffs")
     out = b.stitch_numpy(frames)
     assert np.array_equal(out["distance"], ref["distance"]) and np.array_equal(out["rgb"], ref["rgb"])
     # Another configuration gets its own plan; a damaged file is recomputed with a warning.
     Stitcher(rig, _config(candidates=12), "cpu").build(cache_dir=tmp_path)
-    assert len(list(tmp_path.glob("plan-*.npz"))) == 2
+    Stitcher(rig, _config(inpaint_steps=32), "cpu").build(cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("plan-*.npz"))) == 3
     files[0].write_bytes(b"not a plan")
     with pytest.warns(UserWarning, match="cached stitching plan unreadable"):
         c = Stitcher(rig, _config(), "cpu").build(cache_dir=tmp_path)

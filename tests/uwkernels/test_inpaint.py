@@ -36,9 +36,10 @@ def _plan(baselines, axes, device):
     coeffs = wp.empty((4, H, W), dtype=wp.vec3, device=device)
     boxes = wp.empty((2, H, W), dtype=wp.vec4us, device=device)
     mode = wp.empty((H, W), dtype=wp.uint8, device=device)
-    wp.launch(stitch.inpaint_path_plan, dim=(H, W), device=device,
-              inputs=[wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device),
-                      STEPS, TILE], outputs=[coeffs, boxes, mode])
+    # in three row bands (threads on the CPU, one launch on CUDA), as the stitcher plans it
+    bands.launch_rows(stitch.inpaint_path_plan, (H, W),
+                      [wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device),
+                       STEPS, TILE], [coeffs, boxes, mode], device, 3)
     return coeffs, boxes, mode
 
 

@@ -8,7 +8,7 @@ export PYTHONUNBUFFERED=1 PYTHONHASHSEED=0
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
 python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
 # Kernel and stitcher tests on cuda:0 (test files that need Rerun or PyYAML are not collected here).
-python -m pytest -q -m cuda tests/uwkernels -p no:cacheprovider 2>&1 | tail -8 | tee "$OUT_DIR/cuda-tests.txt"
+python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider 2>&1 | tail -8 | tee "$OUT_DIR/cuda-tests.txt"
 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider 2>&1 | tail -4 | tee -a "$OUT_DIR/cuda-tests.txt"
 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json" 2>&1 | tail -9
 for s in published full; do

@@ -1,25 +1,72 @@
 #!/usr/bin/env bash
-# The GPU session in one command: CUDA kernel tests, then the benchmarks, results into DIR.
-# Usage (from the repository root, Warp importable): bash profiling/gpu_suite.sh DIR
-set -uo pipefail
+# The GPU session in one command: benchmarks and CUDA tests in priority order, results into DIR.
+# Usage (from the repository root, Warp importable):
+#   bash profiling/gpu_suite.sh DIR [DEADLINE_S] [OLD_TREE]
+# DEADLINE_S (default 3600): a step runs only if it can finish before this many seconds from the start
+# (each step has its own limit, cut to the time left), so that a device call of limited length always
+# returns its results. OLD_TREE: a tree of an earlier version (e.g. `git archive 1b47efb uwkernels pipeline
+# profiling | tar -x -C OLD_TREE`) timed on the same card as the baseline.
+set -u
 OUT_DIR="${1:-profiling/results}"
+DEADLINE="${2:-3600}"
+OLD="${3:-}"
+ROOT=$PWD
 mkdir -p "$OUT_DIR"
+OUT_DIR=$(cd "$OUT_DIR" && pwd)
+[ -n "$OLD" ] && OLD=$(cd "$OLD" && pwd)
+LOG="$OUT_DIR/log.txt"
 export PYTHONUNBUFFERED=1 PYTHONHASHSEED=0
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
+T0=$(date +%s)
+step() { echo "=== [$(( $(date +%s) - T0 ))s] $*" | tee -a "$LOG"; }
+# limited LIMIT CMD...: CMD under a timeout of min(LIMIT, time left - 15 s), skipped under 10 s.
+limited() {
+  local lim=$1; shift
+  local left=$(( DEADLINE - ($(date +%s) - T0) - 15 ))
+  [ "$left" -lt "$lim" ] && lim=$left
+  if [ "$lim" -lt 10 ]; then echo "skipped (deadline): $*" | tee -a "$LOG"; return 0; fi
+  timeout "$lim" "$@" >> "$LOG" 2>&1 || echo "exit $?: $*" | tee -a "$LOG"
+}
+nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
 python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
-# Kernel and stitcher tests on cuda:0 (test files that need Rerun or PyYAML are not collected here).
-python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider 2>&1 | tail -8 | tee "$OUT_DIR/cuda-tests.txt"
-python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider 2>&1 | tail -4 | tee -a "$OUT_DIR/cuda-tests.txt"
-python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json" 2>&1 | tail -9
+
+step "per-kernel profile, published (compiles the stitch kernels)"
+limited 150 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
+for sp in published:fixed16 published:single full:fixed16 full:single; do
+  s=${sp%%:*}; p=${sp##*:}
+  step "stitch $s $p"
+  limited 60 python -m profiling.bench_stitch --device cuda:0 --setting "$s" --cost-precision "$p" --repeats 30 \
+    --json "$OUT_DIR/stitch-$s-$p-cuda.json"
+done
+step "live pipeline, four 2028x1520 streams"
+limited 170 python -m profiling.bench_pipeline --device cuda:0 --setting full --frames 200 \
+  --json "$OUT_DIR/pipeline-full-cuda.json"
+if [ -n "$OLD" ]; then
+  step "baseline: $OLD, published"
+  (cd "$OLD" && PYTHONPATH="$OLD:${PYTHONPATH:-}" limited 90 python -m profiling.bench_stitch --device cuda:0 \
+    --setting published --repeats 30 --json "$OUT_DIR/old-stitch-published-cuda.json")
+fi
+step "CUDA tests (kernels, stitch stage, CPU against CUDA stitching)"
+# Test files that need Rerun or PyYAML are not collected here.
+limited 300 python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
+limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
+step "per-kernel profile, full"
+limited 60 python -m profiling.profile_kernels --setting full --frames tank --json "$OUT_DIR/kernels-full-cuda.json"
+for p in fixed16 single half; do
+  step "stitching accuracy on the GPU, $p"
+  limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$p" --out "$OUT_DIR/stitch-accuracy-$p-cuda.json"
+done
 for s in published full; do
-  python -m profiling.profile_kernels --setting $s --frames tank --json "$OUT_DIR/kernels-$s-cuda.json" 2>&1 | tail -30
-  for p in single half fixed16; do
-    python -m profiling.bench_stitch --device cuda:0 --setting $s --cost-precision $p --repeats 30 \
-      --json "$OUT_DIR/stitch-$s-$p-cuda.json" 2>&1 | tail -10
-  done
+  step "stitch $s half"
+  limited 60 python -m profiling.bench_stitch --device cuda:0 --setting "$s" --cost-precision half --repeats 30 \
+    --json "$OUT_DIR/stitch-$s-half-cuda.json"
 done
-python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json" 2>&1 | tail -10
-for p in single half fixed16; do
-  python -m profiling.eval_stitch --device cuda:0 --cost-precision $p --out "$OUT_DIR/stitch-accuracy-$p-cuda.json" 2>&1 | tail -9
-done
-python -m profiling.bench_pipeline --device cuda:0 --setting full --json "$OUT_DIR/pipeline-full-cuda.json" 2>&1 | tail -10
+if [ -n "$OLD" ]; then
+  step "baseline: $OLD, full"
+  (cd "$OLD" && PYTHONPATH="$OLD:${PYTHONPATH:-}" limited 90 python -m profiling.bench_stitch --device cuda:0 \
+    --setting full --repeats 30 --json "$OUT_DIR/old-stitch-full-cuda.json")
+fi
+step "ray tables, renderer"
+limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
+limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
+step done
+grep -h "passed\|failed" "$LOG" | tail -4 > "$OUT_DIR/cuda-tests.txt"

@@ -418,14 +418,23 @@ class StitchStage:
         keep the faster by median."""
         rng = np.random.default_rng(0)
         images = [rng.integers(0, 256, self.frame_shape, dtype=np.uint8) for _ in range(ncam)]
+        failures = {}
         for method in ("pinned", "direct"):
             self.upload_method = method
             times = []
-            for _ in range(_UPLOAD_TRIALS + 1):  # the first one pays the drivers' first-use costs
-                t0 = time.perf_counter()
-                self._upload(images)
-                times.append(time.perf_counter() - t0)
+            try:
+                for _ in range(_UPLOAD_TRIALS + 1):  # the first one pays the drivers' first-use costs
+                    t0 = time.perf_counter()
+                    self._upload(images)
+                    times.append(time.perf_counter() - t0)
+            except Exception as exc:  # a driver that refuses one way still leaves the other
+                failures[method] = exc
+                log.warning(f"{method} upload failed on {self.device} ({exc}); not used")
+                continue
             self.upload_trials_s[method] = float(np.median(times[1:]))
+        if not self.upload_trials_s:
+            raise RuntimeError(f"cannot upload frames to {self.device}: " +
+                               "; ".join(f"{m}: {e}" for m, e in failures.items()))
         self.upload_method = min(self.upload_trials_s, key=self.upload_trials_s.get)
 
     def _upload(self, images) -> None:

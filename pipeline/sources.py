@@ -278,9 +278,7 @@ class ImageFolderStream(Stream):
         if self._files is None:
             if not self.folder.is_dir():
                 raise Uw360Error(f"{self.folder}: camera folder does not exist")
-            files = [p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and p.stem != "mask"]
-            files.sort(key=lambda p: (_frame_number(p.stem, -1), p.stem))
-            self._files = [(_frame_number(p.stem, k), p) for k, p in enumerate(files)]
+            self._files = _numbered_images(self.folder)
 
     def read(self) -> Packet | None:
         if self._i >= len(self._files):
@@ -289,6 +287,14 @@ class ImageFolderStream(Stream):
         self._i += 1
         img, problem, dt = _imread(path)
         return Packet([img], float(number), time.monotonic(), dt, [problem], label=path.name)
+
+
+def _numbered_images(folder: Path) -> list:
+    """The images of a folder (masks left out) as (frame number, path), in frame-number order; a file
+    whose name holds no number takes its position in that order."""
+    files = [p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and p.stem != "mask"]
+    files.sort(key=lambda p: (_frame_number(p.stem, -1), p.stem))
+    return [(_frame_number(p.stem, k), p) for k, p in enumerate(files)]
 
 
 class MosaicFolderStream(Stream):
@@ -303,9 +309,7 @@ class MosaicFolderStream(Stream):
 
     def open(self) -> None:
         if self._files is None:
-            files = [p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and p.stem != "mask"]
-            files.sort(key=lambda p: (_frame_number(p.stem, -1), p.stem))
-            self._files = [(_frame_number(p.stem, k), p) for k, p in enumerate(files)]
+            self._files = _numbered_images(self.folder)
 
     def read(self) -> Packet | None:
         if self._i >= len(self._files):

@@ -7,6 +7,10 @@ import math
 import re
 
 DEVICE_PATTERN = re.compile(r"^(cpu|cuda(:\d+)?)$")
+# uwkernels.coststore.PRECISIONS and DEFAULT_PRECISION, named here so that parsing needs no Warp (a test
+# checks that they agree).
+COST_PRECISIONS = ("single", "half", "fixed16")
+DEFAULT_COST_PRECISION = "fixed16"
 SIZE_PATTERN = re.compile(r"^(\d+)x(\d+)$")
 
 

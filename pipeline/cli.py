@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import Uw360Error
+from .argtypes import COST_PRECISIONS, DEFAULT_COST_PRECISION
 from .argtypes import positive_float as _positive_float, positive_int as _positive_int, device as _device
 
 EXIT_OK = 0
@@ -670,8 +671,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_device(b)
     b.add_argument("--setting", choices=("published", "full", "cpu", "tiny"), default=None,
                    help="benchmark setting (default: published on CUDA, cpu on the CPU)")
-    b.add_argument("--cost-precision", choices=("single", "half", "fixed16"), default="fixed16",
-                   help="storage of the cost volume and its pyramid (default: fixed16)")
+    b.add_argument("--cost-precision", choices=COST_PRECISIONS, default=DEFAULT_COST_PRECISION,
+                   help=f"storage of the cost volume and its pyramid (default: {DEFAULT_COST_PRECISION})")
     b.add_argument("--repeats", type=_positive_int, default=20, metavar="N", help="timed runs per stage (default: 20)")
     b.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON to FILE")
     b.add_argument("--rerun", default=None, metavar="FILE.rrd",

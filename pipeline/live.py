@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import Uw360Error
+from .argtypes import COST_PRECISIONS, DEFAULT_COST_PRECISION
 from .argtypes import positive_int as _positive_int, non_negative_int as _non_negative_int, positive_float as _positive_float, non_negative_float as _non_negative_float, device as _device
 
 log = logging.getLogger("uw360.live")
@@ -180,9 +181,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="nearest candidate in metres (default: 0.55)")
     g.add_argument("--max-dist", type=_positive_float, default=100.0, metavar="M",
                    help="farthest candidate in metres (default: 100)")
-    g.add_argument("--cost-precision", choices=("single", "half", "fixed16"), default=None,
+    g.add_argument("--cost-precision", choices=COST_PRECISIONS, default=DEFAULT_COST_PRECISION,
                    help="storage of the cost volume and its pyramid: float32, float16 or 16-bit fixed point "
-                        "(default: fixed16)")
+                        f"(default: {DEFAULT_COST_PRECISION})")
     g.add_argument("--references", type=int, nargs="+", default=[0, 1], metavar="I",
                    help="reference camera indices (default: 0 1, the uwa360 rig's two top cameras)")
     g.add_argument("--plan-cache", default=None, metavar="DIR",

@@ -21,6 +21,7 @@ import numpy as np
 import warp as wp
 
 from profiling.harness import StageTimer
+from uwkernels import coststore
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 SETTINGS = {
@@ -62,7 +63,7 @@ def textured_frames(rig, seed: int = 0) -> np.ndarray:
     return np.stack(out)
 
 
-def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3, cost_precision: str = "fixed16",
+def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3, cost_precision: str = coststore.DEFAULT_PRECISION,
         row_bands: int | None = None):
     from pipeline.stitching import StitchConfig, Stitcher
 
@@ -109,7 +110,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")
     ap.add_argument("--setting", choices=sorted(SETTINGS), default=None)
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--cost-precision", choices=("single", "half", "fixed16"), default="fixed16",
+    ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=coststore.DEFAULT_PRECISION,
                     help="storage of the cost volume (StitchConfig.cost_precision)")
     ap.add_argument("--row-bands", type=int, default=None,
                     help="CPU threads for the banded per-frame kernels (default: the CPU count)")

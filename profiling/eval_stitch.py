@@ -96,6 +96,8 @@ def evaluate(rig, frames, truth_rgb, truth_dist, cfg, device, label):
 def main(argv=None) -> int:
     import warp as wp
 
+    from uwkernels import coststore
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--scale", type=float, default=None, help="camera scale (default 0.25 CPU, 0.6 CUDA)")
@@ -103,7 +105,7 @@ def main(argv=None) -> int:
     ap.add_argument("--candidates", type=int, default=32)
     ap.add_argument("--pano", default=None, help="WxH (default 512x256 CPU, 2048x1024 CUDA)")
     ap.add_argument("--supersample", type=int, default=2)
-    ap.add_argument("--cost-precision", choices=("single", "half", "fixed16"), default="fixed16",
+    ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=coststore.DEFAULT_PRECISION,
                     help="storage of the cost volume (StitchConfig.cost_precision)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)

@@ -18,6 +18,8 @@ from collections import defaultdict
 import numpy as np
 import warp as wp
 
+from uwkernels import coststore
+
 
 def tank_frames(rig, device: str) -> np.ndarray:
     from pipeline.sources import SyntheticStream
@@ -81,7 +83,7 @@ def main(argv=None) -> int:
     ap.add_argument("--setting", default="published")
     ap.add_argument("--frames", choices=("textured", "tank"), default="tank")
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--cost-precision", choices=("single", "half", "fixed16"), default=None,
+    ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=None,
                     help="StitchConfig.cost_precision (default: the config's)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)

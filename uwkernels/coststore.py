@@ -20,6 +20,7 @@ FIXED_STEPS = wp.constant(256.0)  # fixed16 steps per colour level
 _FIXED_MAX = wp.constant(65535.0)
 
 PRECISIONS = {"single": wp.float32, "half": wp.float16, "fixed16": wp.uint16}
+DEFAULT_PRECISION = "fixed16"  # every stitching metric within 0.6 % of float32 (profiling/PERFORMANCE.md)
 
 
 def dtype_of(precision: str):

@@ -34,7 +34,7 @@ class StitchConfig:
     # level), "half" (float16) or "single" (float32); the 16-bit ones halve the bytes of the matching and
     # aggregation passes. fixed16 keeps every stitching metric within 0.6 % of float32, float16 moves some
     # by up to 1.8 % (profiling/PERFORMANCE.md).
-    cost_precision: str = "fixed16"
+    cost_precision: str = coststore.DEFAULT_PRECISION
     max_depth_ratio: float = 1.25      # quads whose corner distances differ more are disocclusions
     max_quad_span_px: float = 32.0
     inpaint_steps: int = 64            # how far (panorama pixels) the parallax inpainting searches

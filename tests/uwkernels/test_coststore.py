@@ -53,3 +53,11 @@ def test_store_and_load_match_numpy(device, rng, precision):
 def test_unknown_precision_is_named():
     with pytest.raises(ValueError, match="fixed16"):
         coststore.dtype_of("double")
+
+
+def test_command_line_names_agree_with_the_storages():
+    """The command line names the storages without importing Warp: the same names and default."""
+    from pipeline import argtypes
+
+    assert argtypes.COST_PRECISIONS == tuple(coststore.PRECISIONS)
+    assert argtypes.DEFAULT_COST_PRECISION == coststore.DEFAULT_PRECISION

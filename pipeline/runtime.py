@@ -394,19 +394,20 @@ class StitchStage:
         ncam = len(stitcher.rig.cameras)
         self.frame_shape = (stitcher.height, stitcher.width, 3)
         self.pano_shape = (stitcher.config.pano_height, stitcher.config.pano_width)
-        self._targets = [stitcher.frame_buffer[c] for c in range(ncam)]
         if self.is_cuda:
             self._staging = wp.empty((ncam, *self.frame_shape), dtype=wp.uint8, device="cpu", pinned=True)
             self._staging_views = [self._staging[c] for c in range(ncam)]
+            self._targets = [stitcher.frame_buffer[c] for c in range(ncam)]
         else:
             self._staging = stitcher.frame_buffer  # the CPU frame buffer itself: no copy needed
         self._staging_np = self._staging.numpy()
-        self.upload_method = "pinned" if self.is_cuda else "host"
         self.upload_trials_s = {}
-        if self.is_cuda and upload != "auto":
-            self.upload_method = upload
-        elif self.is_cuda:
+        if not self.is_cuda:
+            self.upload_method = "host"
+        elif upload == "auto":
             self._choose_upload(ncam)
+        else:
+            self.upload_method = upload
         self.warm_up_s = 0.0
         if warm_up:
             t0 = time.perf_counter()

@@ -173,7 +173,6 @@ class Pyramid:
                  min_size: int = 4, dtype=wp.float32, row_bands: int = 1):
         self.device = device
         self.row_bands = row_bands
-        self.dtype = dtype
         self.inv_i = 1.0 / (2.0 * sigma_i * sigma_i)
         self.inv_s = 1.0 / (2.0 * sigma_s * sigma_s)
         self.shapes = [(height, width)]

@@ -269,7 +269,8 @@ class Stitcher:
                                               _vec3(T_c_rig[:3, 3]), _vec3(self.centre), self.inv_near, self.inv_far,
                                               self.weights], outputs=[self.blend_table])
 
-    _PLAN_REF_KEYS = ("grid_uv", "origin", "direction", "valid", "selected", "sweep_uv")
+    _PLAN_REF = {"grid_uv": wp.vec2, "origin": wp.vec3, "direction": wp.vec3, "valid": wp.uint8, "selected": wp.int32,
+                 "sweep_uv": wp.uint32}
     _PLAN_VERSION = 3  # 2: packed sweep grid; 3: with the inpainting plan
     _PLAN_INPAINT = {"inpaint_coeffs": wp.vec3, "inpaint_boxes": wp.vec4us, "inpaint_mode": wp.uint8}
 
@@ -289,7 +290,7 @@ class Stitcher:
         if self.blend_table is not None:
             arrays["blend_table"] = self.blend_table.numpy()
         for i, ref in enumerate(self.refs):
-            for key in self._PLAN_REF_KEYS:
+            for key in self._PLAN_REF:
                 arrays[f"ref{i}_{key}"] = ref[key].numpy()
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")
@@ -301,12 +302,10 @@ class Stitcher:
             return False
         try:
             data = np.load(path)
-            dtypes = {"grid_uv": wp.vec2, "origin": wp.vec3, "direction": wp.vec3, "valid": wp.uint8,
-                      "selected": wp.int32, "sweep_uv": wp.uint32}
             refs = []
             for i, _ in enumerate(self.config.references):
-                refs.append({k: wp.array(data[f"ref{i}_{k}"], dtype=dtypes[k], device=self.device)
-                             for k in self._PLAN_REF_KEYS})
+                refs.append({k: wp.array(data[f"ref{i}_{k}"], dtype=t, device=self.device)
+                             for k, t in self._PLAN_REF.items()})
             weights = wp.array(data["weights"], dtype=wp.float32, device=self.device)
             inpaint = {k: wp.array(data[k], dtype=t, device=self.device) for k, t in self._PLAN_INPAINT.items()}
             table = None

@@ -63,8 +63,8 @@ def textured_frames(rig, seed: int = 0) -> np.ndarray:
     return np.stack(out)
 
 
-def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3, cost_precision: str = coststore.DEFAULT_PRECISION,
-        row_bands: int | None = None):
+def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3,
+        cost_precision: str = coststore.DEFAULT_PRECISION, row_bands: int | None = None):
     from pipeline.stitching import StitchConfig, Stitcher
 
     setting = SETTINGS[setting_name]

@@ -66,6 +66,10 @@ NO_CUDA_MESSAGE = "no CUDA device: running on the CPU"
 _WARP_NO_DRIVER_LINE = "Could not find or load the NVIDIA CUDA driver"
 
 RIG_FORMATS = ("native", "basalt", "kalibr", "opencv")
+# The settings of profiling/bench_stitch.py (its SETTINGS keys; a test checks they agree), named here so that
+# building the parser imports neither Warp nor the profiling package.
+BENCH_STITCH_SETTINGS = ("published", "full", "cpu", "tiny")
+
 # Subcommands defined next to the code they drive (add_parser(subparsers) and run(args) in each).
 COMMAND_MODULES = ("pipeline.synth.command", "pipeline.calibration.command", "pipeline.stitching.command",
                    "pipeline.rsfm.command", "pipeline.live")
@@ -669,7 +673,7 @@ def build_parser() -> argparse.ArgumentParser:
             "CPU), tiny (a smoke run). The plan is built first (minutes on a CPU at the larger settings)."),
     )
     _add_device(b)
-    b.add_argument("--setting", choices=("published", "full", "cpu", "tiny"), default=None,
+    b.add_argument("--setting", choices=BENCH_STITCH_SETTINGS, default=None,
                    help="benchmark setting (default: published on CUDA, cpu on the CPU)")
     b.add_argument("--cost-precision", choices=COST_PRECISIONS, default=DEFAULT_COST_PRECISION,
                    help=f"storage of the cost volume and its pyramid (default: {DEFAULT_COST_PRECISION})")

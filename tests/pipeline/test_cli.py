@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import io
 import json
@@ -163,6 +164,13 @@ def _run_bench(tmp_path, capsys, argv):
     return captured, doc, {s["stage"]: s for s in doc["stages"]}
 
 
+def _subparser(parser, *names):
+    for name in names:
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[name]
+    return parser
+
+
 def test_bench_raytables_prints_stages(tmp_path, capsys):
     captured, doc, stages = _run_bench(tmp_path, capsys, ["raytables", "--scale", "0.05"])
     assert "raytables_uwa360" in captured.out and "raytable_cam3" in captured.out
@@ -180,6 +188,14 @@ def test_bench_stitch_prints_the_stage_table(tmp_path, capsys):
     assert set(stages) == {"prepare", "match", "aggregate_wta", "rasterise_inpaint", "blend"}
     assert all(s["median_ms"] > 0 for s in stages.values())
     assert doc["setting"]["setting"] == "tiny" and doc["setting"]["frame_graph_ms"] > 0
+
+
+def test_bench_stitch_settings_are_the_benchmarks_own():
+    from profiling import bench_stitch
+
+    assert sorted(cli.BENCH_STITCH_SETTINGS) == sorted(bench_stitch.SETTINGS)
+    action = next(a for a in _subparser(cli.build_parser(), "bench", "stitch")._actions if a.dest == "setting")
+    assert tuple(action.choices) == cli.BENCH_STITCH_SETTINGS
 
 
 def test_unknown_rig_file_is_one_line_error(tmp_path, capsys):

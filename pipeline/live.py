@@ -100,6 +100,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                           DEFAULT_SYNC_TIMEOUT_S, DEFAULT_SYNC_TOLERANCE_S)
     from .sinks import DEFAULT_BIND, DEFAULT_GRPC_PORT, DEFAULT_WEB_PORT, POINTS_EVERY
     from .sources import DEFAULT_OPEN_TIMEOUT_S, DEFAULT_READ_TIMEOUT_S
+    from .storage import DEFAULT_MIN_FREE_BYTES
 
     p = subparsers.add_parser(
         "run", formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -158,6 +159,17 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--save-every", type=_positive_int, default=1, metavar="N",
                    help="write the --save files of every N-th set (default: 1)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty --record folder")
+    g = p.add_argument_group("long recordings")
+    g.add_argument("--segment-minutes", type=_positive_float, default=None, metavar="M",
+                   help="split panorama.mp4 and the --rerun recording into files of M minutes each "
+                        "(panorama-0000.mp4, ..., FILE-0000.rrd, ...; each complete in itself; default: one file each)")
+    g.add_argument("--keep-gb", type=_positive_float, default=None, metavar="GB",
+                   help="keep at most GB gigabytes of this run's recorded files (completed segments and --save "
+                        "files, oldest deleted first; default: no limit)")
+    g.add_argument("--min-free-gb", type=_non_negative_float, default=DEFAULT_MIN_FREE_BYTES / 1e9, metavar="GB",
+                   help="keep GB gigabytes free on each disk written to: the oldest completed files of this run are "
+                        "deleted first, and when none is left the file outputs pause until space is back (the "
+                        f"stitching and the viewer go on; 0: off; default: {DEFAULT_MIN_FREE_BYTES / 1e9:g})")
     p.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
                    help="stop after N sets were processed (default: run until the input ends or Ctrl-C)")
     g = p.add_argument_group("synthetic source")
@@ -386,6 +398,23 @@ def _summary_text(snap: dict) -> list:
     return lines
 
 
+def _files_text(paths: list, default) -> str:
+    """panorama.mp4, or panorama-0000.mp4 .. panorama-0012.mp4 (13 files) for segments."""
+    if not paths:
+        return Path(default).name
+    if len(paths) == 1:
+        return Path(paths[0]).name
+    return f"{Path(paths[0]).name} .. {Path(paths[-1]).name} ({len(paths)} files)"
+
+
+def _disk_text(budget) -> list:
+    d = budget.summary()
+    if not (d["deleted_files"] or d["skipped_writes"] or d["pauses"]):
+        return []
+    return [f"disk: {d['deleted_files']} old files deleted ({d['deleted_bytes'] / 1e9:.3g} GB), "
+            f"{d['skipped_writes']} writes skipped in {d['pauses']} pause(s) for lack of space"]
+
+
 def _jsonable(snap: dict) -> dict:
     return json.loads(json.dumps(snap, default=lambda o: str(o)))
 
@@ -412,11 +441,15 @@ def run(args) -> int:
     from .sinks import LatestSink, RerunSink, StillsSink, VideoSink
     from .sources import SourceOptions, open_source
     from .stitching import Stitcher
+    from .storage import DiskBudget
 
     with _logging_to_stderr("uw360 run"):
         _quiet_decoders(getattr(args, "verbose", False))
         if args.save and args.record is None:
             raise Uw360Error("--save needs --record DIR (the folder the files go into)")
+        for name, value in (("--segment-minutes", args.segment_minutes), ("--keep-gb", args.keep_gb)):
+            if value is not None and args.record is None and args.rerun is None:
+                raise Uw360Error(f"{name} applies to the files of --record DIR and --rerun FILE.rrd; neither is given")
         wp = init_warp(getattr(args, "verbose", False))
         device = resolve_device(args.device, wp)
         kind = "cpu" if device == "cpu" else "cuda"
@@ -445,26 +478,34 @@ def run(args) -> int:
         log.info(f"plan ready in {time.perf_counter() - t0:.1f} s")
 
         sinks = []
-        rerun_sink = None
+        rerun_sink = video = None
+        segment_s = None if args.segment_minutes is None else 60.0 * args.segment_minutes
+        budget = None
+        if record is not None or args.rerun:
+            budget = DiskBudget(max_bytes=None if args.keep_gb is None else round(args.keep_gb * 1e9),
+                                min_free_bytes=round(args.min_free_gb * 1e9))
         if args.rerun or args.serve:
             rerun_sink = RerunSink(Path(args.rerun).expanduser() if args.rerun else None, serve=args.serve,
                                    bind=args.bind, grpc_port=args.grpc_port, web_port=args.web_port or None,
-                                   points_every=args.points_every)
+                                   points_every=args.points_every, segment_s=segment_s, budget=budget)
             sinks.append(rerun_sink)
         latest = None
         if record is not None:
             fps = args.video_fps or (args.fps if synthetic and args.fps else SYNTHETIC_FPS)
-            sinks.append(VideoSink(record / "panorama.mp4", fps=fps))
+            video = VideoSink(record / "panorama.mp4", fps=fps, segment_s=segment_s, budget=budget)
+            sinks.append(video)
             latest = LatestSink(record, exr="exr" in args.save)
             sinks.append(latest)
             if args.save:
                 sinks.append(StillsSink(record, png="png" in args.save, exr="exr" in args.save, ply="ply" in args.save,
-                                        every=args.save_every))
+                                        every=args.save_every, budget=budget))
         config = RuntimeConfig(queue_size=args.queue, sync_tolerance=args.sync_tolerance,
                                sync_timeout_s=args.sync_timeout, degraded=args.degraded, max_frames=args.max_frames,
                                reconnect_max_s=args.reconnect_max, status_interval_s=args.status_every)
         graph = {"auto": None, "on": True, "off": False}[args.cuda_graph]
         runtime = build_runtime(rig, streams, stitcher, sinks, config, graph=graph)
+        if budget is not None:
+            budget.report = runtime.report  # deletions and pauses go to the log and the viewer
         source_text = " ".join(args.source)
         log.info(f"running {source_text} on {device}" + ("" if runtime.live else " (every frame; not live)")
                  + ("; Ctrl-C stops" if sys.stdin is not None and sys.stdin.isatty() else ""))
@@ -485,12 +526,25 @@ def run(args) -> int:
         workdir.cleanup()
         for line in _summary_text(snap):
             print(line)
+        if budget is not None:
+            snap["disk"] = budget.summary()
+            snap["files"] = {"video": [p.name for p in video.paths] if video else [],
+                             "rerun": [str(p) for p in rerun_sink.paths] if rerun_sink else []}
+            for line in _disk_text(budget):
+                print(line)
         if record is not None:
             (record / "summary.json").write_text(json.dumps(_jsonable(snap), indent=2) + "\n", encoding="utf-8")
-            print(f"recorded in {record}: panorama.mp4" + (", panorama.png" if latest.paths else "")
+            print(f"recorded in {record}: {_files_text(video.paths, 'panorama.mp4')}"
+                  + (", panorama.png" if latest.paths else "")
                   + (", " + ", ".join(args.save) + " files" if args.save else "") + ", summary.json")
         if args.rerun:
-            print(f"Rerun recording: {args.rerun} (open with: rerun {args.rerun})")
+            if rerun_sink.segments.enabled and rerun_sink.paths:
+                first = rerun_sink.paths[0]
+                pattern = first.with_name(f"{Path(args.rerun).stem}-*{first.suffix}")
+                print(f"Rerun recording: {_files_text(rerun_sink.paths, args.rerun)} (open them together with: "
+                      f"rerun {pattern})")
+            else:
+                print(f"Rerun recording: {args.rerun} (open with: rerun {args.rerun})")
         if snap["error"] and snap["counters"]["stitched"] == 0:
             print(f"uw360 run: error: {snap['error']}", file=sys.stderr)
             return EXIT_FAILED

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FormatError, Uw360Error
+from .storage import Segments
 
 # Rerun: images larger than this many pixels are JPEG-compressed; panoramas are shown at most
 # PANORAMA_MAX_WIDTH wide, cameras at most CAMERA_MAX_WIDTH (a 2048x1024 colour + depth pair at 30 fps
@@ -151,42 +152,76 @@ def _imwrite(path: Path, bgr: np.ndarray) -> None:
 
 
 class VideoSink:
-    """The colour panorama as an MP4 video (mp4v), opened at the first panorama with its size."""
+    """The colour panorama as an MP4 video (mp4v), opened at the first panorama with its size.
 
-    def __init__(self, path, fps: float = 10.0):
-        self.path = Path(path)
+    segment_s: start a new file every segment_s seconds (panorama-0000.mp4, panorama-0001.mp4, ...; None:
+    one file, ``path``); budget: a ``pipeline.storage.DiskBudget`` that gets every completed segment and
+    pauses writing while the disk is short (frames skipped then are counted in ``skipped``). ``paths`` lists
+    the files written, oldest first (the budget may have deleted the oldest since)."""
+
+    def __init__(self, path, fps: float = 10.0, segment_s: float | None = None, budget=None, clock=time.monotonic):
+        self.base = Path(path)
         self.fps = float(fps)
+        self.segments = Segments(segment_s, clock)
+        self.budget = budget
         self._writer = None
+        self.paths: list = []
         self.frames = 0
+        self.skipped = 0
+
+    @property
+    def path(self) -> Path:
+        """The file being written (or the last one)."""
+        return self.paths[-1] if self.paths else self.segments.path(self.base)
 
     def write(self, result) -> None:
         import cv2
 
+        if self.budget is not None and not self.budget.may_write():
+            self.budget.skipped()
+            self.skipped += 1
+            return
+        if self._writer is not None and self.segments.enabled and self.segments.due():
+            self._close_segment()
         if self._writer is None:
             h, w = result.rgb.shape[:2]
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*MP4_FOURCC), self.fps, (w, h))
-            if not self._writer.isOpened():
-                self._writer = None
-                raise FormatError(self.path, "cannot open an MP4 writer (is the folder writable?)")
+            self.segments.start()
+            path = self.segments.path(self.base)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*MP4_FOURCC), self.fps, (w, h))
+            if not writer.isOpened():
+                raise FormatError(path, "cannot open an MP4 writer (is the folder writable?)")
+            self._writer = writer
+            self.paths.append(path)
+            if self.budget is not None:
+                self.budget.opened(path)
         self._writer.write(_rgb_to_bgr(result.rgb))
         self.frames += 1
 
+    def _close_segment(self) -> None:
+        self._writer.release()
+        self._writer = None
+        if self.budget is not None:
+            self.budget.completed(self.paths[-1])
+
     def close(self) -> None:
         if self._writer is not None:
-            self._writer.release()
-            self._writer = None
+            self._close_segment()
 
 
 class StillsSink:
     """Per-set files every ``every`` sets: pano/NNNNNN.png (colour), distance/NNNNNN.exr (metres, channel Y,
-    0 = unknown) and ply/NNNNNN.ply (coloured rig-frame points), each on request."""
+    0 = unknown) and ply/NNNNNN.ply (coloured rig-frame points), each on request. budget: a
+    ``pipeline.storage.DiskBudget`` that gets every file written (the oldest go first when it must free
+    space) and pauses writing while the disk is short (sets skipped then are counted in ``skipped``)."""
 
-    def __init__(self, folder, png: bool = True, exr: bool = False, ply: bool = False, every: int = 1):
+    def __init__(self, folder, png: bool = True, exr: bool = False, ply: bool = False, every: int = 1, budget=None):
         self.folder = Path(folder)
         self.png, self.exr, self.ply = png, exr, ply
         self.every = max(1, int(every))
+        self.budget = budget
         self.written = 0
+        self.skipped = 0
 
     def wants_points(self, index: int) -> bool:
         return self.ply and index % self.every == 0
@@ -194,17 +229,27 @@ class StillsSink:
     def write(self, result) -> None:
         if result.index % self.every:
             return
+        if self.budget is not None and not self.budget.may_write():
+            self.budget.skipped()
+            self.skipped += 1
+            return
         stem = f"{result.index:06d}"
+        paths = []
         if self.png:
-            _imwrite(self.folder / "pano" / f"{stem}.png", _rgb_to_bgr(result.rgb))
+            paths.append(self.folder / "pano" / f"{stem}.png")
+            _imwrite(paths[-1], _rgb_to_bgr(result.rgb))
         if self.exr:
-            write_exr(self.folder / "distance" / f"{stem}.exr", result.distance)
+            paths.append(write_exr(self.folder / "distance" / f"{stem}.exr", result.distance))
         if self.ply and result.points is not None:
             from .ply import write_ply
 
             valid = result.distance > 0
-            write_ply(self.folder / "ply" / f"{stem}.ply", result.points[valid], result.rgb[valid])
+            paths.append(self.folder / "ply" / f"{stem}.ply")
+            write_ply(paths[-1], result.points[valid], result.rgb[valid])
         self.written += 1
+        if self.budget is not None:
+            for path in paths:
+                self.budget.completed(path)
 
 
 class LatestSink:
@@ -257,12 +302,19 @@ class RerunSink:
     viewer served on the same address (a child process; the data stays in this process). recording: an
     existing ``rr.RecordingStream`` (tests), used as given. points_every / max_points: the point cloud's
     rate and size; cameras_every: the input images' rate (0: never).
+
+    segment_s: the file is split into segments of segment_s seconds (run-0000.rrd, run-0001.rrd, ... for
+    path run.rrd), each complete in itself (blueprint, rig and static data logged again) and all of one
+    recording id, so that a viewer given several of them shows one recording. budget: a
+    ``pipeline.storage.DiskBudget`` that gets every completed segment and pauses the file (not the server)
+    while the disk is short. ``paths`` lists the files written, oldest first.
     """
 
     def __init__(self, path=None, *, serve: bool = False, bind: str = DEFAULT_BIND, grpc_port: int = DEFAULT_GRPC_PORT,
                  web_port: int | None = DEFAULT_WEB_PORT, points_every: int = POINTS_EVERY,
                  max_points: int = MAX_POINTS, cameras_every: int = 1,
-                 server_memory_limit: str = SERVER_MEMORY_LIMIT, recording=None, application_id: str = "uw360"):
+                 server_memory_limit: str = SERVER_MEMORY_LIMIT, recording=None, application_id: str = "uw360",
+                 segment_s: float | None = None, budget=None, clock=time.monotonic):
         if path is None and not serve and recording is None:
             raise Uw360Error("RerunSink needs a recording file, a server (serve=True) or a recording")
         self.path = None if path is None else Path(path)
@@ -275,12 +327,21 @@ class RerunSink:
         self.cameras_every = int(cameras_every)
         self.server_memory_limit = server_memory_limit
         self.application_id = application_id
-        self.rec = recording
+        self.segments = Segments(segment_s if path is not None else None, clock)
+        self.budget = budget
+        self.rec = recording          # the live stream (server, or the caller's recording)
         self._own_recording = recording is None
+        self._file = None             # the stream of the file segment being written
+        self._file_frames = 0         # panoramas in it
+        self.paths: list = []
+        self.skipped = 0
+        self.recording_id = None
         self.uri = None
         self.web_url = None
         self._web = None
         self._rr = None
+        self._info: dict = {}
+        self._blueprint_obj = None
         self.camera_names: list = []
 
     # ---------------------------------------------------------------------------------------------
@@ -288,32 +349,65 @@ class RerunSink:
         return self.points_every > 0 and index % self.points_every == 0
 
     def open(self, info: dict) -> None:
+        import uuid
+
         import rerun as rr
         import rerun.blueprint as rrb
 
         self._rr = rr
+        self._info = info
         rig = info.get("rig")
         self.camera_names = [c.name for c in rig.cameras] if rig is not None else \
             [f"cam{i}" for i in range(info.get("ncam", 0))]
-        blueprint = self._blueprint(rrb)
-        if self.rec is None:
-            self.rec = rr.RecordingStream(self.application_id)
-        sinks = []
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(self.path)))
+        self._blueprint_obj = self._blueprint(rrb)
+        self.recording_id = self.rec.get_recording_id() if self.rec is not None else str(uuid.uuid4())
         if self.serve:
+            if self.rec is None:
+                self.rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
             server = rr.GrpcServerSink(bind_ip=self.bind, port=self.grpc_port,
                                        server_memory_limit=self.server_memory_limit)
             self.uri = server.uri
-            sinks.append(server)
-        if sinks:
-            self.rec.set_sinks(*sinks, default_blueprint=blueprint)
-        else:
-            self.rec.send_blueprint(blueprint)
+            self.rec.set_sinks(server, default_blueprint=self._blueprint_obj)
+        elif self.rec is not None:
+            self.rec.send_blueprint(self._blueprint_obj)
+        if self.rec is not None:
+            self._log_static(self.rec)
+        if self.path is not None:
+            self._open_file()
         if self.serve and self.web_port:
             self._start_web_viewer()
-        self._log_static(rr, info)
+
+    def _open_file(self) -> None:
+        rr = self._rr
+        self.segments.start()
+        path = self.segments.path(self.path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+        rec.set_sinks(rr.FileSink(str(path)), default_blueprint=self._blueprint_obj)
+        self._file = rec
+        self._file_frames = 0
+        self.paths.append(path)
+        if self.budget is not None:
+            self.budget.opened(path)
+        self._log_static(rec)
+
+    def _close_file(self) -> None:
+        rec, self._file = self._file, None
+        rec.flush()
+        rec.disconnect()  # completes the file (footer)
+        if self.budget is not None:
+            self.budget.completed(self.paths[-1])
+
+    def _targets(self, count_skip: bool = False) -> list:
+        """The streams to log to now: the live one, and the file unless the disk budget pauses it."""
+        out = [] if self.rec is None else [self.rec]
+        if self._file is not None:
+            if self.budget is None or self.budget.may_write():
+                out.append(self._file)
+            elif count_skip:
+                self.budget.skipped()
+                self.skipped += 1
+        return out
 
     def _blueprint(self, rrb):
         cams = [rrb.Spatial2DView(origin=f"cameras/{self._part(n)}", name=n) for n in self.camera_names]
@@ -343,7 +437,9 @@ class RerunSink:
         )
 
     def _part(self, name: str) -> str:
-        return self._rr.escape_entity_path_part(name)
+        import rerun as rr
+
+        return rr.escape_entity_path_part(name)
 
     def _start_web_viewer(self) -> None:
         cmd = _rerun_binary()
@@ -359,8 +455,8 @@ class RerunSink:
 
         self.web_url = f"http://{host}:{self.web_port}/?url={quote(self.uri, safe='')}"
 
-    def _log_static(self, rr, info) -> None:
-        rec = self.rec
+    def _log_static(self, rec) -> None:
+        rr, info = self._rr, self._info
         rec.log("world", rr.ViewCoordinates.RDF, static=True)  # rig frame: x right, y down, z forward
         rig = info.get("rig")
         if rig is not None:
@@ -383,21 +479,29 @@ class RerunSink:
     def write(self, result) -> None:
         import cv2
 
-        rr, rec = self._rr, self.rec
-        rec.set_time("frame", sequence=int(result.index))
-        rec.set_time("time", timestamp=time.time())
+        if self._file is not None and self._file_frames and self.segments.enabled and self.segments.due() and \
+                (self.budget is None or self.budget.may_write()):
+            self._close_file()
+            self._open_file()
+        targets = self._targets(count_skip=True)
+        if not targets:
+            return
+        if self._file is not None and targets[-1] is self._file:
+            self._file_frames += 1
+        rr = self._rr
+        entries = []  # (entity, archetype), built once and logged to every target
         rgb, distance = result.rgb, result.distance
         if rgb.shape[1] > PANORAMA_MAX_WIDTH:
             size = (PANORAMA_MAX_WIDTH, max(1, round(rgb.shape[0] * PANORAMA_MAX_WIDTH / rgb.shape[1])))
             rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
             # Nearest neighbour: averaging would mix unknown (0) and known distances.
             distance = cv2.resize(distance, size, interpolation=cv2.INTER_NEAREST)
-        rec.log("panorama/rgb", self._image(rgb))
+        entries.append(("panorama/rgb", self._image(rgb)))
         depth = np.clip(np.round(distance * DEPTH_UNITS_PER_M), 0, 65535).astype(np.uint16)
-        rec.log("panorama/distance", rr.DepthImage(depth, meter=DEPTH_UNITS_PER_M))
+        entries.append(("panorama/distance", rr.DepthImage(depth, meter=DEPTH_UNITS_PER_M)))
         if result.points is not None:
             pts, cols = subsample_points(result.points, result.rgb, result.distance, self.max_points)
-            rec.log("world/points", rr.Points3D(pts, colors=cols, radii=POINT_RADIUS_M))
+            entries.append(("world/points", rr.Points3D(pts, colors=cols, radii=POINT_RADIUS_M)))
         if self.cameras_every > 0 and result.index % self.cameras_every == 0:
             for name, img in zip(self.camera_names, result.frameset.images):
                 if img is None:
@@ -407,44 +511,61 @@ class RerunSink:
                     img = cv2.resize(img, (CAMERA_MAX_WIDTH, max(1, round(img.shape[0] * s))),
                                      interpolation=cv2.INTER_AREA)
                 rgb = np.ascontiguousarray(img[..., ::-1])
-                rec.log(f"cameras/{self._part(name)}", rr.Image(rgb).compress(jpeg_quality=RERUN_JPEG_QUALITY)
-                        if rgb.shape[0] * rgb.shape[1] > 20_000 else rr.Image(rgb))
+                entries.append((f"cameras/{self._part(name)}", rr.Image(rgb).compress(jpeg_quality=RERUN_JPEG_QUALITY)
+                                if rgb.shape[0] * rgb.shape[1] > 20_000 else rr.Image(rgb)))
         for stage, seconds in result.timings.items():
-            rec.log(f"timings/{stage}_ms", rr.Scalars(1e3 * float(seconds)))
-        rec.log("latency/capture_to_panorama_ms", rr.Scalars(1e3 * result.latency_s))
-        rec.log("counters/degraded", rr.Scalars(1.0 if result.degraded else 0.0))
+            entries.append((f"timings/{stage}_ms", rr.Scalars(1e3 * float(seconds))))
+        entries.append(("latency/capture_to_panorama_ms", rr.Scalars(1e3 * result.latency_s)))
+        entries.append(("counters/degraded", rr.Scalars(1.0 if result.degraded else 0.0)))
+        now = time.time()
+        for rec in targets:
+            rec.set_time("frame", sequence=int(result.index))
+            rec.set_time("time", timestamp=now)
+            for entity, archetype in entries:
+                rec.log(entity, archetype)
 
     def status(self, snap: dict) -> None:
-        rr, rec = self._rr, self.rec
-        rec.set_time("time", timestamp=time.time())
-        rec.log("rate/fps", rr.Scalars(float(snap.get("fps", 0.0))))
+        targets = self._targets()
+        if not targets:
+            return
+        rr = self._rr
+        entries = [("rate/fps", float(snap.get("fps", 0.0)))]
         c = snap["counters"]
         for key in ("stitched", "failed", "dropped_incomplete", "dropped_queue", "results_dropped", "reconnects",
                     "stream_errors"):
-            rec.log(f"counters/{key}", rr.Scalars(float(c[key])))
-        rec.log("counters/bad_frames", rr.Scalars(float(sum(c["frames_bad"]))))
+            entries.append((f"counters/{key}", float(c[key])))
+        entries.append(("counters/bad_frames", float(sum(c["frames_bad"]))))
         lat = snap.get("stages", {}).get("latency")
         if lat:
-            rec.log("latency/p50_ms", rr.Scalars(lat["p50_ms"]))
-            rec.log("latency/p99_ms", rr.Scalars(lat["p99_ms"]))
+            entries.append(("latency/p50_ms", lat["p50_ms"]))
+            entries.append(("latency/p99_ms", lat["p99_ms"]))
         q = snap.get("queue", {})
         if q:
-            rec.log("counters/queue_sets", rr.Scalars(float(q.get("sets", 0))))
+            entries.append(("counters/queue_sets", float(q.get("sets", 0))))
         for key, value in snap.get("health", {}).items():
-            rec.log(f"health/{key}", rr.Scalars(float(value)))
+            entries.append((f"health/{key}", float(value)))
+        now = time.time()
+        for rec in targets:
+            rec.set_time("time", timestamp=now)
+            for entity, value in entries:
+                rec.log(entity, rr.Scalars(value))
 
     def event(self, level: int, text: str) -> None:
         rr = self._rr
         lvl = rr.TextLogLevel.ERROR if level >= logging.ERROR else (
             rr.TextLogLevel.WARN if level >= logging.WARNING else rr.TextLogLevel.INFO)
-        self.rec.set_time("time", timestamp=time.time())
-        self.rec.log("log", rr.TextLog(text, level=lvl))
+        now = time.time()
+        for rec in self._targets():
+            rec.set_time("time", timestamp=now)
+            rec.log("log", rr.TextLog(text, level=lvl))
 
     def close(self) -> None:
+        if self._file is not None:
+            self._close_file()
         if self.rec is not None:
             self.rec.flush()
             if self._own_recording:
-                self.rec.disconnect()  # completes the file (footer) and stops the server
+                self.rec.disconnect()  # stops the server
         if self._web is not None:
             self._web.terminate()
             try:

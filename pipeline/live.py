@@ -544,7 +544,7 @@ def run(args) -> int:
                 first = rerun_sink.paths[0]
                 pattern = first.with_name(f"{Path(args.rerun).stem}-*{first.suffix}")
                 print(f"Rerun recording: {_files_text(rerun_sink.paths, args.rerun)} (open them together with: "
-                      f"rerun {pattern})")
+                      f"rerun {rerun_sink.blueprint_path} {pattern})")
             else:
                 print(f"Rerun recording: {args.rerun} (open with: rerun {args.rerun})")
         if snap["error"] and snap["counters"]["stitched"] == 0:

@@ -304,8 +304,9 @@ class RerunSink:
     rate and size; cameras_every: the input images' rate (0: never).
 
     segment_s: the file is split into segments of segment_s seconds (run-0000.rrd, run-0001.rrd, ... for
-    path run.rrd), each complete in itself (blueprint, rig and static data logged again) and all of one
-    recording id, so that a viewer given several of them shows one recording. budget: a
+    path run.rrd), each complete in itself (rig and static data logged again; the layout is in the first
+    segment and in run.rbl) and all of one recording id, so that a viewer given several of them shows one
+    recording (``rerun run.rbl run-*.rrd``). budget: a
     ``pipeline.storage.DiskBudget`` that gets every completed segment and pauses the file (not the server)
     while the disk is short. ``paths`` lists the files written, oldest first.
     """
@@ -345,6 +346,11 @@ class RerunSink:
         self.camera_names: list = []
 
     # ---------------------------------------------------------------------------------------------
+    @property
+    def blueprint_path(self) -> Path | None:
+        """The layout saved beside segmented recordings (run.rbl for run.rrd), or None."""
+        return self.path.with_suffix(".rbl") if self.path is not None and self.segments.enabled else None
+
     def wants_points(self, index: int) -> bool:
         return self.points_every > 0 and index % self.points_every == 0
 
@@ -378,18 +384,30 @@ class RerunSink:
             self._start_web_viewer()
 
     def _open_file(self) -> None:
+        """Start the first file, or switch the file stream to the next segment. One stream serves every
+        segment (a new stream per segment would keep about 0.7 MB each in the Rerun SDK); setting its sink
+        completes the previous file."""
         rr = self._rr
         self.segments.start()
         path = self.segments.path(self.path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
-        rec.set_sinks(rr.FileSink(str(path)), default_blueprint=self._blueprint_obj)
-        self._file = rec
+        if self._file is None:
+            self._file = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+            self._file.set_sinks(rr.FileSink(str(path)), default_blueprint=self._blueprint_obj)
+            if self.segments.enabled:
+                # Later segments carry no blueprint (every send keeps about 0.7 MB in the Rerun SDK): the
+                # layout is also saved once beside them, for viewers given a later segment alone.
+                self._blueprint_obj.save(self.application_id, self.blueprint_path)
+        else:
+            self._file.flush()
+            self._file.set_sinks(rr.FileSink(str(path)))
         self._file_frames = 0
+        if self.paths and self.budget is not None:
+            self.budget.completed(self.paths[-1])
         self.paths.append(path)
         if self.budget is not None:
             self.budget.opened(path)
-        self._log_static(rec)
+        self._log_static(self._file)
 
     def _close_file(self) -> None:
         rec, self._file = self._file, None
@@ -481,7 +499,6 @@ class RerunSink:
 
         if self._file is not None and self._file_frames and self.segments.enabled and self.segments.due() and \
                 (self.budget is None or self.budget.may_write()):
-            self._close_file()
             self._open_file()
         targets = self._targets(count_skip=True)
         if not targets:

@@ -246,6 +246,34 @@ def test_rerun_segments_are_complete_files_of_one_recording(tmp_path, rng):
         ids |= {r.recording_id for r in ch.RrdReader(str(p)).recordings()}
     assert len(ids) == 1 and ids == {sink.recording_id}
     assert budget.summary()["kept_files"] == 2
+    assert sink.blueprint_path == tmp_path / "run.rbl" and sink.blueprint_path.stat().st_size > 0
+
+
+def _rss_mb() -> float:
+    return int(Path("/proc/self/statm").read_text().split()[1]) * 4096 / 2**20
+
+
+@pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="needs /proc to read the process's memory")
+def test_many_rerun_segments_keep_memory_and_disk_bounded(tmp_path, rng):
+    """Hundreds of rotations under a size limit: host memory and the files on disk stay bounded."""
+    clock = Clock()
+    budget = DiskBudget(max_bytes=100_000, min_free_bytes=0, report=Reports())
+    sink = RerunSink(tmp_path / "run.rrd", points_every=0, cameras_every=0, segment_s=1.0, budget=budget,
+                     clock=clock)
+    sink.open({"ncam": 2})
+    results = [_result(rng, i) for i in range(4)]
+    for i in range(50):
+        sink.write(results[i % 4])
+        clock.t += 1.0
+    before = _rss_mb()
+    for i in range(50, 450):
+        sink.write(results[i % 4])
+        clock.t += 1.0  # a segment per panorama
+    grown = _rss_mb() - before
+    sink.close()
+    assert len(sink.paths) == 450 and budget.deleted_files >= 440
+    assert len(list(tmp_path.glob("run-*.rrd"))) <= 10
+    assert grown < 40, f"host memory grew by {grown:.0f} MB over 400 segments"
 
 
 def test_run_command_writes_segments_and_reports_them(tmp_path, rng, capsys):
@@ -267,6 +295,7 @@ def test_run_command_writes_segments_and_reports_them(tmp_path, rng, capsys):
     assert len(summary["files"]["rerun"]) == 4 and all(Path(p).exists() for p in summary["files"]["rerun"])
     assert summary["disk"]["deleted_files"] == 0 and summary["disk"]["kept_files"] == 8
     assert "panorama-0000.mp4 .. panorama-0003.mp4 (4 files)" in printed and "run-*.rrd" in printed
+    assert f"rerun {tmp_path / 'run.rbl'}" in printed and (tmp_path / "run.rbl").exists()
 
 
 def test_run_command_refuses_limits_without_files(tmp_path, capsys):

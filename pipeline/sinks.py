@@ -198,15 +198,15 @@ class VideoSink:
         self._writer.write(_rgb_to_bgr(result.rgb))
         self.frames += 1
 
-    def _close_segment(self) -> None:
+    def _close_segment(self, enforce: bool = True) -> None:
         self._writer.release()
         self._writer = None
         if self.budget is not None:
-            self.budget.completed(self.paths[-1])
+            self.budget.completed(self.paths[-1], enforce=enforce)
 
     def close(self) -> None:
         if self._writer is not None:
-            self._close_segment()
+            self._close_segment(enforce=False)
 
 
 class StillsSink:
@@ -414,7 +414,7 @@ class RerunSink:
         rec.flush()
         rec.disconnect()  # completes the file (footer)
         if self.budget is not None:
-            self.budget.completed(self.paths[-1])
+            self.budget.completed(self.paths[-1], enforce=False)
 
     def _targets(self, count_skip: bool = False) -> list:
         """The streams to log to now: the live one, and the file unless the disk budget pauses it."""

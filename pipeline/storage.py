@@ -7,7 +7,8 @@ files oldest first and deletes the oldest
 - when their total, with the files still being written, exceeds ``max_bytes`` (``uw360 run --keep-gb``);
 - when the file system's free space falls below ``min_free_bytes`` (``--min-free-gb``).
 
-Files being written are never deleted. When nothing is left to delete and space is still short, writing
+Files being written are never deleted, nor are the files a writer completes as it closes (the end of a
+run deletes nothing; the limits apply again once more is written). When nothing is left to delete and space is still short, writing
 pauses: ``may_write()`` answers False (writers skip, and count, what they would have written) until the
 reserve is back; the stitching and the live viewer go on. Every deletion and pause is reported once
 through ``report(level, kind, text)`` (the runtime's reporter) and counted in ``summary()``.
@@ -84,8 +85,10 @@ class DiskBudget:
         with self._lock:
             self._open[path] = self._disk(path)
 
-    def completed(self, path) -> None:
-        """A file that is complete: from now on it may be deleted, oldest first."""
+    def completed(self, path, enforce: bool = True) -> None:
+        """A file that is complete: from now on it may be deleted, oldest first. ``enforce`` applies the
+        limits at once; writers that are closing pass False, so that the end of a run deletes nothing
+        (its last files are kept even on a short disk; the limits apply again when it writes more)."""
         path = Path(path)
         with self._lock:
             disk = self._open.pop(path, None)
@@ -94,7 +97,8 @@ class DiskBudget:
             size = _size(path)
             self._done.append((path, size, disk))
             self._done_bytes += size
-        self.check(force=True)
+        if enforce:
+            self.check(force=True)
 
     def may_write(self) -> bool:
         """Whether writers should write now (False while a disk is short of its reserve and nothing is left
@@ -113,7 +117,9 @@ class DiskBudget:
             disk = folder.stat().st_dev
         except OSError:
             disk = None
-        self._disks.setdefault(disk, folder)
+        if disk not in self._disks:
+            self._disks[disk] = folder
+            self._last_check = -float("inf")  # a disk not seen before is checked at the next write
         return disk
 
     def total_bytes(self) -> int:

@@ -298,6 +298,30 @@ def test_run_command_writes_segments_and_reports_them(tmp_path, rng, capsys):
     assert f"rerun {tmp_path / 'run.rbl'}" in printed and (tmp_path / "run.rbl").exists()
 
 
+def test_run_command_on_a_full_disk_pauses_files_and_keeps_stitching(tmp_path, rng, capsys):
+    from pipeline.cli import main as cli_main
+    from tests.pipeline.test_runtime import _folder, _rig
+
+    rig_file = tmp_path / "rig.json"
+    _rig().save(rig_file)
+    _folder(tmp_path / "in", 4, rng=rng)
+    out = tmp_path / "rec"
+    code = cli_main(["run", "--rig", str(rig_file), "--source", str(tmp_path / "in"), "--device", "cpu",
+                     "--record", str(out), "--save", "png", "--min-free-gb", "1e12",  # no disk has that much
+                     "--matching-size", "16", "--candidates", "4", "--pano-size", "32x16", "--no-plan-cache"])
+    captured = capsys.readouterr()
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["counters"]["stitched"] == 4  # the stitching went on
+    # The first panorama opened the video (and so made the disk known); from then on every write was skipped.
+    d = summary["disk"]
+    assert d["pauses"] == 1 and d["paused"] and d["skipped_writes"] == 3 + 4 and d["deleted_files"] == 0
+    cap = cv2.VideoCapture(str(out / "panorama.mp4"))
+    assert cap.read()[0] and not cap.read()[0]  # one frame, and the file is complete
+    assert not (out / "pano").exists()
+    assert "file outputs paused" in captured.err and "7 writes skipped in 1 pause(s)" in captured.out
+
+
 def test_run_command_refuses_limits_without_files(tmp_path, capsys):
     from pipeline.cli import main as cli_main
 

@@ -5,7 +5,8 @@
 # DEADLINE_S (default 3600): a step runs only if it can finish before this many seconds from the start
 # (each step has its own limit, cut to the time left), so that a device call of limited length always
 # returns its results. OLD_TREE: a tree of an earlier version (e.g. `git archive 1b47efb uwkernels pipeline
-# profiling | tar -x -C OLD_TREE`) timed on the same card as the baseline.
+# profiling | tar -x -C OLD_TREE`) timed on the same card as the baseline. QUICK=1 puts the two fixed16
+# benchmarks, the pipeline (100 frames) and the CUDA tests first, for a call of a few minutes.
 set -u
 OUT_DIR="${1:-profiling/results}"
 DEADLINE="${2:-3600}"
@@ -29,6 +30,20 @@ limited() {
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
 python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
 
+if [ -n "${QUICK:-}" ]; then
+  # A short device call: the headline figures and the CUDA checks first, the rest as time allows.
+  for s in published full; do
+    step "stitch $s fixed16 (quick)"
+    limited 90 python -m profiling.bench_stitch --device cuda:0 --setting "$s" --cost-precision fixed16 --repeats 30 \
+      --json "$OUT_DIR/stitch-$s-fixed16-cuda.json"
+  done
+  step "live pipeline, four 2028x1520 streams (quick)"
+  limited 120 python -m profiling.bench_pipeline --device cuda:0 --setting full --frames 100 \
+    --json "$OUT_DIR/pipeline-full-cuda.json"
+  step "CUDA tests (quick)"
+  limited 240 python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
+  limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
+fi
 step "per-kernel profile, published (compiles the stitch kernels)"
 limited 150 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
 for sp in published:fixed16 published:single full:fixed16 full:single; do

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FormatError, Uw360Error
+from .spherical import add_spherical_metadata
 from .storage import Segments
 
 # Rerun: images larger than this many pixels are JPEG-compressed; panoramas are shown at most
@@ -152,16 +153,20 @@ def _imwrite(path: Path, bgr: np.ndarray) -> None:
 
 
 class VideoSink:
-    """The colour panorama as an MP4 video (mp4v), opened at the first panorama with its size.
+    """The colour panorama as an MP4 video (mp4v), opened at the first panorama with its size; each
+    completed file is marked as an equirectangular 360-degree video (``pipeline.spherical``; spherical=False
+    leaves it plain), so that 360 players show it as a sphere.
 
     segment_s: start a new file every segment_s seconds (panorama-0000.mp4, panorama-0001.mp4, ...; None:
     one file, ``path``); budget: a ``pipeline.storage.DiskBudget`` that gets every completed segment and
     pauses writing while the disk is short (frames skipped then are counted in ``skipped``). ``paths`` lists
     the files written, oldest first (the budget may have deleted the oldest since)."""
 
-    def __init__(self, path, fps: float = 10.0, segment_s: float | None = None, budget=None, clock=time.monotonic):
+    def __init__(self, path, fps: float = 10.0, segment_s: float | None = None, budget=None, clock=time.monotonic,
+                 spherical: bool = True):
         self.base = Path(path)
         self.fps = float(fps)
+        self.spherical = spherical
         self.segments = Segments(segment_s, clock)
         self.budget = budget
         self._writer = None
@@ -201,6 +206,11 @@ class VideoSink:
     def _close_segment(self, enforce: bool = True) -> None:
         self._writer.release()
         self._writer = None
+        if self.spherical:
+            try:
+                add_spherical_metadata(self.paths[-1])
+            except FormatError as exc:  # the video stays as written, without the 360-degree marking
+                logging.getLogger("uw360.live").warning("%s", exc)
         if self.budget is not None:
             self.budget.completed(self.paths[-1], enforce=enforce)
 

@@ -276,7 +276,8 @@ def test_many_rerun_segments_keep_memory_and_disk_bounded(tmp_path, rng):
     assert grown < 40, f"host memory grew by {grown:.0f} MB over 400 segments"
 
 
-def test_run_command_writes_segments_and_reports_them(tmp_path, rng, capsys):
+def _run_on_a_folder(tmp_path, rng, *options) -> tuple[int, Path]:
+    """``uw360 run`` on 4 sets of a small rig, recording into tmp_path/rec; returns the exit code and the folder."""
     from pipeline.cli import main as cli_main
     from tests.pipeline.test_runtime import _folder, _rig
 
@@ -285,8 +286,13 @@ def test_run_command_writes_segments_and_reports_them(tmp_path, rng, capsys):
     _folder(tmp_path / "in", 4, rng=rng)
     out = tmp_path / "rec"
     code = cli_main(["run", "--rig", str(rig_file), "--source", str(tmp_path / "in"), "--device", "cpu",
-                     "--record", str(out), "--rerun", str(tmp_path / "run.rrd"), "--segment-minutes", "1e-9",
+                     "--record", str(out), *options,
                      "--matching-size", "16", "--candidates", "4", "--pano-size", "32x16", "--no-plan-cache"])
+    return code, out
+
+
+def test_run_command_writes_segments_and_reports_them(tmp_path, rng, capsys):
+    code, out = _run_on_a_folder(tmp_path, rng, "--rerun", str(tmp_path / "run.rrd"), "--segment-minutes", "1e-9")
     assert code == 0
     printed = capsys.readouterr().out
     summary = json.loads((out / "summary.json").read_text())
@@ -299,16 +305,7 @@ def test_run_command_writes_segments_and_reports_them(tmp_path, rng, capsys):
 
 
 def test_run_command_on_a_full_disk_pauses_files_and_keeps_stitching(tmp_path, rng, capsys):
-    from pipeline.cli import main as cli_main
-    from tests.pipeline.test_runtime import _folder, _rig
-
-    rig_file = tmp_path / "rig.json"
-    _rig().save(rig_file)
-    _folder(tmp_path / "in", 4, rng=rng)
-    out = tmp_path / "rec"
-    code = cli_main(["run", "--rig", str(rig_file), "--source", str(tmp_path / "in"), "--device", "cpu",
-                     "--record", str(out), "--save", "png", "--min-free-gb", "1e12",  # no disk has that much
-                     "--matching-size", "16", "--candidates", "4", "--pano-size", "32x16", "--no-plan-cache"])
+    code, out = _run_on_a_folder(tmp_path, rng, "--save", "png", "--min-free-gb", "1e12")  # no disk has that much
     captured = capsys.readouterr()
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())

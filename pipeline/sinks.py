@@ -465,9 +465,7 @@ class RerunSink:
         )
 
     def _part(self, name: str) -> str:
-        import rerun as rr
-
-        return rr.escape_entity_path_part(name)
+        return self._rr.escape_entity_path_part(name)
 
     def _start_web_viewer(self) -> None:
         cmd = _rerun_binary()

@@ -501,9 +501,14 @@ def run(args) -> int:
             if args.save:
                 sinks.append(StillsSink(record, png="png" in args.save, exr="exr" in args.save, ply="ply" in args.save,
                                         every=args.save_every, budget=budget))
+        disks = [record] if record is not None else []
+        if args.rerun:
+            disks.append(Path(args.rerun).expanduser().resolve().parent)
+            disks[-1].mkdir(parents=True, exist_ok=True)
         config = RuntimeConfig(queue_size=args.queue, sync_tolerance=args.sync_tolerance,
                                sync_timeout_s=args.sync_timeout, degraded=args.degraded, max_frames=args.max_frames,
-                               reconnect_max_s=args.reconnect_max, status_interval_s=args.status_every)
+                               reconnect_max_s=args.reconnect_max, status_interval_s=args.status_every,
+                               disks=tuple(disks))
         graph = {"auto": None, "on": True, "off": False}[args.cuda_graph]
         runtime = build_runtime(rig, streams, stitcher, sinks, config, graph=graph)
         if budget is not None:

@@ -33,6 +33,7 @@ import dataclasses
 import logging
 import math
 import os
+import shutil
 import threading
 import time
 
@@ -294,11 +295,22 @@ class _Nvml:
 
 
 class HealthMonitor:
-    """Host memory, the Warp device's memory and, where NVML is present, GPU temperature, utilisation,
-    memory and power. ``sample()`` returns a flat dict of floats (MB, degrees C, percent, watts)."""
+    """Host memory, the Warp device's memory, where NVML is present GPU temperature, utilisation, memory and
+    power, and the free space of the disks of ``disks`` (folders; one entry per disk: disk_free_gb, then
+    disk1_free_gb, ...). ``sample()`` returns a flat dict of floats (MB, degrees C, percent, watts, GB)."""
 
-    def __init__(self, device: str = "cpu"):
+    def __init__(self, device: str = "cpu", disks=()):
         self.device = device
+        self.disks = []
+        seen = set()
+        for folder in disks:
+            try:
+                dev = os.stat(folder).st_dev
+            except OSError:
+                continue
+            if dev not in seen:
+                seen.add(dev)
+                self.disks.append(folder)
         self.nvml = None
         self._wp_dev = None
         try:
@@ -326,6 +338,11 @@ class HealthMonitor:
             try:
                 out.update(self.nvml.sample())
             except Exception:
+                pass
+        for i, folder in enumerate(self.disks):
+            try:
+                out["disk_free_gb" if i == 0 else f"disk{i}_free_gb"] = shutil.disk_usage(folder).free / 1e9
+            except OSError:
                 pass
         return out
 
@@ -562,6 +579,7 @@ class RuntimeConfig:
     monitor_interval_s: float = MONITOR_INTERVAL_S
     stats_window: int = STATS_WINDOW
     max_consecutive_failures: int = MAX_CONSECUTIVE_FAILURES
+    disks: tuple = ()  # folders whose disk's free space the health samples chart (health/disk_free_gb)
 
 
 class Runtime:
@@ -603,7 +621,7 @@ class Runtime:
         self.set_queue = BoundedQueue(self.config.queue_size, drop_oldest=self.live)
         self.result_queue = BoundedQueue(self.config.result_queue_size, drop_oldest=self.live)
         self.report = Reporter(self._emit_event)
-        self.monitor = HealthMonitor(getattr(stage, "device", "cpu"))
+        self.monitor = HealthMonitor(getattr(stage, "device", "cpu"), self.config.disks)
         self.health: dict = {}
         self.stream_state = {s.name: "starting" for s in self.streams}
         self.stop_reason: str | None = None
@@ -872,7 +890,8 @@ class Runtime:
         gpu = f", GPU {health['gpu_temperature_c']:.0f} C" if "gpu_temperature_c" in health else ""
         return (f"{snap['elapsed_s']:7.1f} s: {c['stitched']} stitched ({snap['fps']:.1f} fps), {dropped} dropped, "
                 f"{c['failed']} failed, {sum(c['frames_bad'])} bad frames, {c['reconnects']} reconnects; {lat_text}; "
-                f"RSS {health.get('host_rss_mb', 0):.0f} MB{gpu}")
+                f"RSS {health.get('host_rss_mb', 0):.0f} MB{gpu}"
+                + (f", disk {health['disk_free_gb']:.1f} GB free" if "disk_free_gb" in health else ""))
 
     # ------------------------------------------------------------------------------------- main
     def run(self) -> dict:

@@ -15,7 +15,8 @@ Rerun layout (entity paths; "frame" timeline = set index, "time" = wall clock):
     cameras/<camera>                    each input image (downscaled to CAMERA_MAX_WIDTH, JPEG)
     timings/<stage>_ms, latency/*_ms    per-set stage times and capture-to-panorama latency
     rate/fps, counters/*                frame rate and the pipeline's counters
-    health/*                            host RSS, device memory, GPU temperature, utilisation, power (NVML)
+    health/*                            host RSS, device memory, GPU temperature, utilisation, power (NVML),
+                                        free space of the disks written to (GB)
     log                                 problems, drops and reconnections as text
 """
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -302,6 +303,20 @@ def test_run_command_writes_segments_and_reports_them(tmp_path, rng, capsys):
     assert summary["disk"]["deleted_files"] == 0 and summary["disk"]["kept_files"] == 8
     assert "panorama-0000.mp4 .. panorama-0003.mp4 (4 files)" in printed and "run-*.rrd" in printed
     assert f"rerun {tmp_path / 'run.rbl'}" in printed and (tmp_path / "run.rbl").exists()
+    # The record folder and the recording share one disk: one free-space figure, that disk's.
+    free = shutil.disk_usage(tmp_path).free / 1e9
+    assert abs(summary["health"]["disk_free_gb"] - free) < 0.01 * free + 0.1
+    assert not any(k.startswith("disk1") for k in summary["health"])
+
+
+def test_health_charts_each_disk_once(tmp_path):
+    from pipeline.runtime import HealthMonitor
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    health = HealthMonitor("cpu", [tmp_path / "a", tmp_path / "b", tmp_path / "missing"]).sample()
+    assert health["disk_free_gb"] > 0 and "disk1_free_gb" not in health
+    assert "disk_free_gb" not in HealthMonitor("cpu").sample()
 
 
 def test_run_command_on_a_full_disk_pauses_files_and_keeps_stitching(tmp_path, rng, capsys):

@@ -63,15 +63,11 @@ def store_cost(a: wp.array3d(dtype=wp.uint16), i: int, y: int, x: int, v: float)
 
 def encode(values: np.ndarray, precision: str) -> np.ndarray:
     """NumPy twin of ``store_cost``: float costs as stored in ``precision``."""
+    dtype_of(precision)  # raises with the valid names
     v = np.asarray(values, dtype=np.float32)
-    if precision == "single":
-        return v.copy()
-    if precision == "half":
-        return v.astype(np.float16)
     if precision == "fixed16":
         return np.clip(np.floor(v * np.float32(FIXED_STEPS) + np.float32(0.5)), 0, _FIXED_MAX).astype(np.uint16)
-    dtype_of(precision)  # raises with the valid names
-    raise AssertionError(precision)
+    return v.astype(np.float16 if precision == "half" else np.float32)  # astype copies
 
 
 def decode(stored: np.ndarray) -> np.ndarray:

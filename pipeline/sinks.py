@@ -150,6 +150,17 @@ def _imwrite(path: Path, bgr: np.ndarray) -> None:
         raise FormatError(path, "could not write the image")
 
 
+def _held_back(sink, count: bool = True) -> bool:
+    """True while the sink's disk budget pauses file writing (``pipeline.storage.DiskBudget.may_write``);
+    with ``count`` the skip is counted on the sink and its budget."""
+    if sink.budget is None or sink.budget.may_write():
+        return False
+    if count:
+        sink.budget.skipped()
+        sink.skipped += 1
+    return True
+
+
 # ------------------------------------------------------------------------------------------ files
 
 
@@ -183,9 +194,7 @@ class VideoSink:
     def write(self, result) -> None:
         import cv2
 
-        if self.budget is not None and not self.budget.may_write():
-            self.budget.skipped()
-            self.skipped += 1
+        if _held_back(self):
             return
         if self._writer is not None and self.segments.enabled and self.segments.due():
             self._close_segment()
@@ -240,9 +249,7 @@ class StillsSink:
     def write(self, result) -> None:
         if result.index % self.every:
             return
-        if self.budget is not None and not self.budget.may_write():
-            self.budget.skipped()
-            self.skipped += 1
+        if _held_back(self):
             return
         stem = f"{result.index:06d}"
         paths = []
@@ -430,12 +437,8 @@ class RerunSink:
     def _targets(self, count_skip: bool = False) -> list:
         """The streams to log to now: the live one, and the file unless the disk budget pauses it."""
         out = [] if self.rec is None else [self.rec]
-        if self._file is not None:
-            if self.budget is None or self.budget.may_write():
-                out.append(self._file)
-            elif count_skip:
-                self.budget.skipped()
-                self.skipped += 1
+        if self._file is not None and not _held_back(self, count=count_skip):
+            out.append(self._file)
         return out
 
     def _blueprint(self, rrb):
@@ -507,7 +510,7 @@ class RerunSink:
         import cv2
 
         if self._file is not None and self._file_frames and self.segments.enabled and self.segments.due() and \
-                (self.budget is None or self.budget.may_write()):
+                not _held_back(self, count=False):
             self._open_file()
         targets = self._targets(count_skip=True)
         if not targets:

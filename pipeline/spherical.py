@@ -111,18 +111,24 @@ def _shift_chunk_offsets(moov_bytes: bytearray, delta: int, after: int, path) ->
     walk(hdr, size)
 
 
+def _movie(buf: bytes, path):
+    """The top-level boxes, the moov box, its video trak and that track's spherical XML (or None)."""
+    top = list(_boxes(buf, 0, len(buf), path))
+    moovs = [b for b in top if b[0] == b"moov"]
+    if not moovs:
+        raise FormatError(path, "not an MP4 file with a movie box (moov)")
+    trak = _video_trak(buf, moovs[0], path)
+    xml = None
+    for typ, off, hdr, size in _child(buf, trak, b"uuid", path):
+        if buf[off + hdr:off + hdr + 16] == SPHERICAL_UUID:
+            xml = buf[off + hdr + 16:off + size]
+    return top, moovs[0], trak, xml
+
+
 def read_spherical_metadata(path) -> bytes | None:
     """The Spherical Video V1 XML of the MP4 file's video track, or None."""
     path = Path(path)
-    buf = path.read_bytes()
-    moov = [b for b in _boxes(buf, 0, len(buf), path) if b[0] == b"moov"]
-    if not moov:
-        raise FormatError(path, "not an MP4 file with a movie box (moov)")
-    trak = _video_trak(buf, moov[0], path)
-    for typ, off, hdr, size in _child(buf, trak, b"uuid", path):
-        if buf[off + hdr:off + hdr + 16] == SPHERICAL_UUID:
-            return buf[off + hdr + 16:off + size]
-    return None
+    return _movie(path.read_bytes(), path)[3]
 
 
 def add_spherical_metadata(path, software: str = "uw360") -> Path:
@@ -133,15 +139,9 @@ def add_spherical_metadata(path, software: str = "uw360") -> Path:
         buf = path.read_bytes()
     except OSError as exc:
         raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
-    top = list(_boxes(buf, 0, len(buf), path))
-    moovs = [b for b in top if b[0] == b"moov"]
-    if not moovs:
-        raise FormatError(path, "not an MP4 file with a movie box (moov)")
-    moov = moovs[0]
-    trak = _video_trak(buf, moov, path)
-    for typ, off, hdr, size in _child(buf, trak, b"uuid", path):
-        if buf[off + hdr:off + hdr + 16] == SPHERICAL_UUID:
-            return path
+    top, moov, trak, xml = _movie(buf, path)
+    if xml is not None:
+        return path
     payload = SPHERICAL_UUID + spherical_xml(software)
     box = struct.pack(">I4s", 8 + len(payload), b"uuid") + payload
     grow = len(box)

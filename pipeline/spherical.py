@@ -118,10 +118,8 @@ def _movie(buf: bytes, path):
     if not moovs:
         raise FormatError(path, "not an MP4 file with a movie box (moov)")
     trak = _video_trak(buf, moovs[0], path)
-    xml = None
-    for typ, off, hdr, size in _child(buf, trak, b"uuid", path):
-        if buf[off + hdr:off + hdr + 16] == SPHERICAL_UUID:
-            xml = buf[off + hdr + 16:off + size]
+    xml = next((buf[off + hdr + 16:off + size] for _, off, hdr, size in _child(buf, trak, b"uuid", path)
+                if buf[off + hdr:off + hdr + 16] == SPHERICAL_UUID), None)
     return top, moovs[0], trak, xml
 
 

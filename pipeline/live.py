@@ -443,7 +443,7 @@ def run(args) -> int:
     from .sinks import LatestSink, RerunSink, StillsSink, VideoSink
     from .sources import SourceOptions, open_source
     from .stitching import Stitcher
-    from .storage import DiskBudget
+    from .storage import DiskBudget, segment_pattern
 
     with _logging_to_stderr("uw360 run"):
         _quiet_decoders(getattr(args, "verbose", False))
@@ -546,10 +546,8 @@ def run(args) -> int:
                   + (", " + ", ".join(args.save) + " files" if args.save else "") + ", summary.json")
         if args.rerun:
             if rerun_sink.segments.enabled and rerun_sink.paths:
-                first = rerun_sink.paths[0]
-                pattern = first.with_name(f"{Path(args.rerun).stem}-*{first.suffix}")
                 print(f"Rerun recording: {_files_text(rerun_sink.paths, args.rerun)} (open them together with: "
-                      f"rerun {rerun_sink.blueprint_path} {pattern})")
+                      f"rerun {rerun_sink.blueprint_path} {segment_pattern(rerun_sink.path)})")
             else:
                 print(f"Rerun recording: {args.rerun} (open with: rerun {args.rerun})")
         if snap["error"] and snap["counters"]["stitched"] == 0:

@@ -37,6 +37,12 @@ def segment_path(path, seq: int) -> Path:
     return path.with_name(f"{path.stem}-{seq:04d}{path.suffix}")
 
 
+def segment_pattern(path) -> Path:
+    """The glob pattern of the segments of ``path``: panorama.mp4 -> panorama-*.mp4."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}-*{path.suffix}")
+
+
 def _free_bytes(folder: Path) -> int:
     return shutil.disk_usage(folder).free
 
@@ -232,4 +238,4 @@ class Segments:
         return segment_path(base, self.seq) if self.enabled else Path(base)
 
 
-__all__ = ["DEFAULT_MIN_FREE_BYTES", "DiskBudget", "Segments", "segment_path"]
+__all__ = ["DEFAULT_MIN_FREE_BYTES", "DiskBudget", "Segments", "segment_path", "segment_pattern"]

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from pipeline.sinks import RerunSink, StillsSink, VideoSink
-from pipeline.storage import DiskBudget, Segments, segment_path
+from pipeline.storage import DiskBudget, Segments, segment_path, segment_pattern
 
 
 class Clock:
@@ -61,6 +61,7 @@ def _result(rng, index, shape=(16, 32)):
 def test_segment_names_and_timing():
     assert segment_path("/a/panorama.mp4", 3) == Path("/a/panorama-0003.mp4")
     assert segment_path("run.rrd", 12) == Path("run-0012.rrd")
+    assert segment_path("/a/panorama.mp4", 3).match(str(segment_pattern("/a/panorama.mp4")))
     clock = Clock()
     one = Segments(None, clock)
     assert one.due() and one.start() == 0 and one.path("p.mp4") == Path("p.mp4")

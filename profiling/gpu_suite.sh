@@ -30,40 +30,44 @@ limited() {
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
 python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
 
+# stitch_bench SETTING PRECISION LIMIT_S; pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
+stitch_bench() {
+  step "stitch $1 $2"
+  limited "$3" python -m profiling.bench_stitch --device cuda:0 --setting "$1" --cost-precision "$2" --repeats 30 \
+    --json "$OUT_DIR/stitch-$1-$2-cuda.json"
+}
+pipeline_bench() {
+  step "live pipeline, four 2028x1520 streams, $1 frames"
+  limited "$2" python -m profiling.bench_pipeline --device cuda:0 --setting full --frames "$1" \
+    --json "$OUT_DIR/pipeline-full-cuda.json"
+}
+cuda_tests() {
+  step "CUDA tests (kernels, stitch stage, CPU against CUDA stitching)"
+  # Test files that need Rerun or PyYAML are not collected here.
+  limited "$1" python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
+  limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
+}
 if [ -n "${QUICK:-}" ]; then
   # A short device call: the headline figures and the CUDA checks first, the rest as time allows.
-  for s in published full; do
-    step "stitch $s fixed16 (quick)"
-    limited 90 python -m profiling.bench_stitch --device cuda:0 --setting "$s" --cost-precision fixed16 --repeats 30 \
-      --json "$OUT_DIR/stitch-$s-fixed16-cuda.json"
-  done
-  step "live pipeline, four 2028x1520 streams (quick)"
-  limited 120 python -m profiling.bench_pipeline --device cuda:0 --setting full --frames 100 \
-    --json "$OUT_DIR/pipeline-full-cuda.json"
-  step "CUDA tests (quick)"
-  limited 240 python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
-  limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
+  stitch_bench published fixed16 90
+  stitch_bench full fixed16 90
+  pipeline_bench 100 120
+  cuda_tests 240
 fi
 step "per-kernel profile, published (compiles the stitch kernels)"
 limited 150 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
 for sp in published:fixed16 published:single full:fixed16 full:single; do
   s=${sp%%:*}; p=${sp##*:}
-  step "stitch $s $p"
-  limited 60 python -m profiling.bench_stitch --device cuda:0 --setting "$s" --cost-precision "$p" --repeats 30 \
-    --json "$OUT_DIR/stitch-$s-$p-cuda.json"
+  [ -n "${QUICK:-}" ] && [ "$p" = fixed16 ] && continue  # done above
+  stitch_bench "$s" "$p" 60
 done
-step "live pipeline, four 2028x1520 streams"
-limited 170 python -m profiling.bench_pipeline --device cuda:0 --setting full --frames 200 \
-  --json "$OUT_DIR/pipeline-full-cuda.json"
+[ -z "${QUICK:-}" ] && pipeline_bench 200 170
 if [ -n "$OLD" ]; then
   step "baseline: $OLD, published"
   (cd "$OLD" && PYTHONPATH="$OLD:${PYTHONPATH:-}" limited 90 python -m profiling.bench_stitch --device cuda:0 \
     --setting published --repeats 30 --json "$OUT_DIR/old-stitch-published-cuda.json")
 fi
-step "CUDA tests (kernels, stitch stage, CPU against CUDA stitching)"
-# Test files that need Rerun or PyYAML are not collected here.
-limited 300 python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
-limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
+[ -z "${QUICK:-}" ] && cuda_tests 300
 step "per-kernel profile, full"
 limited 60 python -m profiling.profile_kernels --setting full --frames tank --json "$OUT_DIR/kernels-full-cuda.json"
 for p in fixed16 single half; do
@@ -71,9 +75,7 @@ for p in fixed16 single half; do
   limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$p" --out "$OUT_DIR/stitch-accuracy-$p-cuda.json"
 done
 for s in published full; do
-  step "stitch $s half"
-  limited 60 python -m profiling.bench_stitch --device cuda:0 --setting "$s" --cost-precision half --repeats 30 \
-    --json "$OUT_DIR/stitch-$s-half-cuda.json"
+  stitch_bench "$s" half 60
 done
 if [ -n "$OLD" ]; then
   step "baseline: $OLD, full"

@@ -438,12 +438,11 @@ class StitchStage:
         images = [rng.integers(0, 256, self.frame_shape, dtype=np.uint8) for _ in range(ncam)]
         failures = {}
         for method in ("pinned", "direct"):
-            self.upload_method = method
             times = []
             try:
                 for _ in range(_UPLOAD_TRIALS + 1):  # the first one pays the drivers' first-use costs
                     t0 = time.perf_counter()
-                    self._upload(images)
+                    self._upload(images, method)
                     times.append(time.perf_counter() - t0)
             except Exception as exc:  # a driver that refuses one way still leaves the other
                 failures[method] = exc
@@ -455,15 +454,17 @@ class StitchStage:
                                "; ".join(f"{m}: {e}" for m, e in failures.items()))
         self.upload_method = min(self.upload_trials_s, key=self.upload_trials_s.get)
 
-    def _upload(self, images) -> None:
-        """The set's images into the frame buffer; returns when they are there."""
+    def _upload(self, images, method: str | None = None) -> None:
+        """The set's images into the frame buffer by ``method`` (default: the chosen one); returns when
+        they are there."""
         wp = self._wp
         if not self.is_cuda:
             for c, img in enumerate(images):
                 np.copyto(self._staging_np[c], img)
             return
+        method = method or self.upload_method
         for c, img in enumerate(images):
-            if (self.upload_method == "direct" and img.shape == self.frame_shape and img.dtype == np.uint8
+            if (method == "direct" and img.shape == self.frame_shape and img.dtype == np.uint8
                     and img.flags.c_contiguous):
                 wp.copy(self._targets[c], wp.array(img, dtype=wp.uint8, device="cpu", copy=False))
             else:

@@ -5,8 +5,8 @@
 # DEADLINE_S (default 3600): a step runs only if it can finish before this many seconds from the start
 # (each step has its own limit, cut to the time left), so that a device call of limited length always
 # returns its results. OLD_TREE: a tree of an earlier version (e.g. `git archive 1b47efb uwkernels pipeline
-# profiling | tar -x -C OLD_TREE`) timed on the same card as the baseline. QUICK=1 puts the two fixed16
-# benchmarks, the pipeline (100 frames) and the CUDA tests first, for a call of a few minutes.
+# profiling | tar -x -C OLD_TREE`) timed on the same card as the baseline. PART=1, 2 or 3 runs one part
+# (see part1 to part3 below) for a call of a few minutes; without it all three run in turn.
 set -u
 OUT_DIR="${1:-profiling/results}"
 DEADLINE="${2:-3600}"
@@ -47,43 +47,48 @@ cuda_tests() {
   limited "$1" python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
   limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
 }
-if [ -n "${QUICK:-}" ]; then
-  # A short device call: the headline figures and the CUDA checks first, the rest as time allows.
+old_bench() {
+  [ -z "$OLD" ] && return 0
+  step "baseline: $OLD, $1"
+  (cd "$OLD" && PYTHONPATH="$OLD:${PYTHONPATH:-}" limited 90 python -m profiling.bench_stitch --device cuda:0 \
+    --setting "$1" --repeats 30 --json "$OUT_DIR/old-stitch-$1-cuda.json")
+}
+# The three parts, in priority order. PART=N runs only part N, so that a device machine that may be taken
+# back mid-call loses at most one part: 1 the headline figures (fixed16 at both settings, the same-card
+# baseline), 2 the live pipeline and the CUDA tests, 3 the rest.
+part1() {
   stitch_bench published fixed16 90
   stitch_bench full fixed16 90
+  old_bench published
+}
+part2() {
   pipeline_bench 100 120
   cuda_tests 240
-fi
-step "per-kernel profile, published (compiles the stitch kernels)"
-limited 150 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
-for sp in published:fixed16 published:single full:fixed16 full:single; do
-  s=${sp%%:*}; p=${sp##*:}
-  [ -n "${QUICK:-}" ] && [ "$p" = fixed16 ] && continue  # done above
-  stitch_bench "$s" "$p" 60
-done
-[ -z "${QUICK:-}" ] && pipeline_bench 200 170
-if [ -n "$OLD" ]; then
-  step "baseline: $OLD, published"
-  (cd "$OLD" && PYTHONPATH="$OLD:${PYTHONPATH:-}" limited 90 python -m profiling.bench_stitch --device cuda:0 \
-    --setting published --repeats 30 --json "$OUT_DIR/old-stitch-published-cuda.json")
-fi
-[ -z "${QUICK:-}" ] && cuda_tests 300
-step "per-kernel profile, full"
-limited 60 python -m profiling.profile_kernels --setting full --frames tank --json "$OUT_DIR/kernels-full-cuda.json"
-for p in fixed16 single half; do
-  step "stitching accuracy on the GPU, $p"
-  limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$p" --out "$OUT_DIR/stitch-accuracy-$p-cuda.json"
-done
-for s in published full; do
-  stitch_bench "$s" half 60
-done
-if [ -n "$OLD" ]; then
-  step "baseline: $OLD, full"
-  (cd "$OLD" && PYTHONPATH="$OLD:${PYTHONPATH:-}" limited 90 python -m profiling.bench_stitch --device cuda:0 \
-    --setting full --repeats 30 --json "$OUT_DIR/old-stitch-full-cuda.json")
-fi
-step "ray tables, renderer"
-limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
-limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
+}
+part3() {
+  step "per-kernel profile, published (compiles the stitch kernels)"
+  limited 150 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
+  stitch_bench published single 60
+  stitch_bench full single 60
+  step "per-kernel profile, full"
+  limited 60 python -m profiling.profile_kernels --setting full --frames tank --json "$OUT_DIR/kernels-full-cuda.json"
+  for p in fixed16 single half; do
+    step "stitching accuracy on the GPU, $p"
+    limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$p" --out "$OUT_DIR/stitch-accuracy-$p-cuda.json"
+  done
+  stitch_bench published half 60
+  stitch_bench full half 60
+  old_bench full
+  step "ray tables, renderer"
+  limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
+  limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
+}
+case "${PART:-}" in
+  1) part1 ;;
+  2) part2 ;;
+  3) part3 ;;
+  "") part1; part2; part3 ;;
+  *) echo "PART must be 1, 2 or 3, not ${PART}" >&2; exit 2 ;;
+esac
 step done
 grep -h "passed\|failed" "$LOG" | tail -4 > "$OUT_DIR/cuda-tests.txt"

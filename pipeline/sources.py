@@ -259,17 +259,12 @@ def _imread(path: Path):
     return img, None, time.perf_counter() - t0
 
 
-class ImageFolderStream(Stream):
-    """The images of one camera folder (``camN/<frame>.<ext>``) in frame order, keyed by frame number.
+class _NumberedFolderStream(Stream):
+    """The numbered images of one folder (``_numbered_images``) in frame order, one per ``_next_image``."""
 
-    A frame missing from this folder is simply not delivered (the synchroniser notices the gap); an
-    unreadable file is delivered as a None image with the reason.
-    """
-
-    def __init__(self, folder, camera: int):
+    def __init__(self, folder, cameras: tuple):
         self.folder = Path(folder)
-        self.camera = camera
-        self.cameras = (camera,)
+        self.cameras = cameras
         self.name = str(self.folder)
         self._files = None
         self._i = 0
@@ -277,15 +272,34 @@ class ImageFolderStream(Stream):
     def open(self) -> None:
         if self._files is None:
             if not self.folder.is_dir():
-                raise Uw360Error(f"{self.folder}: camera folder does not exist")
+                raise Uw360Error(f"{self.folder}: image folder does not exist")
             self._files = _numbered_images(self.folder)
 
-    def read(self) -> Packet | None:
+    def _next_image(self):
+        """(frame number, path, image or None, problem or None, decode seconds), or None at the end."""
         if self._i >= len(self._files):
             return None
         number, path = self._files[self._i]
         self._i += 1
-        img, problem, dt = _imread(path)
+        return (number, path, *_imread(path))
+
+
+class ImageFolderStream(_NumberedFolderStream):
+    """The images of one camera folder (``camN/<frame>.<ext>``) in frame order, keyed by frame number.
+
+    A frame missing from this folder is simply not delivered (the synchroniser notices the gap); an
+    unreadable file is delivered as a None image with the reason.
+    """
+
+    def __init__(self, folder, camera: int):
+        super().__init__(folder, (camera,))
+        self.camera = camera
+
+    def read(self) -> Packet | None:
+        nxt = self._next_image()
+        if nxt is None:
+            return None
+        number, path, img, problem, dt = nxt
         return Packet([img], float(number), time.monotonic(), dt, [problem], label=path.name)
 
 
@@ -297,26 +311,17 @@ def _numbered_images(folder: Path) -> list:
     return [(_frame_number(p.stem, k), p) for k, p in enumerate(files)]
 
 
-class MosaicFolderStream(Stream):
+class MosaicFolderStream(_NumberedFolderStream):
     """A folder of 2x2 mosaic images (one per frame, four cameras), keyed by frame number."""
 
     def __init__(self, folder, ncam: int = 4):
-        self.folder = Path(folder)
-        self.cameras = tuple(range(ncam))
-        self.name = str(self.folder)
-        self._files = None
-        self._i = 0
-
-    def open(self) -> None:
-        if self._files is None:
-            self._files = _numbered_images(self.folder)
+        super().__init__(folder, tuple(range(ncam)))
 
     def read(self) -> Packet | None:
-        if self._i >= len(self._files):
+        nxt = self._next_image()
+        if nxt is None:
             return None
-        number, path = self._files[self._i]
-        self._i += 1
-        img, problem, dt = _imread(path)
+        number, path, img, problem, dt = nxt
         if img is None:
             return Packet([None] * len(self.cameras), float(number), time.monotonic(), dt,
                           [problem] * len(self.cameras), label=path.stem)

@@ -191,6 +191,13 @@ def test_mosaic_folder_stream(tmp_path):
     assert p.key == 0 and [int(i[0, 0, 0]) for i in p.images] == [0, 1, 2, 3]
 
 
+@pytest.mark.parametrize("make", [lambda d: ImageFolderStream(d, 0), MosaicFolderStream])
+def test_folder_streams_name_a_missing_folder(tmp_path, make):
+    s = make(tmp_path / "gone")
+    with pytest.raises(Uw360Error, match=r"gone: image folder does not exist"):
+        s.open()
+
+
 def test_open_source_picks_the_stream_kind(tmp_path):
     rig = _tiny_rig()
     _write_folder(tmp_path / "folders", [0])

@@ -208,12 +208,8 @@ class Stitcher:
                       outputs=[ref["grid_uv"], ref["origin"], ref["direction"], ref["valid"]])
             score = wp.full((M, M), -1.0, dtype=wp.float32, device=dev)
             selected = wp.full((M, M), -1, dtype=wp.int32, device=dev)
-            for c in range(ncam):
-                if c == r:
-                    continue
-                T_c_ref = np.linalg.inv(T[c]) @ T[r]
-                kk, hh = self.params[c]
-                kcc = self.kcams[c]
+            others = [(c, np.linalg.inv(T[c]) @ T[r], *self.params[c], self.kcams[c]) for c in range(ncam) if c != r]
+            for c, T_c_ref, kk, hh, kcc in others:
                 wp.launch(sweep.PLAN_KERNELS[(kcc.lens, kcc.housing)]["selection_score"], dim=(M, M), device=dev,
                           inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_ref[:3, :3]), _vec3(T_c_ref[:3, 3]),
                                   self.inv_near, self.inv_far, n, max(2, (n + 1) // 2), self.masks, ref["origin"],
@@ -227,12 +223,7 @@ class Stitcher:
                     f"{cfg.min_dist} m and {cfg.max_dist} m: the cameras do not overlap, so no distance can be "
                     "estimated (check the rig's poses, masks and fields of view)")
             ref["sweep_uv"] = wp.full((n, M, M), sweep.PACKED_INVALID, dtype=wp.uint32, device=dev)
-            for c in range(ncam):
-                if c == r:
-                    continue
-                T_c_ref = np.linalg.inv(T[c]) @ T[r]
-                kk, hh = self.params[c]
-                kcc = self.kcams[c]
+            for c, T_c_ref, kk, hh, kcc in others:
                 wp.launch(sweep.PLAN_KERNELS[(kcc.lens, kcc.housing)]["sweep_grid"], dim=(n, M, M), device=dev,
                           inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_ref[:3, :3]), _vec3(T_c_ref[:3, 3]),
                                   self.inv_near, self.inv_far, self.pack_scale, self.masks, ref["origin"],

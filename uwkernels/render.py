@@ -308,6 +308,23 @@ def subpixel_offset(i: int, j: int, inv: wp.float32, psf_sigma: wp.float32):
 # ------------------------------------------------------------------------------------------------- kernels
 
 
+@wp.func
+def _write_hit(hit: bool, t: wp.float32, p: wp.vec3f, mat: int, row: int, col: int,
+               distance: wp.array2d(dtype=wp.float32), point: wp.array2d(dtype=wp.vec3f),
+               material: wp.array2d(dtype=wp.int32), valid: wp.array2d(dtype=wp.uint8)):
+    """The ground truth of one pixel: distance t, point p and material of a hit, or zeros and material -1."""
+    if hit:
+        distance[row, col] = t
+        point[row, col] = p
+        material[row, col] = mat
+        valid[row, col] = wp.uint8(1)
+    else:
+        distance[row, col] = wp.float32(0.0)
+        point[row, col] = wp.vec3f(0.0, 0.0, 0.0)
+        material[row, col] = -1
+        valid[row, col] = wp.uint8(0)
+
+
 def _make_camera_kernel(lens_name: str, shape: str):
     unproject_pixel = KERNELS[(lens_name, shape)]["unproject_pixel"]
 
@@ -346,16 +363,7 @@ def _make_camera_kernel(lens_name: str, shape: str):
         image[row, col] = sensor(opts, acc, uvc, wp.vec2f(k[2], k[3]), wp.float32(1.0) / half_diag,
                                  row * width + col)
         domain[row, col] = wp.uint8(1) if okc else wp.uint8(0)
-        if okc and hit != 0:
-            distance[row, col] = t
-            point[row, col] = oc + t * dc
-            material[row, col] = mat
-            valid[row, col] = wp.uint8(1)
-        else:
-            distance[row, col] = wp.float32(0.0)
-            point[row, col] = wp.vec3f(0.0, 0.0, 0.0)
-            material[row, col] = -1
-            valid[row, col] = wp.uint8(0)
+        _write_hit(okc and hit != 0, t, oc + t * dc, mat, row, col, distance, point, material, valid)
 
     return render_camera
 
@@ -380,16 +388,7 @@ def render_panorama_kernel(centre_world: wp.vec3f, R_world_pano: wp.mat33f, scen
     image[row, col] = acc * (inv * inv)
     dc = pixel_to_dir(wp.float32(col), wp.float32(row), width, height)
     hit, t, nrm, mat, front = trace(scene, centre_world, R_world_pano * dc)
-    if hit != 0:
-        distance[row, col] = t
-        point[row, col] = t * dc
-        material[row, col] = mat
-        valid[row, col] = wp.uint8(1)
-    else:
-        distance[row, col] = wp.float32(0.0)
-        point[row, col] = wp.vec3f(0.0, 0.0, 0.0)
-        material[row, col] = -1
-        valid[row, col] = wp.uint8(0)
+    _write_hit(hit != 0, t, t * dc, mat, row, col, distance, point, material, valid)
 
 
 @wp.kernel(enable_backward=False)

@@ -196,7 +196,7 @@ class VideoSink:
 
         if _held_back(self):
             return
-        if self._writer is not None and self.segments.enabled and self.segments.due():
+        if self._writer is not None and self.segments.due():
             self._close_segment()
         if self._writer is None:
             h, w = result.rgb.shape[:2]
@@ -509,8 +509,7 @@ class RerunSink:
     def write(self, result) -> None:
         import cv2
 
-        if self._file is not None and self._file_frames and self.segments.enabled and self.segments.due() and \
-                not _held_back(self, count=False):
+        if self._file is not None and self._file_frames and self.segments.due() and not _held_back(self, count=False):
             self._open_file()
         targets = self._targets(count_skip=True)
         if not targets:
@@ -546,47 +545,47 @@ class RerunSink:
             entries.append((f"timings/{stage}_ms", rr.Scalars(1e3 * float(seconds))))
         entries.append(("latency/capture_to_panorama_ms", rr.Scalars(1e3 * result.latency_s)))
         entries.append(("counters/degraded", rr.Scalars(1.0 if result.degraded else 0.0)))
-        now = time.time()
-        for rec in targets:
-            rec.set_time("frame", sequence=int(result.index))
-            rec.set_time("time", timestamp=now)
-            for entity, archetype in entries:
-                rec.log(entity, archetype)
+        self._send(targets, entries, frame=int(result.index))
 
     def status(self, snap: dict) -> None:
         targets = self._targets()
         if not targets:
             return
         rr = self._rr
-        entries = [("rate/fps", float(snap.get("fps", 0.0)))]
+        values = [("rate/fps", float(snap.get("fps", 0.0)))]
         c = snap["counters"]
         for key in ("stitched", "failed", "dropped_incomplete", "dropped_queue", "results_dropped", "reconnects",
                     "stream_errors"):
-            entries.append((f"counters/{key}", float(c[key])))
-        entries.append(("counters/bad_frames", float(sum(c["frames_bad"]))))
+            values.append((f"counters/{key}", float(c[key])))
+        values.append(("counters/bad_frames", float(sum(c["frames_bad"]))))
         lat = snap.get("stages", {}).get("latency")
         if lat:
-            entries.append(("latency/p50_ms", lat["p50_ms"]))
-            entries.append(("latency/p99_ms", lat["p99_ms"]))
+            values.append(("latency/p50_ms", lat["p50_ms"]))
+            values.append(("latency/p99_ms", lat["p99_ms"]))
         q = snap.get("queue", {})
         if q:
-            entries.append(("counters/queue_sets", float(q.get("sets", 0))))
+            values.append(("counters/queue_sets", float(q.get("sets", 0))))
         for key, value in snap.get("health", {}).items():
-            entries.append((f"health/{key}", float(value)))
-        now = time.time()
-        for rec in targets:
-            rec.set_time("time", timestamp=now)
-            for entity, value in entries:
-                rec.log(entity, rr.Scalars(value))
+            values.append((f"health/{key}", float(value)))
+        self._send(targets, [(entity, rr.Scalars(value)) for entity, value in values])
 
     def event(self, level: int, text: str) -> None:
         rr = self._rr
         lvl = rr.TextLogLevel.ERROR if level >= logging.ERROR else (
             rr.TextLogLevel.WARN if level >= logging.WARNING else rr.TextLogLevel.INFO)
+        self._send(self._targets(), [("log", rr.TextLog(text, level=lvl))])
+
+    @staticmethod
+    def _send(targets, entries, frame: int | None = None) -> None:
+        """Log (entity, archetype) entries to every stream of targets at the wall-clock time now (and at
+        ``frame`` on the frame timeline when given)."""
         now = time.time()
-        for rec in self._targets():
+        for rec in targets:
+            if frame is not None:
+                rec.set_time("frame", sequence=frame)
             rec.set_time("time", timestamp=now)
-            rec.log("log", rr.TextLog(text, level=lvl))
+            for entity, archetype in entries:
+                rec.log(entity, archetype)
 
     def close(self) -> None:
         if self._file is not None:

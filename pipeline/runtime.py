@@ -41,6 +41,7 @@ import numpy as np
 
 from .errors import Uw360Error
 from .sources import FrameSet, Synchroniser
+from .storage import disk_of
 
 log = logging.getLogger("uw360.live")
 
@@ -304,11 +305,8 @@ class HealthMonitor:
         self.disks = []
         seen = set()
         for folder in disks:
-            try:
-                dev = os.stat(folder).st_dev
-            except OSError:
-                continue
-            if dev not in seen:
+            dev = disk_of(folder)
+            if dev is not None and dev not in seen:
                 seen.add(dev)
                 self.disks.append(folder)
         self.nvml = None

@@ -43,6 +43,14 @@ def segment_pattern(path) -> Path:
     return path.with_name(f"{path.stem}-*{path.suffix}")
 
 
+def disk_of(folder):
+    """The disk (file system, ``st_dev``) that ``folder`` lies on, or None when it cannot be read."""
+    try:
+        return Path(folder).stat().st_dev
+    except OSError:
+        return None
+
+
 def _free_bytes(folder: Path) -> int:
     return shutil.disk_usage(folder).free
 
@@ -119,10 +127,7 @@ class DiskBudget:
     # ------------------------------------------------------------------------------ policy
     def _disk(self, path: Path):
         folder = path.parent
-        try:
-            disk = folder.stat().st_dev
-        except OSError:
-            disk = None
+        disk = disk_of(folder)
         if disk not in self._disks:
             self._disks[disk] = folder
             self._last_check = -float("inf")  # a disk not seen before is checked at the next write
@@ -238,4 +243,4 @@ class Segments:
         return segment_path(base, self.seq) if self.enabled else Path(base)
 
 
-__all__ = ["DEFAULT_MIN_FREE_BYTES", "DiskBudget", "Segments", "segment_path", "segment_pattern"]
+__all__ = ["DEFAULT_MIN_FREE_BYTES", "DiskBudget", "Segments", "disk_of", "segment_path", "segment_pattern"]

@@ -8,6 +8,10 @@
 # profiling | tar -x -C OLD_TREE`) timed on the same card as the baseline. PART=1, 2 or 3 runs one part
 # (see part1 to part3 below) for a call of a few minutes; without it all three run in turn.
 set -u
+case "${PART:-}" in
+  ""|1|2|3) ;;
+  *) echo "PART must be 1, 2 or 3, not ${PART}" >&2; exit 2 ;;
+esac
 OUT_DIR="${1:-profiling/results}"
 DEADLINE="${2:-3600}"
 OLD="${3:-}"
@@ -83,12 +87,6 @@ part3() {
   limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
-case "${PART:-}" in
-  1) part1 ;;
-  2) part2 ;;
-  3) part3 ;;
-  "") part1; part2; part3 ;;
-  *) echo "PART must be 1, 2 or 3, not ${PART}" >&2; exit 2 ;;
-esac
+if [ -n "${PART:-}" ]; then "part$PART"; else part1; part2; part3; fi
 step done
 grep -h "passed\|failed" "$LOG" | tail -4 > "$OUT_DIR/cuda-tests.txt"

@@ -123,20 +123,25 @@ def _movie(buf: bytes, path):
     return top, moovs[0], trak, xml
 
 
+def _read(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
+
+
 def read_spherical_metadata(path) -> bytes | None:
-    """The Spherical Video V1 XML of the MP4 file's video track, or None."""
+    """The Spherical Video V1 XML of the MP4 file's video track, or None; FormatError when the file cannot
+    be read or is not a usable MP4."""
     path = Path(path)
-    return _movie(path.read_bytes(), path)[3]
+    return _movie(_read(path), path)[3]
 
 
 def add_spherical_metadata(path, software: str = "uw360") -> Path:
     """Mark the MP4 file ``path`` as an equirectangular 360-degree video (see the module docstring); a file
     already marked is left as it is. Returns the path; FormatError when the file is not a usable MP4."""
     path = Path(path)
-    try:
-        buf = path.read_bytes()
-    except OSError as exc:
-        raise FormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    buf = _read(path)
     top, moov, trak, xml = _movie(buf, path)
     if xml is not None:
         return path

@@ -97,8 +97,11 @@ def test_bad_files_are_refused_and_left_unchanged(tmp_path, frames):
     with pytest.raises(FormatError, match="cut.mp4"):
         add_spherical_metadata(cut)
     assert cut.read_bytes() == good[: len(good) - 40]
-    with pytest.raises(FormatError, match="missing.mp4"):
-        add_spherical_metadata(tmp_path / "missing.mp4")
+    for call in (add_spherical_metadata, read_spherical_metadata):
+        with pytest.raises(FormatError, match="missing.mp4.*cannot read"):
+            call(tmp_path / "missing.mp4")
+    with pytest.raises(FormatError, match="notes.mp4"):
+        read_spherical_metadata(text)
 
 
 def test_video_sink_marks_every_segment(tmp_path, rng):

@@ -51,6 +51,10 @@ cuda_tests() {
   limited "$1" python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
   limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
 }
+accuracy() {
+  step "stitching accuracy on the GPU, $1"
+  limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$1" --out "$OUT_DIR/stitch-accuracy-$1-cuda.json"
+}
 old_bench() {
   [ -z "$OLD" ] && return 0
   step "baseline: $OLD, $1"
@@ -70,16 +74,16 @@ part2() {
   cuda_tests 240
 }
 part3() {
+  # The accuracy of the default (fixed16) and of float32 storage first: "metrics within 1 %" is judged on them.
+  accuracy fixed16
+  accuracy single
   step "per-kernel profile, published (compiles the stitch kernels)"
   limited 150 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
   stitch_bench published single 60
   stitch_bench full single 60
   step "per-kernel profile, full"
   limited 60 python -m profiling.profile_kernels --setting full --frames tank --json "$OUT_DIR/kernels-full-cuda.json"
-  for p in fixed16 single half; do
-    step "stitching accuracy on the GPU, $p"
-    limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$p" --out "$OUT_DIR/stitch-accuracy-$p-cuda.json"
-  done
+  accuracy half
   stitch_bench published half 60
   stitch_bench full half 60
   old_bench full

@@ -260,7 +260,8 @@ def _imread(path: Path):
 
 
 class _NumberedFolderStream(Stream):
-    """The numbered images of one folder (``_numbered_images``) in frame order, one per ``_next_image``."""
+    """The numbered images of one folder (``_numbered_images``) in frame order, one per read; a subclass
+    turns each decoded image into its packet (``_packet``)."""
 
     def __init__(self, folder, cameras: tuple):
         self.folder = Path(folder)
@@ -275,13 +276,17 @@ class _NumberedFolderStream(Stream):
                 raise Uw360Error(f"{self.folder}: image folder does not exist")
             self._files = _numbered_images(self.folder)
 
-    def _next_image(self):
-        """(frame number, path, image or None, problem or None, decode seconds), or None at the end."""
+    def read(self) -> Packet | None:
         if self._i >= len(self._files):
             return None
         number, path = self._files[self._i]
         self._i += 1
-        return (number, path, *_imread(path))
+        return self._packet(number, path, *_imread(path))
+
+    def _packet(self, number: int, path: Path, img, problem, dt: float) -> Packet:
+        """The packet of frame ``number`` read from ``path``: the image (None when unreadable, with the
+        problem) and its decode time in seconds."""
+        raise NotImplementedError
 
 
 class ImageFolderStream(_NumberedFolderStream):
@@ -295,11 +300,7 @@ class ImageFolderStream(_NumberedFolderStream):
         super().__init__(folder, (camera,))
         self.camera = camera
 
-    def read(self) -> Packet | None:
-        nxt = self._next_image()
-        if nxt is None:
-            return None
-        number, path, img, problem, dt = nxt
+    def _packet(self, number, path, img, problem, dt) -> Packet:
         return Packet([img], float(number), time.monotonic(), dt, [problem], label=path.name)
 
 
@@ -317,11 +318,7 @@ class MosaicFolderStream(_NumberedFolderStream):
     def __init__(self, folder, ncam: int = 4):
         super().__init__(folder, tuple(range(ncam)))
 
-    def read(self) -> Packet | None:
-        nxt = self._next_image()
-        if nxt is None:
-            return None
-        number, path, img, problem, dt = nxt
+    def _packet(self, number, path, img, problem, dt) -> Packet:
         if img is None:
             return Packet([None] * len(self.cameras), float(number), time.monotonic(), dt,
                           [problem] * len(self.cameras), label=path.stem)

@@ -191,6 +191,20 @@ def test_mosaic_folder_stream(tmp_path):
     assert p.key == 0 and [int(i[0, 0, 0]) for i in p.images] == [0, 1, 2, 3]
 
 
+def test_mosaic_folder_stream_refuses_odd_and_corrupt_frames(tmp_path):
+    cv2.imwrite(str(tmp_path / "0000.png"), np.zeros((9, 12, 3), np.uint8))  # odd height: no 2x2 split
+    (tmp_path / "0001.png").write_bytes(b"not a png")
+    cv2.imwrite(str(tmp_path / "0002.png"), make_mosaic([_img(c) for c in range(4)]))
+    s = MosaicFolderStream(tmp_path)
+    s.open()
+    odd, bad, good = s.read(), s.read(), s.read()
+    assert s.read() is None
+    assert odd.images == [None] * 4 and odd.problems == [f"{tmp_path / '0000.png'}: a 2x2 mosaic needs an even "
+                                                         "size, got 12x9"] * 4
+    assert bad.images == [None] * 4 and all("corrupt" in p for p in bad.problems) and bad.key == 1
+    assert [int(i[0, 0, 0]) for i in good.images] == [0, 1, 2, 3] and good.problems is None
+
+
 @pytest.mark.parametrize("make", [lambda d: ImageFolderStream(d, 0), MosaicFolderStream])
 def test_folder_streams_name_a_missing_folder(tmp_path, make):
     s = make(tmp_path / "gone")

@@ -319,13 +319,11 @@ class MosaicFolderStream(_NumberedFolderStream):
         super().__init__(folder, tuple(range(ncam)))
 
     def _packet(self, number, path, img, problem, dt) -> Packet:
+        if img is not None and (img.shape[0] % 2 or img.shape[1] % 2):
+            img, problem = None, f"{path}: a 2x2 mosaic needs an even size, got {img.shape[1]}x{img.shape[0]}"
         if img is None:
             return Packet([None] * len(self.cameras), float(number), time.monotonic(), dt,
                           [problem] * len(self.cameras), label=path.stem)
-        if img.shape[0] % 2 or img.shape[1] % 2:
-            p = f"{path}: a 2x2 mosaic needs an even size, got {img.shape[1]}x{img.shape[0]}"
-            return Packet([None] * len(self.cameras), float(number), time.monotonic(), dt, [p] * len(self.cameras),
-                          label=path.stem)
         return Packet(split_mosaic(img, len(self.cameras)), float(number), time.monotonic(), dt, label=path.stem)
 
 

@@ -62,21 +62,21 @@ old_bench() {
     --setting "$1" --repeats 30 --json "$OUT_DIR/old-stitch-$1-cuda.json")
 }
 # The three parts, in priority order. PART=N runs only part N, so that a device machine that may be taken
-# back mid-call loses at most one part: 1 the headline figures (fixed16 at both settings, the same-card
-# baseline), 2 the live pipeline and the CUDA tests, 3 the rest.
+# back mid-call loses at most one part: 1 the headline figures (fixed16 at both settings, the live pipeline,
+# the same-card baseline), 2 the accuracy on the GPU and the CUDA tests, 3 the rest.
 part1() {
   stitch_bench published fixed16 90
   stitch_bench full fixed16 90
+  pipeline_bench 100 120
   old_bench published
 }
 part2() {
-  pipeline_bench 100 120
+  # The accuracy of the default (fixed16) and of float32 storage: "metrics within 1 %" is judged on them.
+  accuracy fixed16
+  accuracy single
   cuda_tests 240
 }
 part3() {
-  # The accuracy of the default (fixed16) and of float32 storage first: "metrics within 1 %" is judged on them.
-  accuracy fixed16
-  accuracy single
   step "per-kernel profile, published (compiles the stitch kernels)"
   limited 150 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
   stitch_bench published single 60

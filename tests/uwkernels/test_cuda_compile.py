@@ -1,0 +1,93 @@
+"""The CUDA code of the kernels a GPU session runs compiles, on a machine without a GPU.
+
+Warp's codegen for CUDA and NVRTC run without a driver, so this catches a kernel that runs on the CPU but
+does not build for CUDA (a builtin or type the CUDA path lacks, a generic overload that does not resolve)
+before the GPU machine does. A subprocess exercises, at tiny sizes on the CPU, what the GPU benchmarks run
+(the stitcher with every cost storage, both inpaintings, the captured-graph entry; the renderer; the ray
+tables), which instantiates the generic kernels' overloads, then compiles for CUDA every Warp module it
+loaded. In a fresh process, so that the set of modules does not depend on which tests ran before.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import warp as wp
+
+# sm_86: the RTX 3090 class of the published topside PC; the codegen is the same for newer cards.
+ARCH = 86
+
+
+def _nvrtc_archs():
+    runtime = getattr(getattr(wp, "_src", None), "context", None)
+    runtime = getattr(runtime, "runtime", None)
+    return set(getattr(runtime, "nvrtc_supported_archs", None) or ())
+
+
+def _exercise():
+    """Run the GPU session's paths on the CPU at tiny sizes (their modules load and overloads resolve)."""
+    from profiling import bench_raytables, bench_render, bench_stitch
+    from pipeline.stitching import StitchConfig, Stitcher
+    from uwkernels import coststore, stitch
+
+    for precision in coststore.PRECISIONS:
+        bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, cost_precision=precision)
+    s = bench_stitch.SETTINGS["tiny"]
+    rig = bench_stitch.rig_for(s)
+    cfg = StitchConfig(candidates=s["candidates"], matching_size=s["matching"], pano_width=s["pano"][0],
+                       pano_height=s["pano"][1])
+    st = Stitcher(rig, cfg, "cpu").build()
+    frames = wp.array(bench_stitch.textured_frames(rig), dtype=wp.uint8, device="cpu")
+    st.run_graph(frames)
+    wp.launch(stitch.inpaint_parallax, st.pano_distance.shape,
+              [st.depth_buffer, st.baselines, st.axes, cfg.inpaint_steps], [st.pano_distance], device="cpu")
+    bench_render.run("cpu", (32, 24), supersample=1, repeats=1)
+    bench_raytables.run("cpu", repeats=1, scale=0.02)
+
+
+def _compile_loaded(arch: int) -> dict:
+    """Compile for CUDA every module that has been loaded on the CPU; {module name: error or None}."""
+    import tempfile
+
+    from warp._src import context
+
+    out = {}
+    with tempfile.TemporaryDirectory() as folder:
+        for module in list(context.user_modules.values()):
+            if not getattr(module, "execs", None):
+                continue
+            try:
+                wp.compile_aot_module(module, arch=arch, module_dir=folder)
+                out[module.name] = None
+            except Exception as e:  # reported per module by the test
+                out[module.name] = f"{type(e).__name__}: {e}"
+    return out
+
+
+def test_kernels_compile_for_cuda(tmp_path):
+    archs = _nvrtc_archs()
+    if ARCH not in archs:
+        pytest.skip(f"this Warp build has no NVRTC for sm_{ARCH} (supported: {sorted(archs) or 'none'})")
+    report = tmp_path / "compile.json"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, __file__, str(report)], capture_output=True, text=True, env=env,
+                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    result = json.loads(report.read_text())
+    names = set(result)
+    # The exercise reached what it is meant to cover (else the check would pass on nothing).
+    for expected in ("uwkernels.stitch", "uwkernels.aggregate", "uwkernels.sweep", "uwkernels.depth",
+                     "uwkernels.render", "ray_table", "render_camera", "blend_table"):
+        assert any(expected in n for n in names), f"{expected} was not loaded by the exercise: {sorted(names)}"
+    failed = {n: e for n, e in result.items() if e is not None}
+    assert not failed, "\n".join(f"{n}: {e}" for n, e in failed.items())
+
+
+if __name__ == "__main__":
+    wp.config.quiet = True
+    wp.init()
+    _exercise()
+    with open(sys.argv[1], "w") as f:
+        json.dump(_compile_loaded(ARCH), f)

@@ -4,7 +4,7 @@ Warp's codegen for CUDA and NVRTC run without a driver, so this catches a kernel
 does not build for CUDA (a builtin or type the CUDA path lacks, a generic overload that does not resolve)
 before the GPU machine does. A subprocess exercises, at tiny sizes on the CPU, what the GPU benchmarks run
 (the stitcher with every cost storage, both inpaintings, the captured-graph entry; the renderer; the ray
-tables), which instantiates the generic kernels' overloads, then compiles for CUDA every Warp module it
+tables of the uwa360 rig, of every lens in air and of the fisheye in every housing shape), which instantiates the generic kernels' overloads, then compiles for CUDA every Warp module it
 loaded. In a fresh process, so that the set of modules does not depend on which tests ran before.
 """
 
@@ -13,9 +13,14 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import warp as wp
 
+from uwkernels import housing
+from uwkernels.lens import MODELS
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # sm_86: the RTX 3090 class of the published topside PC; the codegen is the same for newer cards.
 ARCH = 86
 
@@ -30,7 +35,8 @@ def _exercise():
     """Run the GPU session's paths on the CPU at tiny sizes (their modules load and overloads resolve)."""
     from profiling import bench_raytables, bench_render, bench_stitch
     from pipeline.stitching import StitchConfig, Stitcher
-    from uwkernels import coststore, stitch
+    from uwkernels import camera, coststore, stitch
+    from uwkernels.types import HOUSING_SLOTS
 
     for precision in coststore.PRECISIONS:
         bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, cost_precision=precision)
@@ -45,6 +51,14 @@ def _exercise():
               [st.depth_buffer, st.baselines, st.axes, cfg.inpaint_steps], [st.pano_distance], device="cpu")
     bench_render.run("cpu", (32, 24), supersample=1, repeats=1)
     bench_raytables.run("cpu", repeats=1, scale=0.02)
+    # Every lens in air and every housing shape (with the fisheye lens): their camera kernels.
+    for lens, shape in [(m, housing.NONE) for m in MODELS] + [("ts", shape) for shape in housing.SHAPES]:
+        typ = MODELS[lens].TYPICAL[0]
+        params = np.zeros(HOUSING_SLOTS) if shape == housing.NONE else housing.pack(
+            np.eye(3), np.zeros(3), 1.0, 1.49, 1.333, 0.05, 0.005, 0.1)
+        cam = camera.KernelCamera(lens, MODELS[lens].pack(np.array(typ["params"])), 16, 12, housing=shape,
+                                  housing_params=params)
+        camera.ray_table(cam, "cpu", "float32")
 
 
 def _compile_loaded(arch: int) -> dict:
@@ -71,16 +85,18 @@ def test_kernels_compile_for_cuda(tmp_path):
     if ARCH not in archs:
         pytest.skip(f"this Warp build has no NVRTC for sm_{ARCH} (supported: {sorted(archs) or 'none'})")
     report = tmp_path / "compile.json"
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.run([sys.executable, __file__, str(report)], capture_output=True, text=True, env=env,
-                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__), str(report)], capture_output=True, text=True,
+                          env=env, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     result = json.loads(report.read_text())
     names = set(result)
     # The exercise reached what it is meant to cover (else the check would pass on nothing).
     for expected in ("uwkernels.stitch", "uwkernels.aggregate", "uwkernels.sweep", "uwkernels.depth",
-                     "uwkernels.render", "ray_table", "render_camera", "blend_table"):
+                     "uwkernels.render", "render_camera", "blend_table"):
         assert any(expected in n for n in names), f"{expected} was not loaded by the exercise: {sorted(names)}"
+    pairs = len(MODELS) + len(housing.SHAPES)  # every lens in air, the fisheye in every housing shape
+    assert sum("ray_table" in n for n in names) == pairs, sorted(names)
     failed = {n: e for n, e in result.items() if e is not None}
     assert not failed, "\n".join(f"{n}: {e}" for n, e in failed.items())
 

@@ -208,12 +208,15 @@ def inpaint_parallax(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dt
 
 # Path plan of the inpainting: per pixel and side, the march's pixel offsets as a cubic in the step k
 # (interpolating the exact path at k = s/3, 2s/3, s for s = max_steps), checked against the exact path
-# at every PATH_CHECK_STRIDE-th step; pixels where it strays by more than PATH_MAX_ERROR_PX (paths
-# through the poles or across the seam within a few steps) march the exact path.
+# at every PATH_CHECK_STRIDE-th step; a side whose cubic strays by more than PATH_MAX_ERROR_PX (a path
+# towards a pole, or across the seam within a few steps) marches the exact path. Each side decides for
+# itself: near the poles one side often keeps its cubic while the other bends too far.
+# The mode per pixel: bit PATH_EXACT_POS (+ side exact), bit PATH_EXACT_NEG (- side exact), or PATH_NONE.
 PATH_MAX_ERROR_PX = wp.constant(0.1)
 PATH_CHECK_STRIDE = wp.constant(2)
-PATH_EXACT = wp.constant(wp.uint8(1))
-PATH_NONE = wp.constant(wp.uint8(2))
+PATH_EXACT_POS = wp.constant(wp.uint8(1))
+PATH_EXACT_NEG = wp.constant(wp.uint8(2))
+PATH_NONE = wp.constant(wp.uint8(4))
 TILE_BOX_MAX = wp.constant(64)  # largest box of occupancy tiles a side is tested on (else it is marched)
 
 
@@ -298,10 +301,10 @@ def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=w
                       tile: int, row0: int, coeffs: wp.array3d(dtype=wp.vec3), boxes: wp.array3d(dtype=wp.vec4us),
                       mode: wp.array2d(dtype=wp.uint8)):
     """Per panorama pixel: the cubic path of each side (coeffs[2 side + coordinate], side 0 the + side,
-    coordinate 0 the column), the mode (0: cubic paths, PATH_EXACT: march the exact path, PATH_NONE: no
-    parallax direction), and per side the box of occupancy tiles (``tile`` pixels a side) that holds
-    every pixel the march of that mode reads (boxes[side]; see _tile_box). row0: the first row of the
-    launch (``bands.launch_rows``)."""
+    coordinate 0 the column), the mode (0: both sides cubic; bit PATH_EXACT_POS / PATH_EXACT_NEG: that
+    side marches the exact path; PATH_NONE: no parallax direction), and per side the box of occupancy
+    tiles (``tile`` pixels a side) that holds every pixel the march of that side reads (boxes[side]; see
+    _tile_box). row0: the first row of the launch (``bands.launch_rows``)."""
     y, x = wp.tid()
     y = y + row0
     height = mode.shape[0]
@@ -313,7 +316,7 @@ def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=w
         return
     p0 = wp.vec2(float(x), float(y))
     h = float(max_steps) / 3.0
-    worst = float(0.0)
+    m = int(0)
     for side in range(2):
         sgn = 1.0 - 2.0 * float(side)
         p1 = _unwrap(_path_pixel(g, t, sgn * h, width, height), p0, width) - p0
@@ -323,21 +326,18 @@ def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=w
         cy = _cubic_through(p1, p2, p3, h, 1)
         coeffs[2 * side, y, x] = cx
         coeffs[2 * side + 1, y, x] = cy
+        worst = float(0.0)
         prev = wp.vec2(p0[0], p0[1])
         for k in range(1, max_steps + 1):
             exact = _unwrap(_path_pixel(g, t, sgn * float(k), width, height), prev, width)
             prev = exact
             if k % PATH_CHECK_STRIDE == 0 or k == 1:
                 worst = wp.max(worst, wp.length(exact - p0 - _cubic_at(cx, cy, float(k))))
-    use_exact = worst > PATH_MAX_ERROR_PX or wp.isnan(worst)
-    if use_exact:
-        mode[y, x] = PATH_EXACT
-    else:
-        mode[y, x] = wp.uint8(0)
-    for side in range(2):
-        sgn = 1.0 - 2.0 * float(side)
-        boxes[side, y, x] = _march_box(g, t, coeffs[2 * side, y, x], coeffs[2 * side + 1, y, x], use_exact, sgn,
-                                       x, y, max_steps, width, height, tile)
+        use_exact = worst > PATH_MAX_ERROR_PX or wp.isnan(worst)
+        if use_exact:
+            m = m | (1 << side)
+        boxes[side, y, x] = _march_box(g, t, cx, cy, use_exact, sgn, x, y, max_steps, width, height, tile)
+    mode[y, x] = wp.uint8(m)
 
 
 @wp.kernel(enable_backward=False)
@@ -399,10 +399,11 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
         return
     height = depth.shape[0]
     width = depth.shape[1]
-    exact = m == PATH_EXACT
+    exact_pos = (m & PATH_EXACT_POS) != wp.uint8(0)
+    exact_neg = (m & PATH_EXACT_NEG) != wp.uint8(0)
     g = wp.vec3(0.0, 0.0, 0.0)
     t = wp.vec3(0.0, 0.0, 0.0)
-    if exact:
+    if exact_pos or exact_neg:
         g = pixel_to_dir(float(x), float(y), width, height)
         t = _parallax_tangent(g, baselines, axes)
     p0 = wp.vec2(float(x), float(y))
@@ -416,11 +417,11 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
         if not todo_pos and not todo_neg:
             break
         if todo_pos:
-            found_pos = _depth_at_pixel(depth, _side_pixel(exact, g, t, cpx, cpy, p0, 1.0, k, width, height))
+            found_pos = _depth_at_pixel(depth, _side_pixel(exact_pos, g, t, cpx, cpy, p0, 1.0, k, width, height))
             if found_pos > 0.0:
                 todo_pos = False
         if todo_neg:
-            found_neg = _depth_at_pixel(depth, _side_pixel(exact, g, t, cnx, cny, p0, -1.0, k, width, height))
+            found_neg = _depth_at_pixel(depth, _side_pixel(exact_neg, g, t, cnx, cny, p0, -1.0, k, width, height))
             if found_neg > 0.0:
                 todo_neg = False
     out[y, x] = wp.max(found_pos, found_neg)

@@ -262,7 +262,7 @@ class Stitcher:
 
     _PLAN_REF = {"grid_uv": wp.vec2, "origin": wp.vec3, "direction": wp.vec3, "valid": wp.uint8, "selected": wp.int32,
                  "sweep_uv": wp.uint32}
-    _PLAN_VERSION = 3  # 2: packed sweep grid; 3: with the inpainting plan
+    _PLAN_VERSION = 4  # 2: packed sweep grid; 3: with the inpainting plan; 4: its exact march per side
     _PLAN_INPAINT = {"inpaint_coeffs": wp.vec3, "inpaint_boxes": wp.vec4us, "inpaint_mode": wp.uint8}
 
     def _plan_key(self, masks) -> str:

@@ -90,18 +90,26 @@ def test_exact_march_matches_reference(device, rng):
 
 
 def test_path_plan_follows_the_exact_path(device, rng):
-    """Where the plan uses cubics (mode 0) they stay within PATH_MAX_ERROR_PX of the float64 path at every
-    step; they are used on most of the sphere, and the exact march where the path bends (near the poles)."""
+    """Where the plan gives a side a cubic (its PATH_EXACT bit clear) the cubic stays within
+    PATH_MAX_ERROR_PX of the float64 path at every step; cubics serve most of the sphere, each side
+    decides for itself, and the exact march is left where the path bends (towards the poles)."""
     baselines, axes = _rig(rng)
     coeffs, _, mode = _plan(baselines, axes, device)
     c, m = coeffs.numpy().astype(np.float64), mode.numpy()
-    assert set(np.unique(m)) <= {0, 1, 2}
+    assert set(np.unique(m)) <= {0, 1, 2, 3, int(stitch.PATH_NONE)}
     lat = np.degrees(np.pi / 2 - np.pi * (np.arange(H) + 0.5) / H)
     assert np.all(m[np.abs(lat) < 30] == 0)
     assert 0.6 < np.mean(m == 0) < 1.0
-    rows, cols, g, t, p0 = _sample_pixels(rng, m == 0, 400, baselines, axes)
+    # near the poles one side keeps its cubic on many pixels where the other marches exactly
+    assert np.mean((m == 1) | (m == 2)) > 0.02, np.mean((m == 1) | (m == 2))
     worst = 0.0
-    for side, sgn in enumerate((1.0, -1.0)):
+    for side, (sgn, bit) in enumerate(((1.0, stitch.PATH_EXACT_POS), (-1.0, stitch.PATH_EXACT_NEG))):
+        cubic_side = (m & int(bit) == 0) & (m != int(stitch.PATH_NONE))
+        assert np.mean(cubic_side) > np.mean(m == 0)  # the side alone takes its cubic on more pixels
+        rows, cols, g, t, p0 = _sample_pixels(rng, cubic_side & (m != 0), 200, baselines, axes)
+        rows0, cols0, g0, t0, p00 = _sample_pixels(rng, m == 0, 200, baselines, axes)
+        rows, cols = np.concatenate([rows, rows0]), np.concatenate([cols, cols0])
+        g, t, p0 = np.concatenate([g, g0]), np.concatenate([t, t0]), np.concatenate([p0, p00])
         prev = p0
         for k in range(1, STEPS + 1):
             exact = stitch_ref.march_pixels(g, t, np.full(len(rows), sgn * k), W, H)
@@ -154,16 +162,16 @@ def test_tile_occupancy_and_march_boxes(device, rng):
     baselines, axes = _rig(rng)
     coeffs, boxes, mode = _plan(baselines, axes, device)
     c, b, m = coeffs.numpy().astype(np.float64), boxes.numpy().astype(int), mode.numpy()
-    rows, cols, g, t, p0 = _sample_pixels(rng, m != 2, 500, baselines, axes)
+    rows, cols, g, t, p0 = _sample_pixels(rng, m != int(stitch.PATH_NONE), 500, baselines, axes)
     boxed = 0
-    for side, sgn in enumerate((1.0, -1.0)):
+    for side, (sgn, bit) in enumerate(((1.0, stitch.PATH_EXACT_POS), (-1.0, stitch.PATH_EXACT_NEG))):
         box = b[side, rows, cols]
         has = box[:, 1] > 0
         boxed += has.sum()
         for k in range(1, STEPS + 1):
             cubic = _cubic_pixels(c, side, rows, cols, p0, k)
             exact = stitch_ref.march_pixels(g, t, np.full(len(rows), sgn * k), W, H)
-            p = np.where((m[rows, cols] == 1)[:, None], exact, cubic)
+            p = np.where((m[rows, cols] & int(bit) != 0)[:, None], exact, cubic)
             col = np.mod(stitch_ref.round_half_away(p[:, 0]), W)
             row = np.clip(stitch_ref.round_half_away(p[:, 1]), 0, H - 1)
             tx, ty = col // TILE, row // TILE

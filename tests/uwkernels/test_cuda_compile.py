@@ -3,11 +3,12 @@
 Warp's codegen for CUDA and NVRTC run without a driver, so this catches a kernel that runs on the CPU but
 does not build for CUDA (a builtin or type the CUDA path lacks, a generic overload that does not resolve)
 before the GPU machine does. A subprocess exercises, at tiny sizes on the CPU, what the GPU benchmarks run
-(the stitcher with every cost storage, both inpaintings, the captured-graph entry; the renderer; the ray
-tables of the uwa360 rig, of every lens in air and of the fisheye in every housing shape), which instantiates the generic kernels' overloads, then compiles for CUDA every Warp module it
-loaded. In a fresh process, so that the set of modules does not depend on which tests ran before.
+(the stitcher with every cost storage, launched stage by stage and as the captured-graph entry; the
+renderer; the ray tables of the uwa360 rig, of every lens in air and of the fisheye in every housing
+shape), which loads their modules and instantiates the generic kernels' overloads, then compiles for CUDA
+every Warp module it loaded (each with all its kernels, launched or not). In a fresh process, so that the
+set of modules does not depend on which tests ran before.
 """
-
 import json
 import os
 import subprocess
@@ -34,21 +35,11 @@ def _nvrtc_archs():
 def _exercise():
     """Run the GPU session's paths on the CPU at tiny sizes (their modules load and overloads resolve)."""
     from profiling import bench_raytables, bench_render, bench_stitch
-    from pipeline.stitching import StitchConfig, Stitcher
-    from uwkernels import camera, coststore, stitch
+    from uwkernels import camera, coststore
     from uwkernels.types import HOUSING_SLOTS
 
-    for precision in coststore.PRECISIONS:
+    for precision in coststore.PRECISIONS:  # each also replays the frame as the captured-graph entry
         bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, cost_precision=precision)
-    s = bench_stitch.SETTINGS["tiny"]
-    rig = bench_stitch.rig_for(s)
-    cfg = StitchConfig(candidates=s["candidates"], matching_size=s["matching"], pano_width=s["pano"][0],
-                       pano_height=s["pano"][1])
-    st = Stitcher(rig, cfg, "cpu").build()
-    frames = wp.array(bench_stitch.textured_frames(rig), dtype=wp.uint8, device="cpu")
-    st.run_graph(frames)
-    wp.launch(stitch.inpaint_parallax, st.pano_distance.shape,
-              [st.depth_buffer, st.baselines, st.axes, cfg.inpaint_steps], [st.pano_distance], device="cpu")
     bench_render.run("cpu", (32, 24), supersample=1, repeats=1)
     bench_raytables.run("cpu", repeats=1, scale=0.02)
     # Every lens in air and every housing shape (with the fisheye lens): their camera kernels.

@@ -106,10 +106,9 @@ def test_path_plan_follows_the_exact_path(device, rng):
     for side, (sgn, bit) in enumerate(((1.0, stitch.PATH_EXACT_POS), (-1.0, stitch.PATH_EXACT_NEG))):
         cubic_side = (m & int(bit) == 0) & (m != int(stitch.PATH_NONE))
         assert np.mean(cubic_side) > np.mean(m == 0)  # the side alone takes its cubic on more pixels
-        rows, cols, g, t, p0 = _sample_pixels(rng, cubic_side & (m != 0), 200, baselines, axes)
-        rows0, cols0, g0, t0, p00 = _sample_pixels(rng, m == 0, 200, baselines, axes)
-        rows, cols = np.concatenate([rows, rows0]), np.concatenate([cols, cols0])
-        g, t, p0 = np.concatenate([g, g0]), np.concatenate([t, t0]), np.concatenate([p0, p00])
+        # as many pixels where only this side is cubic as where both are
+        parts = [_sample_pixels(rng, where, 200, baselines, axes) for where in (cubic_side & (m != 0), m == 0)]
+        rows, cols, g, t, p0 = (np.concatenate(a) for a in zip(*parts))
         prev = p0
         for k in range(1, STEPS + 1):
             exact = stitch_ref.march_pixels(g, t, np.full(len(rows), sgn * k), W, H)

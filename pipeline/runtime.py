@@ -41,7 +41,7 @@ import numpy as np
 
 from .errors import Uw360Error
 from .sources import FrameSet, Synchroniser
-from .storage import disk_of
+from .storage import one_folder_per_disk
 
 log = logging.getLogger("uw360.live")
 
@@ -302,13 +302,7 @@ class HealthMonitor:
 
     def __init__(self, device: str = "cpu", disks=()):
         self.device = device
-        self.disks = []
-        seen = set()
-        for folder in disks:
-            dev = disk_of(folder)
-            if dev is not None and dev not in seen:
-                seen.add(dev)
-                self.disks.append(folder)
+        self.disks = list(one_folder_per_disk(disks).values())
         self.nvml = None
         self._wp_dev = None
         try:

@@ -50,14 +50,19 @@ UWA360_LEVEL_OFFSET_M = 0.03
 UWA360_AXIS_OFFSET_M = 0.04
 UWA360_TUBE_INNER_RADIUS_M = 0.075  # cast-acrylic tube, inner radius 75 mm
 UWA360_TUBE_THICKNESS_M = 0.008  # 8 mm wall and end caps
-# The tube is closed by flat acrylic end-cap plugs whose inner faces are 35 mm above and below the rig
-# origin (5 mm beyond the cameras). Through the wall alone no water ray rises more than asin(1/1.333) =
+# The tube is closed by flat acrylic end-cap plugs whose inner faces are 65 mm above and below the rig
+# origin (35 mm beyond the cameras). Through the wall alone no water ray rises more than asin(1/1.333) =
 # 48.6 deg above the horizon, so the caps are what the cameras see the zenith and nadir through. A flat cap
 # and a wall can never together cover every elevation from one camera (each compresses its view to 48.6
-# deg about its normal): with caps this close, bands at about 32-40 deg latitude (about 8 % of the sphere)
-# are seen by no camera at a 2 m working distance, and much of the rest by one camera only. A rig that
-# must see every direction in stereo needs domes, not flat caps.
-UWA360_TUBE_HALF_LENGTH_M = 0.035
+# deg about its normal). With the caps this far from the cameras, each camera sees through the wall up to
+# the wall's limit, so at a 2 m working distance every direction within 20 deg of the horizon is seen by at
+# least two cameras (stereo, hence distance), bands at about 36-60 deg latitude (16 % of the sphere) by
+# none, and the caps' views beyond about 65 deg by all four. Caps 5 mm beyond the cameras would shrink the
+# unseen bands to 9 % of the sphere but leave stereo on only 29 % of the band within 30 deg of the horizon
+# (91 % here): the top cameras would then see upward, and the bottom ones downward, only within 11 deg
+# of the horizon through the wall and beyond 41 deg through the caps.
+# A rig that must see every direction in stereo needs domes, not flat caps.
+UWA360_TUBE_HALF_LENGTH_M = 0.065
 
 
 def make(name: str) -> Rig:

@@ -5,7 +5,9 @@
 # DEADLINE_S (default 3600): a step runs only if it can finish before this many seconds from the start
 # (each step has its own limit, cut to the time left), so that a device call of limited length always
 # returns its results. OLD_TREE: a tree of an earlier version (e.g. `git archive 1b47efb uwkernels pipeline
-# profiling | tar -x -C OLD_TREE`) timed on the same card as the baseline. PART=1, 2 or 3 runs one part
+# profiling | tar -x -C OLD_TREE`) timed on the same card as the baseline; its uwa360 preset must build the
+# same rig as this tree's (trees before the end caps moved to 65 mm: set UWA360_TUBE_HALF_LENGTH_M = 0.065
+# in OLD_TREE/pipeline/presets.py), or the log says that the two stitch different rigs. PART=1, 2 or 3 runs one part
 # (see part1 to part3 below) for a call of a few minutes; without it all three run in turn.
 set -u
 case "${PART:-}" in
@@ -58,6 +60,8 @@ accuracy() {
 old_bench() {
   [ -z "$OLD" ] && return 0
   step "baseline: $OLD, $1"
+  cmp -s <(grep '^UWA360_' "$OLD/pipeline/presets.py") <(grep '^UWA360_' "$ROOT/pipeline/presets.py") ||
+    echo "warning: the baseline tree's uwa360 preset differs from this tree's (different rigs)" | tee -a "$LOG"
   (cd "$OLD" && PYTHONPATH="$OLD:${PYTHONPATH:-}" limited 90 python -m profiling.bench_stitch --device cuda:0 \
     --setting "$1" --repeats 30 --json "$OUT_DIR/old-stitch-$1-cuda.json")
 }

@@ -81,12 +81,26 @@ def test_sphere_distances_recovered(scene, stitched):
     assert np.median(np.abs(np.linalg.norm(pts, axis=1) - RADIUS_M)) < 0.1
 
 
-def test_colours_match_the_scene(stitched):
+def _visible(rig, centre, dirs):
+    """Whether some camera of the rig images the sphere point in each panorama direction (float64 projection)."""
+    P = centre + RADIUS_M * dirs.reshape(-1, 3)
+    seen = np.zeros(len(P), bool)
+    for cam in rig.cameras:
+        T = np.linalg.inv(cam.T_rig_cam)
+        seen |= cam.project(P @ T[:3, :3].T + T[:3, 3])[1]
+    return seen.reshape(dirs.shape[:-1])
+
+
+def test_colours_match_the_scene(scene, stitched):
+    rig, _, centre = scene
     st, out = stitched
     dirs = equirect.directions(256, 128)
     truth = np.clip(_texture(dirs), 0, 255)[..., ::-1]
     seen = out["rgb"].sum(-1) > 0
-    assert seen.mean() > 0.9
+    # Colour wherever a camera sees the sphere, and only there (the tube's unseen bands stay black).
+    visible = _visible(rig, centre, dirs)
+    assert 0.7 < visible.mean() < 0.95
+    assert np.mean(seen == visible) > 0.98, (seen.mean(), visible.mean())
     err = np.abs(out["rgb"].astype(float) - truth)[seen].mean()
     assert err < 12.0, f"mean colour error {err:.1f}"
 
@@ -197,7 +211,14 @@ def test_gains_and_vignetting_estimated_from_overlaps(scene):
     gains, vig = photometric.estimate(st, altered)
     ratio = gains / true_gain
     assert np.abs(ratio / ratio.mean(axis=0) - 1).max() < 0.05, gains
-    assert np.all(vig[:, 0] < -0.15) and np.all(vig[:, 0] > -0.45), vig
+    # The vignetting curve (v1 and v2 trade off against each other; the curve is what is observed) within
+    # 3 % of the truth out to the edge of the image circle.
+    cam = rig.cameras[0]
+    yy, xx = np.nonzero(frames[0].sum(-1) > 0)
+    r = np.linspace(0.0, np.sqrt(np.max(((xx - (cam.width - 1) / 2) ** 2 + (yy - (cam.height - 1) / 2) ** 2)
+                                        / (0.25 * (cam.width**2 + cam.height**2)))), 16)
+    curve = 1 + vig[0, 0] * r**2 + vig[0, 1] * r**4
+    assert np.abs(curve / (1 + v1 * r**2) - 1).max() < 0.03, vig
     # Compensation makes the cameras agree: the colour error of the stitched panorama drops.
     dirs = equirect.directions(256, 128)
     truth = np.clip(_texture(dirs), 0, 255)[..., ::-1]

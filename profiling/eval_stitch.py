@@ -10,7 +10,8 @@ panorama rendered from the stitcher's panorama centre (in water, no housing):
 - underwater_vignetted_raw / _compensated: vignetting and per-camera gains on the underwater frames, stitched
   without and with the gains and vignetting estimated from the overlaps (pipeline.stitching.photometric).
 Metrics: inverse-distance MAE and RMSE (1/m), share of pixels with inverse-distance error over 0.1 and 0.4,
-coverage, and PSNR / SSIM of the colour panorama over the pixels the stitcher coloured.
+coverage (also over the measured pixels alone, measured_*: those not inpainted), and PSNR / SSIM of the
+colour panorama over the pixels the stitcher coloured.
 Run: python -m profiling.eval_stitch --device cpu   (or cuda:0 for the published size)
 """
 
@@ -87,6 +88,9 @@ def evaluate(rig, frames, truth_rgb, truth_dist, cfg, device, label):
     out = st.stitch_numpy(frames)
     frame_s = time.perf_counter() - t1
     m = metrics.distance_metrics(out["distance"], truth_dist)
+    # The same metrics over the pixels whose distance was measured (not inpainted).
+    measured = metrics.distance_metrics(np.where(out["measured"], out["distance"], 0.0), truth_dist)
+    m.update({f"measured_{k}": measured[k] for k in ("coverage", "inv_mae", "bad_0.1")})
     coloured = out["rgb"].sum(-1) > 0
     m.update(metrics.colour_metrics(out["rgb"], truth_rgb, coloured & (truth_dist > 0)))
     m.update(label=label, plan_s=round(plan_s, 2), frame_s=round(frame_s, 3))
@@ -166,7 +170,8 @@ def main(argv=None) -> int:
                    matching=matching, candidates=args.candidates, pano=f"{pw}x{ph}", supersample=args.supersample,
                    scene="tank", rig_pose="identity",
                    cost_precision=args.cost_precision)
-    keys = ["label", "coverage", "inv_mae", "inv_rmse", "bad_0.1", "bad_0.4", "psnr", "ssim", "frame_s"]
+    keys = ["label", "coverage", "inv_mae", "inv_rmse", "bad_0.1", "bad_0.4", "measured_coverage", "measured_inv_mae",
+            "measured_bad_0.1", "psnr", "ssim", "frame_s"]
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
     for m in results:
         lines.append("| " + " | ".join(str(m[k]) if isinstance(m[k], str) else f"{m[k]:.4g}" for k in keys) + " |")

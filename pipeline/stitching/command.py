@@ -39,7 +39,8 @@ def add_parser(sub, fmt=None) -> None:
                     "panoramas with the refraction-aware sphere sweep (UWA360CAM IV.C). Input: camN/<frame>.<ext> "
                     "folders (optional camN/mask.png), or one 2x2 mosaic per frame with --mosaic. Output: "
                     "pano/<frame>.png, distance/<frame>.npy (metres from the panorama centre, 0 = unknown; .exr with "
-                    "--exr), optional PLY point clouds and a Rerun recording.")
+                    "--exr), measured/<frame>.png (255 where the distance was measured by stereo, 0 where it was "
+                    "inpainted along the parallax or is unknown), optional PLY point clouds and a Rerun recording.")
     p.add_argument("--rig", required=True, help="rig calibration file or preset name (uwa360, fukushima)")
     p.add_argument("--input", required=True, type=Path, help="folder of frames")
     p.add_argument("--out", required=True, type=Path, help="output folder")
@@ -111,7 +112,7 @@ def run_stitch(args) -> int:
     stitcher = Stitcher(rig, cfg, device).build(cache_dir=None if args.no_plan_cache else args.plan_cache)
     wp.synchronize_device(device)
     print(f"plan built in {time.perf_counter() - t0:.2f} s on {device}", file=sys.stderr)
-    for sub in ("pano", "distance") + (("ply",) if args.ply else ()):
+    for sub in ("pano", "distance", "measured") + (("ply",) if args.ply else ()):
         (args.out / sub).mkdir(exist_ok=True)
     rec = None
     if args.rerun is not None:
@@ -139,6 +140,8 @@ def run_stitch(args) -> int:
             write_exr(args.out / "distance" / f"{name}.exr", dist)
         else:
             np.save(args.out / "distance" / f"{name}.npy", dist)
+        measured = out["measured"]
+        cv2.imwrite(str(args.out / "measured" / f"{name}.png"), measured.astype(np.uint8) * 255)
         valid = dist > 0
         if args.ply:
             from ..ply import write_ply
@@ -150,14 +153,16 @@ def run_stitch(args) -> int:
             rec.set_time("frame", sequence=k)
             rec.log("pano/rgb", rr.Image(out["rgb"][..., ::-1]))
             rec.log("pano/distance", rr.DepthImage(dist, meter=1.0))
+            rec.log("pano/measured", rr.SegmentationImage(measured.astype(np.uint8)))
             pts = out["points"][valid][::16]
             rec.log("pano/points", rr.Points3D(pts, colors=out["rgb"][valid][::16, ::-1]))
         print(f"[{k + 1}/{len(frameset.frames)}] {name}: {dt * 1e3:.0f} ms, distance known on "
-              f"{100 * valid.mean():.1f} % of the panorama", file=sys.stderr)
+              f"{100 * valid.mean():.1f} % of the panorama (measured on {100 * measured.mean():.1f} %)", file=sys.stderr)
     if failed:
         print(f"uw360: {failed} of {len(frameset.frames)} frames could not be stitched", file=sys.stderr)
         return 1
-    print(f"panoramas in {args.out / 'pano'}, distances in {args.out / 'distance'}")
+    print(f"panoramas in {args.out / 'pano'}, distances in {args.out / 'distance'}, "
+          f"measured-distance masks in {args.out / 'measured'}")
     return 0
 
 

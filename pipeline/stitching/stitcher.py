@@ -80,12 +80,18 @@ class StitchOutput:
 
     rgb (H, W, 3) uint8 equirectangular panorama; distance (H, W) float32 metres from the panorama centre
     (0 = unknown); points (H, W) vec3 rig-frame points; reference_distance[r] (M, M) float32 distance along
-    each reference grid cell's water ray (0 = unknown)."""
+    each reference grid cell's water ray (0 = unknown); measured (H, W) float32 the distances the references
+    measured, before the inpainting filled the holes (``UNMEASURED`` or more where none: ``distance`` there
+    is inpainted or unknown)."""
 
     rgb: wp.array
     distance: wp.array
     points: wp.array
     reference_distance: list
+    measured: wp.array
+
+
+UNMEASURED = float(np.float32(stitch.FAR_SENTINEL))  # StitchOutput.measured where no reference measured the pixel
 
 
 def _mat33(R):
@@ -389,7 +395,7 @@ class Stitcher:
             raise Uw360Error("Stitcher.build() must run before the first frame")
         for _, fn in self.stages(frames):
             fn()
-        return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs])
+        return self._output()
 
     def run_graph(self, frames: wp.array | None = None) -> StitchOutput:
         """The per-frame sequence captured once as a graph (CUDA graph on a GPU) and replayed, so launch
@@ -408,7 +414,11 @@ class Stitcher:
                     fn()
             self._graph = capture.graph
         wp.capture_launch(self._graph)
-        return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs])
+        return self._output()
+
+    def _output(self) -> StitchOutput:
+        return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs],
+                            self.depth_buffer)
 
     def stitch_numpy(self, frames: list) -> dict:
         """Convenience for files and tests: a list of (H, W, 3) uint8 BGR images -> NumPy outputs."""
@@ -418,4 +428,5 @@ class Stitcher:
         self.check_frames(stack)
         out = self(wp.array(stack, dtype=wp.uint8, device=self.device))
         return dict(rgb=out.rgb.numpy()[..., ::-1].copy(), distance=out.distance.numpy().copy(),
-                    points=out.points.numpy().copy(), reference_distance=[d.numpy().copy() for d in out.reference_distance])
+                    points=out.points.numpy().copy(), reference_distance=[d.numpy().copy() for d in out.reference_distance],
+                    measured=out.measured.numpy() < UNMEASURED)

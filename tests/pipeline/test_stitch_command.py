@@ -32,6 +32,9 @@ def test_stitch_writes_panoramas_distances_and_clouds(synth_dir, tmp_path):
         assert img is not None and img.shape == (64, 128, 3) and img.any()
         d = np.load(out / "distance" / f"{f}.npy")
         assert d.shape == (64, 128) and (d > 0).mean() > 0.2 and np.all(d[d > 0] < 120)
+        measured = cv2.imread(str(out / "measured" / f"{f}.png"), cv2.IMREAD_UNCHANGED)
+        assert measured.shape == d.shape and set(np.unique(measured)) <= {0, 255}
+        assert np.all(d[measured == 255] > 0) and 0 < (measured == 255).mean() <= (d > 0).mean()
         assert (out / "ply" / f"{f}.ply").stat().st_size > 100
     assert list((tmp_path / "plans").glob("plan-*.npz"))
 

@@ -81,6 +81,23 @@ def test_sphere_distances_recovered(scene, stitched):
     assert np.median(np.abs(np.linalg.norm(pts, axis=1) - RADIUS_M)) < 0.1
 
 
+def test_measured_distances_are_those_before_the_inpainting(scene, stitched):
+    """``measured`` marks the pixels whose distance the references measured (the rasterised depth buffer);
+    the inpainting fills others and changes none of these."""
+    _, frames, _ = scene
+    st, ref = stitched
+    out = st.stitch_numpy(frames)  # this frame's depth buffer (other tests stitch other frames)
+    assert np.array_equal(out["measured"], ref["measured"])
+    measured, dist = out["measured"], out["distance"]
+    depth = st.depth_buffer.numpy()
+    assert measured.dtype == bool and np.array_equal(measured, depth < 1e38)
+    assert np.array_equal(dist[measured], depth[measured])
+    filled = (dist > 0) & ~measured
+    assert 0.3 < measured.mean() and filled.any()
+    truth = np.full(dist.shape, RADIUS_M)
+    assert metrics.distance_metrics(np.where(measured, dist, 0), truth)["inv_mae"] < 0.02
+
+
 def _visible(rig, centre, dirs):
     """Whether some camera of the rig images the sphere point in each panorama direction (float64 projection)."""
     P = centre + RADIUS_M * dirs.reshape(-1, 3)

@@ -28,6 +28,13 @@ def _read(path: Path, flags=cv2.IMREAD_COLOR) -> np.ndarray:
     return img
 
 
+def _load(path: Path) -> np.ndarray:
+    try:
+        return np.load(path)
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"{path}: missing or not a NumPy array ({exc})")
+
+
 def _labelled(img: np.ndarray, text: str) -> np.ndarray:
     bar = np.full((LABEL_PX, img.shape[1], 3), 255, np.uint8)
     cv2.putText(bar, text, (6, LABEL_PX - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
@@ -36,6 +43,8 @@ def _labelled(img: np.ndarray, text: str) -> np.ndarray:
 
 def main(synth: Path, stitched: Path, out: Path) -> None:
     cams = sorted(p for p in synth.glob("cam*") if p.is_dir())
+    if not cams:
+        raise SystemExit(f"{synth}: no camN/ folders (the output of uw360 synth)")
     tile_w = WIDTH // len(cams)
     inputs = []
     for cam in cams:
@@ -45,8 +54,8 @@ def main(synth: Path, stitched: Path, out: Path) -> None:
     row = np.hstack(inputs)
     row = np.pad(row, ((0, 0), (0, WIDTH - row.shape[1]), (0, 0)), constant_values=255)
     pano = _read(stitched / "pano" / "000000.png")
-    distance = np.load(stitched / "distance" / "000000.npy")
-    truth = np.load(synth / "gt" / "panorama" / "000000_distance.npy")
+    distance = _load(stitched / "distance" / "000000.npy")
+    truth = _load(synth / "gt" / "panorama" / "000000_distance.npy")
     known = 100.0 * float(np.mean(distance > 0))
     parts = [
         _labelled(row, f"inputs: {len(cams)} Triple Sphere fisheye cameras (220 deg) in an acrylic tube, rendered"),

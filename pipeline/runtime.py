@@ -302,7 +302,7 @@ class HealthMonitor:
 
     def __init__(self, device: str = "cpu", disks=()):
         self.device = device
-        self.disks = list(one_folder_per_disk(disks).values())
+        self.disks = one_folder_per_disk(disks)
         self.nvml = None
         self._wp_dev = None
         try:

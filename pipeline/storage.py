@@ -51,14 +51,14 @@ def disk_of(folder):
         return None
 
 
-def one_folder_per_disk(folders) -> dict:
-    """``{disk: folder}`` for the first folder of ``folders`` on each readable disk, in their order."""
+def one_folder_per_disk(folders) -> list:
+    """The first folder of ``folders`` on each readable disk, in their order."""
     out: dict = {}
     for folder in folders:
         disk = disk_of(folder)
         if disk is not None:
             out.setdefault(disk, Path(folder))
-    return out
+    return list(out.values())
 
 
 def _free_bytes(folder: Path) -> int:

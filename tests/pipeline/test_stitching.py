@@ -16,6 +16,7 @@ from pipeline.presets import make
 from pipeline.rig import Rig
 from pipeline.stitching import StitchConfig, Stitcher
 from pipeline.stitching import metrics
+from pipeline.stitching.stitcher import UNMEASURED
 from uwkernels import camera as kc
 from uwkernels import equirect
 
@@ -90,7 +91,7 @@ def test_measured_distances_are_those_before_the_inpainting(scene, stitched):
     assert np.array_equal(out["measured"], ref["measured"])
     measured, dist = out["measured"], out["distance"]
     depth = st.depth_buffer.numpy()
-    assert measured.dtype == bool and np.array_equal(measured, depth < 1e38)
+    assert measured.dtype == bool and np.array_equal(measured, depth < UNMEASURED)
     assert np.array_equal(dist[measured], depth[measured])
     filled = (dist > 0) & ~measured
     assert 0.3 < measured.mean() and filled.any()
@@ -210,6 +211,11 @@ def test_captured_graph_replays_the_same_frame(scene, stitched):
     assert not np.array_equal(out2.rgb.numpy()[..., ::-1], ref["rgb"])
 
 
+def _radius2(cam, yy, xx):
+    """Squared radius of pixels (rows yy, columns xx) from the image centre over the half diagonal."""
+    return ((xx - (cam.width - 1) / 2) ** 2 + (yy - (cam.height - 1) / 2) ** 2) / (0.25 * (cam.width**2 + cam.height**2))
+
+
 def test_gains_and_vignetting_estimated_from_overlaps(scene):
     from pipeline.stitching import photometric
 
@@ -220,7 +226,7 @@ def test_gains_and_vignetting_estimated_from_overlaps(scene):
     altered = []
     for cam, f, g in zip(rig.cameras, frames, true_gain):
         yy, xx = np.mgrid[0:cam.height, 0:cam.width]
-        r2 = ((xx - (cam.width - 1) / 2) ** 2 + (yy - (cam.height - 1) / 2) ** 2) / (0.25 * (cam.width**2 + cam.height**2))
+        r2 = _radius2(cam, yy, xx)
         V = 1 + v1 * r2
         img = f.astype(np.float64) * (g[::-1] * V[..., None])  # BGR frames, RGB gains
         altered.append(np.clip(img, 0, 255).astype(np.uint8))
@@ -230,10 +236,7 @@ def test_gains_and_vignetting_estimated_from_overlaps(scene):
     assert np.abs(ratio / ratio.mean(axis=0) - 1).max() < 0.05, gains
     # The vignetting curve (v1 and v2 trade off against each other; the curve is what is observed) within
     # 3 % of the truth out to the edge of the image circle.
-    cam = rig.cameras[0]
-    yy, xx = np.nonzero(frames[0].sum(-1) > 0)
-    r = np.linspace(0.0, np.sqrt(np.max(((xx - (cam.width - 1) / 2) ** 2 + (yy - (cam.height - 1) / 2) ** 2)
-                                        / (0.25 * (cam.width**2 + cam.height**2)))), 16)
+    r = np.linspace(0.0, np.sqrt(np.max(_radius2(rig.cameras[0], *np.nonzero(frames[0].sum(-1) > 0)))), 16)
     curve = 1 + vig[0, 0] * r**2 + vig[0, 1] * r**4
     assert np.abs(curve / (1 + v1 * r**2) - 1).max() < 0.03, vig
     # Compensation makes the cameras agree: the colour error of the stitched panorama drops.

@@ -29,6 +29,7 @@ def _depth(rng, fill=0.3, block=8):
 
 
 TILE = stitch.occupancy_tile(W)
+SIDES = ((1.0, stitch.PATH_EXACT_POS), (-1.0, stitch.PATH_EXACT_NEG))  # (sign of the step, mode bit) per side
 
 
 def _plan(baselines, axes, device):
@@ -103,7 +104,7 @@ def test_path_plan_follows_the_exact_path(device, rng):
     # near the poles one side keeps its cubic on many pixels where the other marches exactly
     assert np.mean((m == 1) | (m == 2)) > 0.02, np.mean((m == 1) | (m == 2))
     worst = 0.0
-    for side, (sgn, bit) in enumerate(((1.0, stitch.PATH_EXACT_POS), (-1.0, stitch.PATH_EXACT_NEG))):
+    for side, (sgn, bit) in enumerate(SIDES):
         cubic_side = (m & int(bit) == 0) & (m != int(stitch.PATH_NONE))
         assert np.mean(cubic_side) > np.mean(m == 0)  # the side alone takes its cubic on more pixels
         # as many pixels where only this side is cubic as where both are
@@ -163,7 +164,7 @@ def test_tile_occupancy_and_march_boxes(device, rng):
     c, b, m = coeffs.numpy().astype(np.float64), boxes.numpy().astype(int), mode.numpy()
     rows, cols, g, t, p0 = _sample_pixels(rng, m != int(stitch.PATH_NONE), 500, baselines, axes)
     boxed = 0
-    for side, (sgn, bit) in enumerate(((1.0, stitch.PATH_EXACT_POS), (-1.0, stitch.PATH_EXACT_NEG))):
+    for side, (sgn, bit) in enumerate(SIDES):
         box = b[side, rows, cols]
         has = box[:, 1] > 0
         boxed += has.sum()

@@ -316,7 +316,7 @@ def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=w
         return
     p0 = wp.vec2(float(x), float(y))
     h = float(max_steps) / 3.0
-    m = int(0)
+    m = wp.uint8(0)
     for side in range(2):
         sgn = 1.0 - 2.0 * float(side)
         p1 = _unwrap(_path_pixel(g, t, sgn * h, width, height), p0, width) - p0
@@ -335,9 +335,12 @@ def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=w
                 worst = wp.max(worst, wp.length(exact - p0 - _cubic_at(cx, cy, float(k))))
         use_exact = worst > PATH_MAX_ERROR_PX or wp.isnan(worst)
         if use_exact:
-            m = m | (1 << side)
+            if side == 0:
+                m = m | PATH_EXACT_POS
+            else:
+                m = m | PATH_EXACT_NEG
         boxes[side, y, x] = _march_box(g, t, cx, cy, use_exact, sgn, x, y, max_steps, width, height, tile)
-    mode[y, x] = wp.uint8(m)
+    mode[y, x] = m
 
 
 @wp.kernel(enable_backward=False)

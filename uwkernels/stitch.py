@@ -34,6 +34,17 @@ def clear_depth(depth: wp.array2d(dtype=wp.float32)):
     depth[y, x] = FAR_SENTINEL
 
 
+@wp.kernel(enable_backward=False)
+def measured_mask(depth: wp.array2d(dtype=wp.float32), mask: wp.array2d(dtype=wp.uint8)):
+    """mask[y, x] = 1 where the depth buffer holds a distance that a reference measured (below
+    FAR_SENTINEL), else 0 (inpainted or unknown; NaN too): a quarter of the depth buffer's bytes."""
+    y, x = wp.tid()
+    if depth[y, x] < FAR_SENTINEL:
+        mask[y, x] = wp.uint8(1)
+    else:
+        mask[y, x] = wp.uint8(0)
+
+
 @wp.func
 def _pano_point(o: wp.vec3, w: wp.vec3, d: float, R_rig_ref: wp.mat33, t_rig_ref: wp.vec3, centre: wp.vec3):
     return R_rig_ref * (o + d * w) + t_rig_ref - centre

@@ -180,6 +180,7 @@ class Stitcher:
         # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
         self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
         self._graph = None
+        self._measured_mask = None  # allocated by the first measured_mask()
         gains = np.ones((ncam, 3), dtype=np.float32) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
         self.gains = wp.array(gains, dtype=wp.vec3, device=dev)
         vig = np.zeros((ncam, 5), dtype=np.float32)
@@ -415,6 +416,18 @@ class Stitcher:
             self._graph = capture.graph
         wp.capture_launch(self._graph)
         return self._output()
+
+    def measured_mask(self) -> wp.array:
+        """(H, W) uint8 on the device: 1 where the references measured the last frame's distance, 0 where it
+        was inpainted or is unknown. A view into a buffer that the next call overwrites; a quarter of the
+        bytes of ``StitchOutput.measured`` to copy back. Launched after the frame (not part of the graph)."""
+        if not self.built:
+            raise Uw360Error("Stitcher.build() must run before the first frame")
+        if self._measured_mask is None:
+            self._measured_mask = wp.empty(self.depth_buffer.shape, dtype=wp.uint8, device=self.device)
+        wp.launch(stitch.measured_mask, dim=self.depth_buffer.shape, inputs=[self.depth_buffer],
+                  outputs=[self._measured_mask], device=self.device)
+        return self._measured_mask
 
     def _output(self) -> StitchOutput:
         return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs],

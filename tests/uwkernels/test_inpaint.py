@@ -150,6 +150,25 @@ def test_inpainting_without_distances_and_with_nan(device, rng):
         assert np.mean(got == ref) > 0.99
 
 
+def test_measured_mask_marks_the_distances_the_references_measured(device, rng):
+    """1 exactly where the depth buffer holds a distance below FAR_SENTINEL: not at the sentinel, +inf or
+    NaN; the largest float32 below the sentinel and 0 count as measured."""
+    dep = _depth(rng, 0.4, block=4)
+    far = np.float32(3.0e38)
+    edges = np.array([np.nan, np.inf, -np.inf, far, np.nextafter(far, np.float32(0)), 0.0, 1e-30], np.float32)
+    idx = rng.choice(H * W, size=(len(edges), 50), replace=False)
+    for value, where in zip(edges, idx):
+        dep.flat[where] = value
+    mask = wp.empty((H, W), dtype=wp.uint8, device=device)
+    wp.launch(stitch.measured_mask, dim=(H, W), device=device, inputs=[wp.array(dep, dtype=wp.float32, device=device)],
+              outputs=[mask])
+    got = mask.numpy()
+    with np.errstate(invalid="ignore"):
+        want = dep < far
+    assert set(np.unique(got)) <= {0, 1} and 0.2 < want.mean() < 0.6
+    np.testing.assert_array_equal(got.astype(bool), want)
+
+
 def test_tile_occupancy_and_march_boxes(device, rng):
     """Occupancy marks exactly the tiles that hold a distance (NaN is none); every pixel a side's march
     reads lies in that side's box of tiles (so a side whose tiles are empty can be skipped exactly)."""

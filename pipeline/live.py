@@ -120,9 +120,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "and drop the oldest sets when the stitcher falls behind; files and an unpaced synthetic source\n"
             "stitch every frame.\n"
             "Outputs: --rerun FILE.rrd (a recording) and/or --serve (a live viewer on this machine: panorama,\n"
-            "distance, point cloud, cameras, stage times, latency, frame rate, GPU temperature and memory);\n"
-            "--record DIR writes DIR/panorama.mp4, DIR/panorama.png (last), DIR/summary.json and, with --save,\n"
-            "DIR/pano/NNNNNN.png, DIR/distance/NNNNNN.exr, DIR/ply/NNNNNN.ply. For runs of days, --segment-minutes\n"
+            "distance and where stereo measured it, point cloud, cameras, stage times, latency, frame rate, GPU\n"
+            "temperature and memory); --record DIR writes DIR/panorama.mp4, DIR/panorama.png (last),\n"
+            "DIR/summary.json and, with --save, DIR/pano/NNNNNN.png, DIR/distance/NNNNNN.exr with\n"
+            "DIR/measured/NNNNNN.png (255 where stereo measured the distance, 0 where it was inpainted),\n"
+            "DIR/ply/NNNNNN.ply. For runs of days, --segment-minutes\n"
             "splits the video and the recording into files, --keep-gb bounds what is kept and --min-free-gb keeps\n"
             "space free on the disk (oldest files deleted first; file outputs pause when nothing is left to delete).\n"
             "Stops at the end of the input, after --max-frames sets, or on Ctrl-C / SIGTERM (the current frame is\n"
@@ -157,7 +159,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         f"{SYNTHETIC_FPS:g})")
     p.add_argument("--save", type=_save_kinds, default=(), metavar="png,exr,ply",
                    help="with --record, also write per-set files: png (colour panorama), exr (distance, metres, "
-                        "channel Y), ply (coloured point cloud)")
+                        "channel Y, with measured/NNNNNN.png: 255 where stereo measured it), ply (coloured point "
+                        "cloud)")
     p.add_argument("--save-every", type=_positive_int, default=1, metavar="N",
                    help="write the --save files of every N-th set (default: 1)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty --record folder")
@@ -585,8 +588,8 @@ def demo_main(args) -> int:
 
     Reads from ``args`` (any missing attribute takes its default): rig ("uwa360"), device, out
     ("uw360-demo"), overwrite, scale (camera scale; default DEMO_SCALE), frames (DEMO_FRAMES), verbose.
-    Writes OUT/demo.rrd, OUT/panorama.png, OUT/distance.png, OUT/distance.exr, OUT/panorama.mp4 and
-    OUT/summary.json, and prints where they are. Returns the exit code.
+    Writes OUT/demo.rrd, OUT/panorama.png, OUT/distance.png, OUT/distance.exr, OUT/measured.png,
+    OUT/panorama.mp4 and OUT/summary.json, and prints where they are. Returns the exit code.
     """
     from .cli import init_warp, load_rig_arg, resolve_device
     from .runtime import RuntimeConfig
@@ -643,6 +646,9 @@ def demo_main(args) -> int:
             print(f"  panorama image:  {latest.paths['panorama'].resolve()}")
             print(f"  distance:        {latest.paths['distance'].resolve()} (metres, EXR)")
             print(f"                   {latest.paths['distance_preview'].resolve()} (preview)")
+            if "measured" in latest.paths:
+                print(f"                   {latest.paths['measured'].resolve()} (255 where stereo measured it, "
+                      f"{100 * latest.latest.measured.mean():.1f} % of the panorama)")
         print(f"  panorama video:  {(out / 'panorama.mp4').resolve()}")
         print(f"  counters:        {(out / 'summary.json').resolve()}")
         if c["stitched"] == 0:

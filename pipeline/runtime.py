@@ -349,7 +349,9 @@ class StitchResult:
     rgb (Hp, Wp, 3) uint8 RGB equirectangular panorama; distance (Hp, Wp) float32 metres from the
     panorama centre (0 = unknown); points (Hp, Wp, 3) float32 rig-frame points, or None when no sink
     asked for them this frame; frameset: the input set (images BGR); timings: seconds per stage;
-    latency_s: capture to panorama on the host; t_done: time.monotonic() of that moment.
+    latency_s: capture to panorama on the host; t_done: time.monotonic() of that moment; measured
+    (Hp, Wp) bool, True where stereo measured the distance (False: inpainted or unknown), or None when no
+    sink asked for it this frame.
     """
 
     index: int
@@ -360,6 +362,7 @@ class StitchResult:
     timings: dict
     latency_s: float
     t_done: float
+    measured: np.ndarray | None = None
 
     @property
     def degraded(self) -> bool:
@@ -391,6 +394,8 @@ class StitchStage:
     def __init__(self, stitcher, graph: bool | None = None, warm_up: bool = True, upload: str = "auto"):
         import warp as wp
 
+        from .stitching.stitcher import UNMEASURED
+
         if upload not in UPLOADS:
             raise ValueError(f"upload must be one of {', '.join(UPLOADS)}, got {upload!r}")
         if not stitcher.built:
@@ -398,6 +403,7 @@ class StitchStage:
         self.stitcher = stitcher
         self.device = stitcher.device
         self._wp = wp
+        self._unmeasured = UNMEASURED
         self.is_cuda = wp.get_device(self.device).is_cuda
         self.graph = self.is_cuda if graph is None else bool(graph)
         ncam = len(stitcher.rig.cameras)
@@ -479,8 +485,10 @@ class StitchStage:
         wp.synchronize_device(self.device)
         return out
 
-    def process(self, images, want_points: bool = False) -> tuple:
-        """images: per camera (H, W, 3) uint8 BGR. Returns (rgb, distance, points or None, timings)."""
+    def process(self, images, want_points: bool = False, want_measured: bool = False) -> tuple:
+        """images: per camera (H, W, 3) uint8 BGR. Returns (rgb, distance, points or None, measured or None,
+        timings); measured: (Hp, Wp) bool, True where stereo measured the distance (False: inpainted or
+        unknown)."""
         t0 = time.perf_counter()
         self._upload(images)
         t1 = time.perf_counter()
@@ -489,13 +497,17 @@ class StitchStage:
         rgb = out.rgb.numpy()
         distance = out.distance.numpy()
         points = out.points.numpy() if want_points else None
+        measured = None
+        if want_measured:  # on a GPU a uint8 mask made there: a quarter of the bytes of the depth buffer
+            measured = (self.stitcher.measured_mask().numpy().view(np.bool_) if self.is_cuda
+                        else out.measured.numpy() < self._unmeasured)
         if not self.is_cuda:  # CPU arrays are views of buffers the next set overwrites
             rgb, distance = rgb.copy(), distance.copy()
             points = None if points is None else points.copy()
         if points is not None:
             points = points.reshape(*self.pano_shape, 3)
         t3 = time.perf_counter()
-        return rgb, distance, points, {"upload": t1 - t0, "stitch": t2 - t1, "download": t3 - t2}
+        return rgb, distance, points, measured, {"upload": t1 - t0, "stitch": t2 - t1, "download": t3 - t2}
 
 
 class FunctionStage:
@@ -507,12 +519,13 @@ class FunctionStage:
         self.frame_shape = tuple(frame_shape)
         self.pano_shape = tuple(pano_shape)
 
-    def process(self, images, want_points: bool = False):
+    def process(self, images, want_points: bool = False, want_measured: bool = False):
         t0 = time.perf_counter()
         rgb, distance = self.fn(images)
         t1 = time.perf_counter()
         points = np.zeros((*self.pano_shape, 3), np.float32) if want_points else None
-        return rgb, distance, points, {"upload": 0.0, "stitch": t1 - t0, "download": 0.0}
+        measured = distance > 0 if want_measured else None  # a stand-in measures what it knows
+        return rgb, distance, points, measured, {"upload": 0.0, "stitch": t1 - t0, "download": 0.0}
 
 
 # ---------------------------------------------------------------------------------------- reports
@@ -579,10 +592,11 @@ class Runtime:
     """Runs streams through a stage into sinks until the input ends, ``max_frames`` or ``stop()``.
 
     streams: ``pipeline.sources.Stream`` objects covering each camera exactly once; stage: a
-    ``StitchStage`` (or anything with ``process(images, want_points)`` and ``frame_shape``); sinks:
-    objects with any of ``open(info)``, ``write(result)``, ``status(snapshot)``, ``event(level, text)``,
-    ``close()``, ``wants_points(index)``; on_set: optional callback called with every resolved FrameSet
-    (in the reader thread, before it is queued; for tests and diagnostics).
+    ``StitchStage`` (or anything with ``process(images, want_points, want_measured)`` and ``frame_shape``);
+    sinks: objects with any of ``open(info)``, ``write(result)``, ``status(snapshot)``, ``event(level,
+    text)``, ``close()``, ``wants_points(index)``, ``wants_measured(index)``; on_set: optional callback
+    called with every resolved FrameSet (in the reader thread, before it is queued; for tests and
+    diagnostics).
     """
 
     def __init__(self, streams, stage, sinks=(), config: RuntimeConfig | None = None, ncam: int | None = None,
@@ -930,9 +944,11 @@ class Runtime:
                         break
                     continue
                 t_dequeue = time.monotonic()
-                want_points = any(_wants_points(s, fs.index) for s in self._active_sinks)
+                want_points = any(_wants(s, "wants_points", fs.index) for s in self._active_sinks)
+                want_measured = any(_wants(s, "wants_measured", fs.index) for s in self._active_sinks)
                 try:
-                    rgb, distance, points, timings = self.stage.process(fs.images, want_points)
+                    rgb, distance, points, measured, timings = self.stage.process(fs.images, want_points,
+                                                                                  want_measured)
                 except Exception as exc:
                     self._count(failed=1)
                     failures_in_row += 1
@@ -953,7 +969,7 @@ class Runtime:
                     self._count(stitched=1)
                     with self._lock:
                         self._done_times.append(t_done)
-                    result = StitchResult(fs.index, fs, rgb, distance, points, timings, latency, t_done)
+                    result = StitchResult(fs.index, fs, rgb, distance, points, timings, latency, t_done, measured)
                     dropped = self.result_queue.put(("write", result))
                     if dropped > 0:
                         self._count(results_dropped=dropped)
@@ -991,8 +1007,9 @@ class Runtime:
             log.warning("reader threads still blocked at exit: %s", ", ".join(hung))
 
 
-def _wants_points(sink, index) -> bool:
-    fn = getattr(sink, "wants_points", None)
+def _wants(sink, name: str, index) -> bool:
+    """sink.<name>(index) (wants_points, wants_measured), False where the sink has none or it fails."""
+    fn = getattr(sink, name, None)
     try:
         return bool(fn(index)) if fn is not None else False
     except Exception:

@@ -4,12 +4,15 @@ Every sink is called from one thread, the runtime's sink thread (Rerun's time is
 ``open(info)`` once, ``write(result)`` per stitched set (``pipeline.runtime.StitchResult``: RGB panorama,
 distance in metres, optional points), ``status(snapshot)`` about once a second (counters, rates, stage
 percentiles, host and GPU health), ``event(level, text)`` for problems and reconnections, and
-``close()`` once at the end, which completes the files. ``wants_points(index)`` tells the stitch loop
-whether to copy the panorama's 3-D points back for that set.
+``close()`` once at the end, which completes the files. ``wants_points(index)`` and
+``wants_measured(index)`` tell the stitch loop whether to copy the panorama's 3-D points and its
+measured-distance mask (stereo against inpainted) back for that set.
 
 Rerun layout (entity paths; "frame" timeline = set index, "time" = wall clock):
     panorama/rgb, panorama/distance     equirectangular colour (JPEG above RERUN_JPEG_ABOVE_PX) and distance
                                         (uint16 centimetres), at most PANORAMA_MAX_WIDTH wide
+    panorama/measured                   where stereo measured the distance (class 1) and where it was
+                                        inpainted or is unknown (class 0), every N sets
     world/points                        the panorama's points in the rig frame, subsampled, every N sets
     world/rig/<camera>                  camera poses (static)
     cameras/<camera>                    each input image (downscaled to CAMERA_MAX_WIDTH, JPEG)
@@ -66,6 +69,19 @@ def distance_preview_bgr(distance: np.ndarray) -> np.ndarray:
     from .synth.render import distance_preview
 
     return distance_preview(distance, distance > 0)
+
+
+MEASURED_CLASSES = ((0, "inpainted or unknown", (70, 70, 70)), (1, "measured by stereo", (40, 200, 90)))
+
+
+def measured_annotation(rr):
+    """The Rerun annotation context of a measured-distance mask (a SegmentationImage of 0 and 1)."""
+    return rr.AnnotationContext([rr.AnnotationInfo(id=i, label=label, color=color) for i, label, color in MEASURED_CLASSES])
+
+
+def measured_png(measured: np.ndarray) -> np.ndarray:
+    """(H, W) bool -> uint8 image: 255 where stereo measured the distance, 0 where inpainted or unknown."""
+    return measured.astype(np.uint8) * 255
 
 
 def subsample_points(points: np.ndarray, rgb: np.ndarray, distance: np.ndarray, max_points: int = MAX_POINTS):
@@ -231,7 +247,8 @@ class VideoSink:
 
 class StillsSink:
     """Per-set files every ``every`` sets: pano/NNNNNN.png (colour), distance/NNNNNN.exr (metres, channel Y,
-    0 = unknown) and ply/NNNNNN.ply (coloured rig-frame points), each on request. budget: a
+    0 = unknown) with measured/NNNNNN.png beside it (255 where stereo measured the distance, 0 where it was
+    inpainted or is unknown), and ply/NNNNNN.ply (coloured rig-frame points), each on request. budget: a
     ``pipeline.storage.DiskBudget`` that gets every file written (the oldest go first when it must free
     space) and pauses writing while the disk is short (sets skipped then are counted in ``skipped``)."""
 
@@ -246,6 +263,9 @@ class StillsSink:
     def wants_points(self, index: int) -> bool:
         return self.ply and index % self.every == 0
 
+    def wants_measured(self, index: int) -> bool:
+        return self.exr and index % self.every == 0
+
     def write(self, result) -> None:
         if result.index % self.every:
             return
@@ -258,6 +278,9 @@ class StillsSink:
             _imwrite(paths[-1], _rgb_to_bgr(result.rgb))
         if self.exr:
             paths.append(write_exr(self.folder / "distance" / f"{stem}.exr", result.distance))
+            if result.measured is not None:
+                paths.append(self.folder / "measured" / f"{stem}.png")
+                _imwrite(paths[-1], measured_png(result.measured))
         if self.ply and result.points is not None:
             from .ply import write_ply
 
@@ -271,14 +294,18 @@ class StillsSink:
 
 
 class LatestSink:
-    """Keeps the newest panorama and writes it at close: panorama.png, distance.png (preview) and
-    distance.exr in ``folder`` (``paths`` lists what was written)."""
+    """Keeps the newest panorama and writes it at close: panorama.png, distance.png (preview) and, when
+    ``exr``, distance.exr and measured.png (255 where stereo measured the distance) in ``folder``
+    (``paths`` lists what was written)."""
 
     def __init__(self, folder, exr: bool = True):
         self.folder = Path(folder)
         self.exr = exr
         self.latest = None
         self.paths: dict = {}
+
+    def wants_measured(self, index: int) -> bool:
+        return self.exr
 
     def write(self, result) -> None:
         self.latest = result
@@ -293,6 +320,9 @@ class LatestSink:
         _imwrite(self.paths["distance_preview"], distance_preview_bgr(r.distance))
         if self.exr:
             self.paths["distance"] = write_exr(self.folder / "distance.exr", r.distance)
+            if r.measured is not None:
+                self.paths["measured"] = self.folder / "measured.png"
+                _imwrite(self.paths["measured"], measured_png(r.measured))
 
 
 # ------------------------------------------------------------------------------------------ Rerun
@@ -319,7 +349,8 @@ class RerunSink:
     connect to (``rerun rerun+http://127.0.0.1:9876/proxy``) and, with ``web_port``, the bundled web
     viewer served on the same address (a child process; the data stays in this process). recording: an
     existing ``rr.RecordingStream`` (tests), used as given. points_every / max_points: the point cloud's
-    rate and size; cameras_every: the input images' rate (0: never).
+    rate and size; cameras_every: the input images' rate; measured_every: the measured-distance mask's
+    rate (0: never for each).
 
     segment_s: the file is split into segments of segment_s seconds (run-0000.rrd, run-0001.rrd, ... for
     path run.rrd), each complete in itself (rig and static data logged again; the layout is in the first
@@ -331,7 +362,7 @@ class RerunSink:
 
     def __init__(self, path=None, *, serve: bool = False, bind: str = DEFAULT_BIND, grpc_port: int = DEFAULT_GRPC_PORT,
                  web_port: int | None = DEFAULT_WEB_PORT, points_every: int = POINTS_EVERY,
-                 max_points: int = MAX_POINTS, cameras_every: int = 1,
+                 max_points: int = MAX_POINTS, cameras_every: int = 1, measured_every: int = 1,
                  server_memory_limit: str = SERVER_MEMORY_LIMIT, recording=None, application_id: str = "uw360",
                  segment_s: float | None = None, budget=None, clock=time.monotonic):
         if path is None and not serve and recording is None:
@@ -344,6 +375,7 @@ class RerunSink:
         self.points_every = int(points_every)
         self.max_points = int(max_points)
         self.cameras_every = int(cameras_every)
+        self.measured_every = int(measured_every)
         self.server_memory_limit = server_memory_limit
         self.application_id = application_id
         self.segments = Segments(segment_s if path is not None else None, clock)
@@ -371,6 +403,9 @@ class RerunSink:
 
     def wants_points(self, index: int) -> bool:
         return self.points_every > 0 and index % self.points_every == 0
+
+    def wants_measured(self, index: int) -> bool:
+        return self.measured_every > 0 and index % self.measured_every == 0
 
     def open(self, info: dict) -> None:
         import uuid
@@ -447,7 +482,8 @@ class RerunSink:
             rrb.Horizontal(
                 rrb.Vertical(
                     rrb.Spatial2DView(origin="panorama/rgb", name="panorama"),
-                    rrb.Spatial2DView(origin="panorama/distance", name="distance (m)"),
+                    rrb.Tabs(rrb.Spatial2DView(origin="panorama/distance", name="distance (m)"),
+                             rrb.Spatial2DView(origin="panorama/measured", name="measured by stereo")),
                     rrb.Grid(*cams) if cams else rrb.Spatial2DView(origin="cameras"),
                     row_shares=[2, 2, 2],
                 ),
@@ -488,6 +524,7 @@ class RerunSink:
     def _log_static(self, rec) -> None:
         rr, info = self._rr, self._info
         rec.log("world", rr.ViewCoordinates.RDF, static=True)  # rig frame: x right, y down, z forward
+        rec.log("panorama/measured", measured_annotation(rr), static=True)
         rig = info.get("rig")
         if rig is not None:
             centres = np.array([c.T_rig_cam[:3, 3] for c in rig.cameras])
@@ -519,14 +556,19 @@ class RerunSink:
         rr = self._rr
         entries = []  # (entity, archetype), built once and logged to every target
         rgb, distance = result.rgb, result.distance
+        measured = None if result.measured is None else result.measured.view(np.uint8)
         if rgb.shape[1] > PANORAMA_MAX_WIDTH:
             size = (PANORAMA_MAX_WIDTH, max(1, round(rgb.shape[0] * PANORAMA_MAX_WIDTH / rgb.shape[1])))
             rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
             # Nearest neighbour: averaging would mix unknown (0) and known distances.
             distance = cv2.resize(distance, size, interpolation=cv2.INTER_NEAREST)
+            if measured is not None:
+                measured = cv2.resize(measured, size, interpolation=cv2.INTER_NEAREST)
         entries.append(("panorama/rgb", self._image(rgb)))
         depth = np.clip(np.round(distance * DEPTH_UNITS_PER_M), 0, 65535).astype(np.uint16)
         entries.append(("panorama/distance", rr.DepthImage(depth, meter=DEPTH_UNITS_PER_M)))
+        if measured is not None and self.wants_measured(result.index):
+            entries.append(("panorama/measured", rr.SegmentationImage(measured)))
         if result.points is not None:
             pts, cols = subsample_points(result.points, result.rgb, result.distance, self.max_points)
             entries.append(("world/points", rr.Points3D(pts, colors=cols, radii=POINT_RADIUS_M)))
@@ -603,5 +645,5 @@ class RerunSink:
             self._web = None
 
 
-__all__ = ["LatestSink", "RerunSink", "StillsSink", "VideoSink", "distance_preview_bgr", "subsample_points",
-           "write_exr"]
+__all__ = ["LatestSink", "RerunSink", "StillsSink", "VideoSink", "distance_preview_bgr", "measured_annotation",
+           "measured_png", "subsample_points", "write_exr"]

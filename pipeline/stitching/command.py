@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import Uw360Error
+from ..sinks import measured_annotation, measured_png
 
 
 def _size(text: str):
@@ -120,6 +121,7 @@ def run_stitch(args) -> int:
 
         rec = rr.RecordingStream("uw360")
         rec.save(str(args.rerun))
+        rec.log("pano/measured", measured_annotation(rr), static=True)
     failed = 0
     size = (stitcher.width, stitcher.height)
     for k, name in enumerate(frameset.frames):
@@ -141,7 +143,7 @@ def run_stitch(args) -> int:
         else:
             np.save(args.out / "distance" / f"{name}.npy", dist)
         measured = out["measured"]
-        cv2.imwrite(str(args.out / "measured" / f"{name}.png"), measured.astype(np.uint8) * 255)
+        cv2.imwrite(str(args.out / "measured" / f"{name}.png"), measured_png(measured))
         valid = dist > 0
         if args.ply:
             from ..ply import write_ply

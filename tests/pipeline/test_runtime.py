@@ -517,11 +517,14 @@ def test_stitch_stage_matches_the_stitcher_with_and_without_a_captured_graph(rng
     for images in sets:
         ref = stitcher.stitch_numpy(images)
         for stage in stages:
-            rgb, distance, points, timings = stage.process(images, want_points=True)
+            rgb, distance, points, measured, timings = stage.process(images, want_points=True, want_measured=True)
             np.testing.assert_array_equal(rgb, ref["rgb"][..., ::-1])
             np.testing.assert_array_equal(distance, ref["distance"])
             np.testing.assert_array_equal(points, ref["points"].reshape(points.shape))
+            assert measured.dtype == bool
+            np.testing.assert_array_equal(measured, ref["measured"])
             assert set(timings) == {"upload", "stitch", "download"}
+        assert stages[0].process(images)[2:4] == (None, None)  # neither asked for
     assert graph.graph  # the captured path ran (it falls back to plain launches only on failure)
 
 
@@ -547,12 +550,20 @@ def test_file_sinks_write_video_stills_and_point_clouds(tmp_path, rng, tiny_stit
     png = cv2.imread(str(tmp_path / "pano" / "000002.png"))[..., ::-1]
     np.testing.assert_array_equal(png, results[2].rgb)
     np.testing.assert_array_equal(_read_exr(tmp_path / "distance" / "000004.exr")["Y"], results[4].distance)
+    # the measured-distance mask beside each distance file, copied back only for the sets written
+    assert sorted(p.name for p in (tmp_path / "measured").iterdir()) == ["000000.png", "000002.png", "000004.png"]
+    mask = cv2.imread(str(tmp_path / "measured" / "000004.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(mask, np.where(results[4].measured, 255, 0))
+    assert results[4].measured.shape == results[4].distance.shape
+    assert not (results[4].measured & ~(results[4].distance > 0)).any()  # measured only where a distance is known
     ply = read_ply(tmp_path / "ply" / "000002.ply")
     valid = results[2].distance > 0
     assert results[2].points is not None and results[3].points is None  # points only where asked
     np.testing.assert_allclose(ply["points"], results[2].points[valid], atol=1e-6)
     np.testing.assert_array_equal(ply["colors"], results[2].rgb[valid])
     assert (tmp_path / "panorama.png").exists() and (tmp_path / "distance.exr").exists()
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "measured.png"), cv2.IMREAD_UNCHANGED),
+                                  np.where(results[-1].measured, 255, 0))
     np.testing.assert_array_equal(cv2.imread(str(tmp_path / "panorama.png"))[..., ::-1], results[-1].rgb)
 
 
@@ -567,13 +578,16 @@ def _entities(path):
 
 def test_rerun_recording_has_panoramas_clouds_cameras_and_charts(tmp_path, rng, tiny_stitcher):
     path = tmp_path / "run.rrd"
-    sink = RerunSink(path, points_every=3)
-    rt = Runtime([ArrayStream(_soak_sets(rng, 2), count=7)], StitchStage(tiny_stitcher), [sink],
+    sink = RerunSink(path, points_every=3, measured_every=2)
+    collected = ListSink()
+    rt = Runtime([ArrayStream(_soak_sets(rng, 2), count=7)], StitchStage(tiny_stitcher), [sink, collected],
                  RuntimeConfig(status_interval_s=1e9, monitor_interval_s=0.01), ncam=4,
                  info={"rig": tiny_stitcher.rig, "device": "cpu"})
     rt.run()
     rows = _entities(path)
     assert rows["/panorama/rgb"] == 7 and rows["/panorama/distance"] == 7
+    assert rows["/panorama/measured"] == 1 + 4  # the classes (static), then sets 0, 2, 4 and 6
+    assert [r.measured is not None for r in collected.results] == [i % 2 == 0 for i in range(7)]
     assert rows["/world/points"] == 3  # sets 0, 3 and 6
     assert all(rows[f"/cameras/cam{i}"] == 7 for i in range(4))
     assert rows["/latency/capture_to_panorama_ms"] == 7 and rows["/timings/stitch_ms"] == 7
@@ -701,10 +715,12 @@ def test_demo_main_writes_a_recording_and_a_panorama(tmp_path, monkeypatch, caps
     assert live.demo_main(args) == 0
     out = capsys.readouterr().out
     demo = tmp_path / "demo"
-    for name in ("demo.rrd", "panorama.png", "distance.png", "distance.exr", "panorama.mp4", "summary.json"):
+    for name in ("demo.rrd", "panorama.png", "distance.png", "distance.exr", "measured.png", "panorama.mp4",
+                 "summary.json"):
         assert (demo / name).exists(), name
         assert str((demo / name).resolve()) in out
     assert "3 of 3 frames stitched" in out
-    assert _entities(demo / "demo.rrd")["/panorama/rgb"] == 3
+    rows = _entities(demo / "demo.rrd")
+    assert rows["/panorama/rgb"] == 3 and rows["/panorama/measured"] == 1 + 3
     with pytest.raises(Uw360Error, match="not empty"):
         live.demo_main(args)

@@ -55,7 +55,7 @@ def _result(rng, index, shape=(16, 32)):
     distance = rng.uniform(0.5, 5.0, shape).astype(np.float32)
     frameset = SimpleNamespace(images=[rng.integers(0, 256, (8, 8, 3), dtype=np.uint8) for _ in range(2)])
     return SimpleNamespace(index=index, rgb=rgb, distance=distance, points=None, timings={"stitch": 0.01},
-                           latency_s=0.02, degraded=False, frameset=frameset)
+                           latency_s=0.02, degraded=False, frameset=frameset, measured=rng.random(shape) < 0.5)
 
 
 def test_segment_names_and_timing():
@@ -162,10 +162,11 @@ def test_video_segments_rotate_and_respect_the_limit(tmp_path, rng):
     clock = Clock()
     budget = DiskBudget(min_free_bytes=0, report=Reports())
     sink = VideoSink(tmp_path / "panorama.mp4", fps=10, segment_s=1.0, budget=budget, clock=clock)
-    frames = []
+    frames, results = [], []
     for i in range(9):
         r = _result(rng, i)
         frames.append(r.rgb)
+        results.append(r)
         sink.write(r)
         clock.t += 0.34  # three frames per segment
     sink.close()
@@ -179,13 +180,14 @@ def test_video_segments_rotate_and_respect_the_limit(tmp_path, rng):
         counts.append(n)
     assert counts == [3, 3, 3] and sink.frames == 9
     assert budget.summary()["kept_files"] == 3
-    # With a limit of about two segments the oldest is deleted as soon as the third one completes.
+    # With a limit of about two segments the oldest is deleted as soon as the third one completes (the
+    # same frames again, so that the segments have the sizes measured here).
     sizes = [p.stat().st_size for p in sink.paths]
     budget2 = DiskBudget(max_bytes=sizes[1] + sizes[2] + 1, min_free_bytes=0, report=Reports())
     clock2 = Clock()
     sink2 = VideoSink(tmp_path / "b" / "panorama.mp4", fps=10, segment_s=1.0, budget=budget2, clock=clock2)
-    for i in range(9):
-        sink2.write(_result(rng, i))
+    for r in results:
+        sink2.write(r)
         clock2.t += 0.34
     sink2.close()
     exists = [p.exists() for p in sink2.paths]
@@ -214,8 +216,10 @@ def test_stills_are_handed_to_the_budget(tmp_path, rng):
     stills = StillsSink(tmp_path, png=True, exr=True, budget=budget)
     for i in range(2):
         stills.write(_result(rng, i))
-    # Every completed file is over the 1-byte limit: all were deleted, oldest first.
-    assert budget.deleted_files == 4 and not list((tmp_path / "pano").iterdir())
+    # Every completed file (colour, distance and measured mask per set) is over the 1-byte limit: all were
+    # deleted, oldest first.
+    assert budget.deleted_files == 6 and not list((tmp_path / "pano").iterdir())
+    assert not list((tmp_path / "measured").iterdir())
 
 
 def _entities(path):

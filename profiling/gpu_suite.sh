@@ -66,13 +66,14 @@ old_bench() {
     --setting "$1" --repeats 30 --json "$OUT_DIR/old-stitch-$1-cuda.json")
 }
 # The three parts, in priority order. PART=N runs only part N, so that a device machine that may be taken
-# back mid-call loses at most one part: 1 the headline figures (fixed16 at both settings, the live pipeline,
-# the same-card baseline), 2 the accuracy on the GPU and the CUDA tests, 3 the rest.
+# back mid-call loses at most one part: 1 the headline figures (fixed16 at the published setting and the
+# same-card baseline first, so that a short call still gives a before and after; then the full setting
+# and the live pipeline), 2 the accuracy on the GPU and the CUDA tests, 3 the rest.
 part1() {
   stitch_bench published fixed16 90
+  old_bench published
   stitch_bench full fixed16 90
   pipeline_bench 100 120
-  old_bench published
 }
 part2() {
   # The accuracy of the default (fixed16) and of float32 storage: "metrics within 1 %" is judged on them.

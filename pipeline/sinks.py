@@ -13,6 +13,7 @@ Rerun layout (entity paths; "frame" timeline = set index, "time" = wall clock):
                                         (uint16 centimetres), at most PANORAMA_MAX_WIDTH wide
     panorama/measured                   where stereo measured the distance (class 1) and where it was
                                         inpainted or is unknown (class 0), every N sets
+    stereo/measured_percent             the share of the panorama that stereo measured, with the mask
     world/points                        the panorama's points in the rig frame, subsampled, every N sets
     world/rig/<camera>                  camera poses (static)
     cameras/<camera>                    each input image (downscaled to CAMERA_MAX_WIDTH, JPEG)
@@ -493,6 +494,7 @@ class RerunSink:
                         rrb.TimeSeriesView(origin="latency", name="latency (ms)"),
                         rrb.TimeSeriesView(origin="timings", name="stage times (ms)"),
                         rrb.TimeSeriesView(origin="rate", name="frame rate"),
+                        rrb.TimeSeriesView(origin="stereo", name="measured by stereo (%)"),
                         rrb.TimeSeriesView(origin="counters", name="counters"),
                         rrb.TimeSeriesView(origin="health", name="health"),
                     ),
@@ -569,6 +571,7 @@ class RerunSink:
         entries.append(("panorama/distance", rr.DepthImage(depth, meter=DEPTH_UNITS_PER_M)))
         if measured is not None and self.wants_measured(result.index):
             entries.append(("panorama/measured", rr.SegmentationImage(measured)))
+            entries.append(("stereo/measured_percent", rr.Scalars(100.0 * float(result.measured.mean()))))
         if result.points is not None:
             pts, cols = subsample_points(result.points, result.rgb, result.distance, self.max_points)
             entries.append(("world/points", rr.Points3D(pts, colors=cols, radii=POINT_RADIUS_M)))

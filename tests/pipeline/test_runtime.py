@@ -588,6 +588,7 @@ def test_rerun_recording_has_panoramas_clouds_cameras_and_charts(tmp_path, rng, 
     assert rows["/panorama/rgb"] == 7 and rows["/panorama/distance"] == 7
     assert rows["/panorama/measured"] == 1 + 4  # the classes (static), then sets 0, 2, 4 and 6
     assert [r.measured is not None for r in collected.results] == [i % 2 == 0 for i in range(7)]
+    assert rows["/stereo/measured_percent"] == 4
     assert rows["/world/points"] == 3  # sets 0, 3 and 6
     assert all(rows[f"/cameras/cam{i}"] == 7 for i in range(4))
     assert rows["/latency/capture_to_panorama_ms"] == 7 and rows["/timings/stitch_ms"] == 7

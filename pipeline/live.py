@@ -56,6 +56,7 @@ DEMO_POINTS_EVERY = 4
 DEMO_FPS = 10.0
 
 SAVE_KINDS = ("png", "exr", "ply")
+_SAVED_FILES = {"png": "pano/*.png", "exr": "distance/*.exr with measured/*.png", "ply": "ply/*.ply"}
 _SIZE = re.compile(r"^(\d+)[xX](\d+)$")
 
 
@@ -545,8 +546,8 @@ def run(args) -> int:
         if record is not None:
             (record / "summary.json").write_text(json.dumps(_jsonable(snap), indent=2) + "\n", encoding="utf-8")
             print(f"recorded in {record}: {_files_text(video.paths, 'panorama.mp4')}"
-                  + (", panorama.png" if latest.paths else "")
-                  + (", " + ", ".join(args.save) + " files" if args.save else "") + ", summary.json")
+                  + "".join(f", {p.name}" for p in latest.paths.values())
+                  + "".join(f", {_SAVED_FILES[k]}" for k in args.save) + ", summary.json")
         if args.rerun:
             if rerun_sink.segments.enabled and rerun_sink.paths:
                 print(f"Rerun recording: {_files_text(rerun_sink.paths, args.rerun)} (open them together with: "

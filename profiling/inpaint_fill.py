@@ -1,0 +1,154 @@
+"""Where the stitcher's inpainted distances go wrong, and what other fill rules would give.
+
+Stitches the `underwater_exact` case of `profiling/eval_stitch.py` (tank scene, clear water, the uwa360 rig),
+then marches every hole of the measured depth buffer along its parallax path in float64 (the test suite's
+NumPy reference march, both sides, first distance found within the stitcher's ``inpaint_steps``) and
+records each side's distance and step. Reports, over the inpainted pixels and over all known pixels, the
+metrics of eval_stitch for these fill rules:
+  farther   the farther of the two sides' distances (the stitcher's rule: background into occlusion holes)
+  nearer    the nearer of the two
+  interp    inverse distance interpolated by the two step counts where both sides found one, else the one
+and, for the stitcher's rule, the share of holes filled from one side or both and the error per 15-degree
+latitude band. An analysis, not a benchmark: nothing here is timed.
+
+    python -m profiling.inpaint_fill [--scale 0.3 --matching 256 --pano 768x384] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+FAR = 3.0e38
+
+
+def march_both_sides(depth, baselines, axes, max_steps):
+    """For every hole of depth (>= FAR): (rows, cols, found (2, N) distances, steps (2, N)); 0 where a side
+    found none. The reference march of tests/reference/stitch_ref.py, keeping both sides."""
+    from tests.reference import stitch_ref as ref
+
+    height, width = depth.shape
+    rows, cols = np.nonzero(~(depth < FAR))
+    g = ref.pano_directions(cols, rows, width, height)
+    t = ref.parallax_tangents(g, baselines, axes)
+    has = np.linalg.norm(t, axis=1) > 0
+    found = np.zeros((2, len(rows)))
+    steps = np.zeros((2, len(rows)), int)
+    for k in range(1, max_steps + 1):
+        for side, sgn in enumerate((1.0, -1.0)):
+            todo = np.nonzero(has & (found[side] == 0.0))[0]
+            if not len(todo):
+                continue
+            p = ref.march_pixels(g[todo], t[todo], np.full(len(todo), sgn * k), width, height)
+            c = np.mod(ref.round_half_away(p[:, 0]), width)
+            r = np.clip(ref.round_half_away(p[:, 1]), 0, height - 1)
+            v = depth[r, c].astype(np.float64)
+            hit = v < FAR
+            found[side, todo[hit]] = v[hit]
+            steps[side, todo[hit]] = k
+    return rows, cols, found, steps
+
+
+def fill_rules(found, steps) -> dict:
+    both = (found[0] > 0) & (found[1] > 0)
+    farther = np.maximum(found[0], found[1])
+    nearer = np.where(both, np.minimum(found[0], found[1]), farther)
+    w0 = np.where(both, steps[1] / np.maximum(steps[0] + steps[1], 1), 0.0)  # the nearer side weighs more
+    inv = w0 / np.where(both, found[0], 1.0) + (1.0 - w0) / np.where(both, found[1], 1.0)
+    interp = np.where(both, 1.0 / np.where(both, inv, 1.0), farther)
+    return {"farther": farther, "nearer": nearer, "interp": interp}
+
+
+def main(argv=None) -> int:
+    import warp as wp
+
+    from pipeline.presets import make
+    from pipeline.rig import Rig
+    from pipeline.stitching import StitchConfig, metrics
+    from pipeline.synth import scenes
+    from pipeline.synth.render import SynthSettings
+    from profiling.eval_stitch import evaluate, render, truth_panorama
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--scale", type=float, default=0.3)
+    ap.add_argument("--matching", type=int, default=256)
+    ap.add_argument("--candidates", type=int, default=32)
+    ap.add_argument("--pano", default="768x384")
+    ap.add_argument("--out", default=None, help="folder for inpaint-fill.json and .md (default: print only)")
+    args = ap.parse_args(argv)
+    wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    pw, ph = (int(v) for v in args.pano.split("x"))
+    rig = Rig([c.scaled(args.scale) for c in make("uwa360").cameras], name="uwa360")
+    cfg = StitchConfig(candidates=args.candidates, matching_size=args.matching, pano_width=pw, pano_height=ph)
+    renderer, frames = render(rig, scenes.tank(), SynthSettings(supersample=2, water="clear"), args.device, np.eye(4))
+    truth_rgb, truth = truth_panorama(renderer, rig.panorama_centre(cfg.references), pw, ph, args.device)
+    m, out, st = evaluate(rig, frames, truth_rgb, truth, cfg, args.device, "underwater_exact")
+
+    measured = out["measured"]
+    depth = np.where(measured, out["distance"], FAR).astype(np.float32)
+    rows, cols, found, steps = march_both_sides(depth, st.baselines.numpy(), st.axes.numpy(), cfg.inpaint_steps)
+    rules = fill_rules(found, steps)
+    agree = float(np.mean(np.isclose(rules["farther"], out["distance"][rows, cols], rtol=1e-5, atol=1e-6)))
+    known = np.where(measured, out["distance"], 0.0)
+    report = {"setting": dict(device=args.device, scale=args.scale, matching=args.matching, candidates=args.candidates,
+                              pano=args.pano, inpaint_steps=cfg.inpaint_steps, scene="tank", case="underwater_exact"),
+              "stitcher": {k: m[k] for k in ("coverage", "inv_mae", "bad_0.1", "measured_coverage", "measured_inv_mae")},
+              "reference_agrees_with_stitcher": agree, "rules": {}}
+    for name, fill in rules.items():
+        holes = np.zeros_like(known)
+        holes[rows, cols] = fill
+        full = known.copy()
+        full[rows, cols] = fill
+        report["rules"][name] = {"inpainted": {k: metrics.distance_metrics(holes, truth)[k] for k in ("coverage", "inv_mae", "bad_0.1")},
+                                 "all": {k: metrics.distance_metrics(full, truth)[k] for k in ("coverage", "inv_mae", "bad_0.1")}}
+    fill, tr = rules["farther"], truth[rows, cols]
+    ok = (fill > 0) & (tr > 0)
+    err = np.abs(1.0 / np.where(ok, fill, 1.0) - 1.0 / np.where(ok, tr, 1.0))
+    both = (found[0] > 0) & (found[1] > 0)
+    report["sides"] = {name: {"share": float((ok & sel).sum() / max(ok.sum(), 1)), "inv_mae": float(err[ok & sel].mean())}
+                       for name, sel in (("one", ~both), ("both", both))}
+    lat = 90.0 - (rows + 0.5) * 180.0 / ph
+    report["bands"] = []
+    for lo in range(90, -90, -15):
+        sel = ok & (lat < lo) & (lat >= lo - 15)
+        if sel.any():
+            report["bands"].append({"latitude": f"{lo}..{lo - 15}", "pixels": int(sel.sum()),
+                                    "inv_mae": float(err[sel].mean()),
+                                    "mean_steps": float(np.maximum(steps[0], steps[1])[sel].mean())})
+    text = _markdown(report)
+    print(text)
+    if args.out:
+        folder = Path(args.out)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "inpaint-fill.json").write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        (folder / "inpaint-fill.md").write_text(text, encoding="utf-8")
+    return 0
+
+
+def _markdown(r) -> str:
+    s = r["setting"]
+    lines = [f"# Inpainting fill rules ({s['device']})", "", "```", json.dumps(s), "```", "",
+             f"The float64 reference march reproduces the stitcher's inpainted distances on "
+             f"{100 * r['reference_agrees_with_stitcher']:.1f} % of the holes (the plan's cubics follow the exact "
+             f"path within 0.1 px). Metrics as in eval_stitch (inverse distance, 1/m).", "",
+             "| rule | inpainted: coverage | inv_mae | bad_0.1 | all known: inv_mae | bad_0.1 |", "|---|---|---|---|---|---|"]
+    for name, v in r["rules"].items():
+        lines.append(f"| {name} | {v['inpainted']['coverage']:.3f} | {v['inpainted']['inv_mae']:.4f} | "
+                     f"{v['inpainted']['bad_0.1']:.3f} | {v['all']['inv_mae']:.4f} | {v['all']['bad_0.1']:.4f} |")
+    lines += ["", "Holes filled by the stitcher's rule, by how many sides found a distance:", "",
+              "| sides | share | inv_mae |", "|---|---|---|"]
+    lines += [f"| {k} | {v['share']:.3f} | {v['inv_mae']:.4f} |" for k, v in r["sides"].items()]
+    lines += ["", "By latitude (the stitcher's rule):", "", "| latitude | pixels | inv_mae | mean steps marched |",
+              "|---|---|---|---|"]
+    lines += [f"| {b['latitude']} | {b['pixels']} | {b['inv_mae']:.4f} | {b['mean_steps']:.1f} |" for b in r["bands"]]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

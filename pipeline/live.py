@@ -235,6 +235,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g = p.add_argument_group("viewer and reports")
     g.add_argument("--points-every", type=_non_negative_int, default=POINTS_EVERY, metavar="N",
                    help=f"log the point cloud to Rerun every N sets, 0 never (default: {POINTS_EVERY})")
+    g.add_argument("--measured-every", type=_non_negative_int, default=1, metavar="N",
+                   help="log where stereo measured the distance (mask and share) to Rerun every N sets, 0 never "
+                        "(default: 1)")
     g.add_argument("--status-every", type=_positive_float, default=DEFAULT_STATUS_INTERVAL_S, metavar="S",
                    help=f"status line on stderr every S seconds (default: {DEFAULT_STATUS_INTERVAL_S:g})")
     p.add_argument("-v", "--verbose", action="store_true", help="show Warp's own messages (kernel compilation)")
@@ -493,7 +496,8 @@ def run(args) -> int:
         if args.rerun or args.serve:
             rerun_sink = RerunSink(Path(args.rerun).expanduser() if args.rerun else None, serve=args.serve,
                                    bind=args.bind, grpc_port=args.grpc_port, web_port=args.web_port or None,
-                                   points_every=args.points_every, segment_s=segment_s, budget=budget)
+                                   points_every=args.points_every, measured_every=args.measured_every,
+                                   segment_s=segment_s, budget=budget)
             sinks.append(rerun_sink)
         latest = None
         if record is not None:

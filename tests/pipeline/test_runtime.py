@@ -654,16 +654,18 @@ def test_run_command_on_a_folder_records_files(tmp_path, rng, small_rig_file, ca
     code = cli_main(["run", "--rig", str(small_rig_file), "--source", str(tmp_path / "in"), "--device", "cpu",
                      "--record", str(out), "--save", "png,exr,ply", "--matching-size", "16", "--candidates", "4",
                      "--pano-size", "32x16", "--rerun", str(tmp_path / "r.rrd"), "--max-frames", "3",
-                     "--plan-cache", str(tmp_path / "plans")])
+                     "--plan-cache", str(tmp_path / "plans"), "--measured-every", "2"])
     printed = capsys.readouterr()
     assert code == 0, printed.err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["counters"]["stitched"] == 3 and summary["stop_reason"] == "max frames"
     assert sorted(p.name for p in (out / "pano").iterdir()) == ["000000.png", "000001.png", "000002.png"]
     assert len(list((out / "distance").iterdir())) == 3 and len(list((out / "ply").iterdir())) == 3
+    assert len(list((out / "measured").iterdir())) == 3 and (out / "measured.png").exists()
     assert (out / "panorama.mp4").stat().st_size > 0 and (out / "panorama.png").exists()
     assert "3 stitched" in printed.out and str(tmp_path / "r.rrd") in printed.out
-    assert _entities(tmp_path / "r.rrd")["/panorama/rgb"] == 3
+    rows = _entities(tmp_path / "r.rrd")
+    assert rows["/panorama/rgb"] == 3 and rows["/panorama/measured"] == 1 + 2  # classes, then sets 0 and 2
     assert len(list((tmp_path / "plans").glob("plan-*.npz"))) == 1  # the plan is cached for the next start
     # A non-empty record folder is not overwritten without asking.
     assert cli_main(["run", "--rig", str(small_rig_file), "--source", str(tmp_path / "in"), "--record", str(out),

@@ -26,33 +26,6 @@ import numpy as np
 FAR = 3.0e38
 
 
-def march_both_sides(depth, baselines, axes, max_steps):
-    """For every hole of depth (>= FAR): (rows, cols, found (2, N) distances, steps (2, N)); 0 where a side
-    found none. The reference march of tests/reference/stitch_ref.py, keeping both sides."""
-    from tests.reference import stitch_ref as ref
-
-    height, width = depth.shape
-    rows, cols = np.nonzero(~(depth < FAR))
-    g = ref.pano_directions(cols, rows, width, height)
-    t = ref.parallax_tangents(g, baselines, axes)
-    has = np.linalg.norm(t, axis=1) > 0
-    found = np.zeros((2, len(rows)))
-    steps = np.zeros((2, len(rows)), int)
-    for k in range(1, max_steps + 1):
-        for side, sgn in enumerate((1.0, -1.0)):
-            todo = np.nonzero(has & (found[side] == 0.0))[0]
-            if not len(todo):
-                continue
-            p = ref.march_pixels(g[todo], t[todo], np.full(len(todo), sgn * k), width, height)
-            c = np.mod(ref.round_half_away(p[:, 0]), width)
-            r = np.clip(ref.round_half_away(p[:, 1]), 0, height - 1)
-            v = depth[r, c].astype(np.float64)
-            hit = v < FAR
-            found[side, todo[hit]] = v[hit]
-            steps[side, todo[hit]] = k
-    return rows, cols, found, steps
-
-
 def fill_rules(found, steps) -> dict:
     both = (found[0] > 0) & (found[1] > 0)
     farther = np.maximum(found[0], found[1])
@@ -72,6 +45,7 @@ def main(argv=None) -> int:
     from pipeline.synth import scenes
     from pipeline.synth.render import SynthSettings
     from profiling.eval_stitch import evaluate, render, truth_panorama
+    from tests.reference import stitch_ref  # the float64 reference march of the test suite
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
@@ -92,7 +66,8 @@ def main(argv=None) -> int:
 
     measured = out["measured"]
     depth = np.where(measured, out["distance"], FAR).astype(np.float32)
-    rows, cols, found, steps = march_both_sides(depth, st.baselines.numpy(), st.axes.numpy(), cfg.inpaint_steps)
+    rows, cols, found, steps = stitch_ref.march_parallax(depth, st.baselines.numpy(), st.axes.numpy(),
+                                                         cfg.inpaint_steps, FAR)
     rules = fill_rules(found, steps)
     agree = float(np.mean(np.isclose(rules["farther"], out["distance"][rows, cols], rtol=1e-5, atol=1e-6)))
     known = np.where(measured, out["distance"], 0.0)

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from profiling.inpaint_fill import FAR, fill_rules, march_both_sides
+from profiling.inpaint_fill import FAR, fill_rules
 from tests.reference import stitch_ref
 
 H, W, STEPS = 48, 96, 10
@@ -17,7 +17,7 @@ def test_the_farther_rule_is_the_reference_inpainting_and_interp_lies_between(rn
     axis /= np.linalg.norm(axis)
     baselines = np.stack([rng.normal(0, 0.05, 3), rng.normal(0, 0.05, 3)])
     axes = np.stack([axis, -axis])
-    rows, cols, found, steps = march_both_sides(depth, baselines, axes, STEPS)
+    rows, cols, found, steps = stitch_ref.march_parallax(depth, baselines, axes, STEPS, FAR)
     assert len(rows) == np.count_nonzero(~(depth < FAR))
     rules = fill_rules(found, steps)
     want = stitch_ref.inpaint_parallax(depth, baselines, axes, STEPS)[rows, cols]

@@ -108,26 +108,37 @@ def march_pixels(g, t, k, width, height):
     return pano_pixels(g + (np.asarray(k, float) * np.pi / height)[..., None] * t, width, height)
 
 
-def inpaint_parallax(depth, baselines, axes, max_steps, far=3.0e38):
-    """Holes of depth (entries >= far, or NaN) filled with the farther of the first distances found along
-    the parallax path on either side within max_steps; 0 where none is found."""
+def march_parallax(depth, baselines, axes, max_steps, far=3.0e38):
+    """For every hole of depth (entries >= far, or NaN): (rows, cols, found, steps), found (2, N) the first
+    distance along the parallax path on the + and - side within max_steps and steps (2, N) the step it
+    was found at; 0 where a side found none."""
     height, width = depth.shape
-    out = np.where(depth < far, depth, 0.0).astype(np.float64)
     rows, cols = np.nonzero(~(depth < far))
     g = pano_directions(cols, rows, width, height)
     t = parallax_tangents(g, baselines, axes)
     has = np.linalg.norm(t, axis=1) > 0
     found = np.zeros((2, len(rows)))
+    steps = np.zeros((2, len(rows)), int)
     for k in range(1, max_steps + 1):
         for side, sgn in enumerate((1.0, -1.0)):
-            todo = has & (found[side] == 0.0)
-            if not todo.any():
+            todo = np.nonzero(has & (found[side] == 0.0))[0]
+            if not len(todo):
                 continue
-            p = march_pixels(g[todo], t[todo], np.full(todo.sum(), sgn * k), width, height)
+            p = march_pixels(g[todo], t[todo], np.full(len(todo), sgn * k), width, height)
             c = np.mod(round_half_away(p[:, 0]), width)
             r = np.clip(round_half_away(p[:, 1]), 0, height - 1)
             v = depth[r, c].astype(np.float64)
-            found[side, np.nonzero(todo)[0]] = np.where(v < far, v, 0.0)
+            hit = v < far
+            found[side, todo[hit]] = v[hit]
+            steps[side, todo[hit]] = k
+    return rows, cols, found, steps
+
+
+def inpaint_parallax(depth, baselines, axes, max_steps, far=3.0e38):
+    """Holes of depth (entries >= far, or NaN) filled with the farther of the first distances found along
+    the parallax path on either side within max_steps; 0 where none is found."""
+    out = np.where(depth < far, depth, 0.0).astype(np.float64)
+    rows, cols, found, _ = march_parallax(depth, baselines, axes, max_steps, far)
     out[rows, cols] = np.maximum(found[0], found[1])
     return out
 

@@ -55,8 +55,8 @@ DEMO_STITCH = {"cpu": dict(matching_size=96, candidates=16, pano=(384, 192), ble
 DEMO_POINTS_EVERY = 4
 DEMO_FPS = 10.0
 
-SAVE_KINDS = ("png", "exr", "ply")
 _SAVED_FILES = {"png": "pano/*.png", "exr": "distance/*.exr with measured/*.png", "ply": "ply/*.ply"}
+SAVE_KINDS = tuple(_SAVED_FILES)
 _SIZE = re.compile(r"^(\d+)[xX](\d+)$")
 
 

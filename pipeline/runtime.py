@@ -394,8 +394,6 @@ class StitchStage:
     def __init__(self, stitcher, graph: bool | None = None, warm_up: bool = True, upload: str = "auto"):
         import warp as wp
 
-        from .stitching.stitcher import UNMEASURED
-
         if upload not in UPLOADS:
             raise ValueError(f"upload must be one of {', '.join(UPLOADS)}, got {upload!r}")
         if not stitcher.built:
@@ -403,7 +401,6 @@ class StitchStage:
         self.stitcher = stitcher
         self.device = stitcher.device
         self._wp = wp
-        self._unmeasured = UNMEASURED
         self.is_cuda = wp.get_device(self.device).is_cuda
         self.graph = self.is_cuda if graph is None else bool(graph)
         ncam = len(stitcher.rig.cameras)
@@ -497,10 +494,7 @@ class StitchStage:
         rgb = out.rgb.numpy()
         distance = out.distance.numpy()
         points = out.points.numpy() if want_points else None
-        measured = None
-        if want_measured:  # on a GPU a uint8 mask made there: a quarter of the bytes of the depth buffer
-            measured = (self.stitcher.measured_mask().numpy().view(np.bool_) if self.is_cuda
-                        else out.measured.numpy() < self._unmeasured)
+        measured = self.stitcher.measured_mask() if want_measured else None
         if not self.is_cuda:  # CPU arrays are views of buffers the next set overwrites
             rgb, distance = rgb.copy(), distance.copy()
             points = None if points is None else points.copy()

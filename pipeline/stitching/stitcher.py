@@ -417,17 +417,20 @@ class Stitcher:
         wp.capture_launch(self._graph)
         return self._output()
 
-    def measured_mask(self) -> wp.array:
-        """(H, W) uint8 on the device: 1 where the references measured the last frame's distance, 0 where it
-        was inpainted or is unknown. A view into a buffer that the next call overwrites; a quarter of the
-        bytes of ``StitchOutput.measured`` to copy back. Launched after the frame (not part of the graph)."""
+    def measured_mask(self) -> np.ndarray:
+        """(H, W) bool on the host, a new array: True where the references measured the last frame's
+        distance, False where it was inpainted or is unknown. On a GPU the mask is made there as uint8
+        (kernel ``stitch.measured_mask``, after the frame, not part of the graph): a quarter of the bytes of
+        ``StitchOutput.measured`` to copy back. On the CPU the depth buffer is compared in place."""
         if not self.built:
             raise Uw360Error("Stitcher.build() must run before the first frame")
+        if not self.depth_buffer.device.is_cuda:
+            return self.depth_buffer.numpy() < UNMEASURED
         if self._measured_mask is None:
             self._measured_mask = wp.empty(self.depth_buffer.shape, dtype=wp.uint8, device=self.device)
         wp.launch(stitch.measured_mask, dim=self.depth_buffer.shape, inputs=[self.depth_buffer],
                   outputs=[self._measured_mask], device=self.device)
-        return self._measured_mask
+        return self._measured_mask.numpy().view(np.bool_)
 
     def _output(self) -> StitchOutput:
         return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs],
@@ -442,4 +445,4 @@ class Stitcher:
         out = self(wp.array(stack, dtype=wp.uint8, device=self.device))
         return dict(rgb=out.rgb.numpy()[..., ::-1].copy(), distance=out.distance.numpy().copy(),
                     points=out.points.numpy().copy(), reference_distance=[d.numpy().copy() for d in out.reference_distance],
-                    measured=out.measured.numpy() < UNMEASURED)
+                    measured=self.measured_mask())

@@ -8,15 +8,20 @@ metrics of eval_stitch for these fill rules:
   farther   the farther of the two sides' distances (the stitcher's rule: background into occlusion holes)
   nearer    the nearer of the two
   interp    inverse distance interpolated by the two step counts where both sides found one, else the one
+  blendR    interp where the farther side is less than R times the nearer, else farther (R in BLEND_RATIOS)
 and, for the stitcher's rule, the share of holes filled from one side or both and the error per 15-degree
-latitude band. An analysis, not a benchmark: nothing here is timed.
+latitude band. Where both sides found a distance, each rule's error by how far apart the two sides are (the
+ratio of the farther to the nearer): a wide ratio is an occlusion edge or a fill across two surfaces, where
+the farther rule is meant to win. An analysis, not a benchmark: nothing here is timed.
 
-    python -m profiling.inpaint_fill [--scale 0.3 --matching 256 --pano 768x384] [--out DIR]
+    python -m profiling.inpaint_fill [--scene tank|pcv] [--in-air] [--scale 0.3 --matching 256 --pano 768x384]
+                                     [--out DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -24,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 FAR = 3.0e38
+RATIO_BINS = ((1.0, 1.05), (1.05, 1.3), (1.3, 2.0), (2.0, np.inf))
+BLEND_RATIOS = (2.0, 2.5, 3.0)
 
 
 def fill_rules(found, steps) -> dict:
@@ -33,7 +40,11 @@ def fill_rules(found, steps) -> dict:
     w0 = np.where(both, steps[1] / np.maximum(steps[0] + steps[1], 1), 0.0)  # the nearer side weighs more
     inv = w0 / np.where(both, found[0], 1.0) + (1.0 - w0) / np.where(both, found[1], 1.0)
     interp = np.where(both, 1.0 / np.where(both, inv, 1.0), farther)
-    return {"farther": farther, "nearer": nearer, "interp": interp}
+    rules = {"farther": farther, "nearer": nearer, "interp": interp}
+    ratio = farther / np.where(both, nearer, 1.0)  # 1 where one side or none found a distance
+    for r in BLEND_RATIOS:
+        rules[f"blend{r:g}"] = np.where(ratio < r, interp, farther)
+    return rules
 
 
 def main(argv=None) -> int:
@@ -53,16 +64,22 @@ def main(argv=None) -> int:
     ap.add_argument("--matching", type=int, default=256)
     ap.add_argument("--candidates", type=int, default=32)
     ap.add_argument("--pano", default="768x384")
-    ap.add_argument("--out", default=None, help="folder for inpaint-fill.json and .md (default: print only)")
+    ap.add_argument("--scene", choices=("tank", "pcv"), default="tank")
+    ap.add_argument("--in-air", action="store_true", help="cameras without housing, no water (eval_stitch's in_air)")
+    ap.add_argument("--out", default=None, help="folder for inpaint-fill-SCENE-CASE.json and .md (default: print only)")
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     pw, ph = (int(v) for v in args.pano.split("x"))
     rig = Rig([c.scaled(args.scale) for c in make("uwa360").cameras], name="uwa360")
+    case = "underwater_exact"
+    if args.in_air:
+        rig, case = Rig([dataclasses.replace(c, housing=None) for c in rig.cameras], name="uwa360-air"), "in_air"
     cfg = StitchConfig(candidates=args.candidates, matching_size=args.matching, pano_width=pw, pano_height=ph)
-    renderer, frames = render(rig, scenes.tank(), SynthSettings(supersample=2, water="clear"), args.device, np.eye(4))
+    settings = SynthSettings(supersample=2, water="none" if args.in_air else "clear")
+    renderer, frames = render(rig, getattr(scenes, args.scene)(), settings, args.device, np.eye(4))
     truth_rgb, truth = truth_panorama(renderer, rig.panorama_centre(cfg.references), pw, ph, args.device)
-    m, out, st = evaluate(rig, frames, truth_rgb, truth, cfg, args.device, "underwater_exact")
+    m, out, st = evaluate(rig, frames, truth_rgb, truth, cfg, args.device, case)
 
     measured = out["measured"]
     depth = np.where(measured, out["distance"], FAR).astype(np.float32)
@@ -72,7 +89,7 @@ def main(argv=None) -> int:
     agree = float(np.mean(np.isclose(rules["farther"], out["distance"][rows, cols], rtol=1e-5, atol=1e-6)))
     known = np.where(measured, out["distance"], 0.0)
     report = {"setting": dict(device=args.device, scale=args.scale, matching=args.matching, candidates=args.candidates,
-                              pano=args.pano, inpaint_steps=cfg.inpaint_steps, scene="tank", case="underwater_exact"),
+                              pano=args.pano, inpaint_steps=cfg.inpaint_steps, scene=args.scene, case=case),
               "stitcher": {k: m[k] for k in ("coverage", "inv_mae", "bad_0.1", "measured_coverage", "measured_inv_mae")},
               "reference_agrees_with_stitcher": agree, "rules": {}}
     for name, fill in rules.items():
@@ -88,6 +105,14 @@ def main(argv=None) -> int:
     both = (found[0] > 0) & (found[1] > 0)
     report["sides"] = {name: {"share": float((ok & sel).sum() / max(ok.sum(), 1)), "inv_mae": float(err[ok & sel].mean())}
                        for name, sel in (("one", ~both), ("both", both))}
+    ratio = np.where(both, np.maximum(found[0], found[1]) / np.where(both, np.minimum(found[0], found[1]), 1.0), 0.0)
+    report["ratios"] = []
+    for lo, hi in RATIO_BINS:
+        sel = both & (tr > 0) & (ratio >= lo) & (ratio < hi)
+        if sel.any():
+            report["ratios"].append({"ratio": f"{lo:g}..{hi:g}", "share_of_both": float(sel.sum() / max((both & (tr > 0)).sum(), 1)),
+                                     "inv_mae": {name: float(np.abs(1.0 / rule[sel] - 1.0 / tr[sel]).mean())
+                                                 for name, rule in rules.items()}})
     lat = 90.0 - (rows + 0.5) * 180.0 / ph
     report["bands"] = []
     for lo in range(90, -90, -15):
@@ -101,8 +126,9 @@ def main(argv=None) -> int:
     if args.out:
         folder = Path(args.out)
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / "inpaint-fill.json").write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
-        (folder / "inpaint-fill.md").write_text(text, encoding="utf-8")
+        stem = f"inpaint-fill-{args.scene}-{case}"
+        (folder / f"{stem}.json").write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        (folder / f"{stem}.md").write_text(text, encoding="utf-8")
     return 0
 
 
@@ -119,6 +145,12 @@ def _markdown(r) -> str:
     lines += ["", "Holes filled by the stitcher's rule, by how many sides found a distance:", "",
               "| sides | share | inv_mae |", "|---|---|---|"]
     lines += [f"| {k} | {v['share']:.3f} | {v['inv_mae']:.4f} |" for k, v in r["sides"].items()]
+    names = list(r["rules"])
+    lines += ["", "Holes where both sides found a distance, by the ratio of the farther side to the nearer "
+              "(inverse MAE of each rule):", "", "| ratio | share | " + " | ".join(names) + " |",
+              "|---|---|" + "---|" * len(names)]
+    lines += [f"| {b['ratio']} | {b['share_of_both']:.3f} | " + " | ".join(f"{b['inv_mae'][n]:.4f}" for n in names) + " |"
+              for b in r["ratios"]]
     lines += ["", "By latitude (the stitcher's rule):", "", "| latitude | pixels | inv_mae | mean steps marched |",
               "|---|---|---|---|"]
     lines += [f"| {b['latitude']} | {b['pixels']} | {b['inv_mae']:.4f} | {b['mean_steps']:.1f} |" for b in r["bands"]]

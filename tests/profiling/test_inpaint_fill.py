@@ -2,13 +2,14 @@
 
 import numpy as np
 
-from profiling.inpaint_fill import FAR, fill_rules
+from profiling.inpaint_fill import BLEND_RATIOS, FAR, fill_rules
 from tests.reference import stitch_ref
 
 H, W, STEPS = 48, 96, 10
 
 
 def test_the_farther_rule_is_the_reference_inpainting_and_interp_lies_between(rng):
+    """Also: each blend rule is interp where the sides are within its ratio, else the farther side."""
     depth = np.full((H, W), FAR, np.float32)
     filled = rng.random((H, W)) < 0.15
     depth[filled] = rng.uniform(0.5, 8.0, filled.sum())
@@ -32,3 +33,10 @@ def test_the_farther_rule_is_the_reference_inpainting_and_interp_lies_between(rn
     same = both & (steps[0] == steps[1])
     assert same.any()
     np.testing.assert_allclose(rules["interp"][same], 2.0 / (1.0 / found[0, same] + 1.0 / found[1, same]))
+    ratio = np.where(both, hi / np.where(both, lo, 1.0), 1.0)
+    for r in BLEND_RATIOS:
+        blend = rules[f"blend{r:g}"]
+        close = both & (ratio < r)
+        assert close.any() and (both & ~close).any()
+        np.testing.assert_array_equal(blend[close], rules["interp"][close])
+        np.testing.assert_array_equal(blend[~close], hi[~close])

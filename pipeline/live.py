@@ -202,6 +202,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--cost-precision", choices=COST_PRECISIONS, default=DEFAULT_COST_PRECISION,
                    help="storage of the cost volume and its pyramid: float32, float16 or 16-bit fixed point "
                         f"(default: {DEFAULT_COST_PRECISION})")
+    g.add_argument("--inpaint-blend-ratio", type=float, default=None, metavar="R",
+                   help="a hole whose parallax march finds distances on both sides, the farther less than R times "
+                        "the nearer, takes their interpolation; else the farther (1: the farther everywhere; "
+                        "default: 2)")
     g.add_argument("--references", type=int, nargs="+", default=[0, 1], metavar="I",
                    help="reference camera indices (default: 0 1, the uwa360 rig's two top cameras)")
     g.add_argument("--plan-cache", default=None, metavar="DIR",
@@ -333,11 +337,13 @@ def stitch_config(device: str, base: dict, args=None):
 
     get = (lambda name: getattr(args, name, None)) if args is not None else (lambda name: None)
     pano = get("pano_size") or base["pano"]
+    blend = get("inpaint_blend_ratio")
     return StitchConfig(
         references=tuple(get("references") or (0, 1)), candidates=get("candidates") or base["candidates"],
         min_dist=get("min_dist") or 0.55, max_dist=get("max_dist") or 100.0,
         matching_size=get("matching_size") or base["matching_size"], pano_width=pano[0], pano_height=pano[1],
-        blend_nodes=base.get("blend_nodes", 16), cost_precision=get("cost_precision") or StitchConfig.cost_precision)
+        blend_nodes=base.get("blend_nodes", 16), cost_precision=get("cost_precision") or StitchConfig.cost_precision,
+        inpaint_blend_ratio=StitchConfig.inpaint_blend_ratio if blend is None else blend)
 
 
 def _rig_for_synthetic(rig, size, scale, workdir: Path):

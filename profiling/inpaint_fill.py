@@ -5,11 +5,12 @@ then marches every hole of the measured depth buffer along its parallax path in 
 NumPy reference march, both sides, first distance found within the stitcher's ``inpaint_steps``) and
 records each side's distance and step. Reports, over the inpainted pixels and over all known pixels, the
 metrics of eval_stitch for these fill rules:
-  farther   the farther of the two sides' distances (the stitcher's rule: background into occlusion holes)
+  farther   the farther of the two sides' distances (background into occlusion holes; inpaint_blend_ratio 1)
   nearer    the nearer of the two
   interp    inverse distance interpolated by the two step counts where both sides found one, else the one
-  blendR    interp where the farther side is less than R times the nearer, else farther (R in BLEND_RATIOS)
-and, for the stitcher's rule, the share of holes filled from one side or both and the error per 15-degree
+  blendR    interp where the farther side is less than R times the nearer, else farther (R in BLEND_RATIOS;
+            the stitcher's rule, StitchConfig.inpaint_blend_ratio, is blend2 by default)
+and, for the stitcher's rule (at --blend-ratio), the share of holes filled from one side or both and the error per 15-degree
 latitude band. Where both sides found a distance, each rule's error by how far apart the two sides are (the
 ratio of the farther to the nearer): a wide ratio is an occlusion edge or a fill across two surfaces, where
 the farther rule is meant to win. An analysis, not a benchmark: nothing here is timed.
@@ -34,16 +35,14 @@ BLEND_RATIOS = (2.0, 2.5, 3.0)
 
 
 def fill_rules(found, steps) -> dict:
+    from tests.reference.stitch_ref import fill_holes  # the stitcher's rule in float64
+
     both = (found[0] > 0) & (found[1] > 0)
-    farther = np.maximum(found[0], found[1])
-    nearer = np.where(both, np.minimum(found[0], found[1]), farther)
-    w0 = np.where(both, steps[1] / np.maximum(steps[0] + steps[1], 1), 0.0)  # the nearer side weighs more
-    inv = w0 / np.where(both, found[0], 1.0) + (1.0 - w0) / np.where(both, found[1], 1.0)
-    interp = np.where(both, 1.0 / np.where(both, inv, 1.0), farther)
-    rules = {"farther": farther, "nearer": nearer, "interp": interp}
-    ratio = farther / np.where(both, nearer, 1.0)  # 1 where one side or none found a distance
+    farther = fill_holes(found, steps, 1.0)
+    rules = {"farther": farther, "nearer": np.where(both, np.minimum(found[0], found[1]), farther),
+             "interp": fill_holes(found, steps, np.inf)}
     for r in BLEND_RATIOS:
-        rules[f"blend{r:g}"] = np.where(ratio < r, interp, farther)
+        rules[f"blend{r:g}"] = fill_holes(found, steps, r)
     return rules
 
 
@@ -65,6 +64,8 @@ def main(argv=None) -> int:
     ap.add_argument("--candidates", type=int, default=32)
     ap.add_argument("--pano", default="768x384")
     ap.add_argument("--scene", choices=("tank", "pcv"), default="tank")
+    ap.add_argument("--blend-ratio", type=float, default=None,
+                    help="the stitcher's inpaint_blend_ratio (default: StitchConfig's)")
     ap.add_argument("--in-air", action="store_true", help="cameras without housing, no water (eval_stitch's in_air)")
     ap.add_argument("--out", default=None, help="folder for inpaint-fill-SCENE-CASE.json and .md (default: print only)")
     args = ap.parse_args(argv)
@@ -76,6 +77,8 @@ def main(argv=None) -> int:
     if args.in_air:
         rig, case = Rig([dataclasses.replace(c, housing=None) for c in rig.cameras], name="uwa360-air"), "in_air"
     cfg = StitchConfig(candidates=args.candidates, matching_size=args.matching, pano_width=pw, pano_height=ph)
+    if args.blend_ratio is not None:
+        cfg = dataclasses.replace(cfg, inpaint_blend_ratio=args.blend_ratio)
     settings = SynthSettings(supersample=2, water="none" if args.in_air else "clear")
     renderer, frames = render(rig, getattr(scenes, args.scene)(), settings, args.device, np.eye(4))
     truth_rgb, truth = truth_panorama(renderer, rig.panorama_centre(cfg.references), pw, ph, args.device)
@@ -86,10 +89,12 @@ def main(argv=None) -> int:
     rows, cols, found, steps = stitch_ref.march_parallax(depth, st.baselines.numpy(), st.axes.numpy(),
                                                          cfg.inpaint_steps, FAR)
     rules = fill_rules(found, steps)
-    agree = float(np.mean(np.isclose(rules["farther"], out["distance"][rows, cols], rtol=1e-5, atol=1e-6)))
+    stitcher_rule = stitch_ref.fill_holes(found, steps, cfg.inpaint_blend_ratio)
+    agree = float(np.mean(np.isclose(stitcher_rule, out["distance"][rows, cols], rtol=1e-5, atol=1e-6)))
     known = np.where(measured, out["distance"], 0.0)
     report = {"setting": dict(device=args.device, scale=args.scale, matching=args.matching, candidates=args.candidates,
-                              pano=args.pano, inpaint_steps=cfg.inpaint_steps, scene=args.scene, case=case),
+                              pano=args.pano, inpaint_steps=cfg.inpaint_steps,
+                              inpaint_blend_ratio=cfg.inpaint_blend_ratio, scene=args.scene, case=case),
               "stitcher": {k: m[k] for k in ("coverage", "inv_mae", "bad_0.1", "measured_coverage", "measured_inv_mae")},
               "reference_agrees_with_stitcher": agree, "rules": {}}
     for name, fill in rules.items():
@@ -99,7 +104,7 @@ def main(argv=None) -> int:
         full[rows, cols] = fill
         report["rules"][name] = {"inpainted": {k: metrics.distance_metrics(holes, truth)[k] for k in ("coverage", "inv_mae", "bad_0.1")},
                                  "all": {k: metrics.distance_metrics(full, truth)[k] for k in ("coverage", "inv_mae", "bad_0.1")}}
-    fill, tr = rules["farther"], truth[rows, cols]
+    fill, tr = stitcher_rule, truth[rows, cols]
     ok = (fill > 0) & (tr > 0)
     err = np.abs(1.0 / np.where(ok, fill, 1.0) - 1.0 / np.where(ok, tr, 1.0))
     both = (found[0] > 0) & (found[1] > 0)

@@ -5,8 +5,10 @@
    depth discontinuity (corner distances differing by more than ``max_ratio``) are not drawn: those
    are the disocclusions.
 2. Inpaint the holes along the parallax direction: the great circle through the pixel's direction and the
-   baseline from the panorama centre to the reference, taking the farther (background) of the first valid
-   distances found on either side. The march's path per pixel is planned once (``inpaint_path_plan``: a
+   baseline from the panorama centre to the reference, marching to the first valid distance on either
+   side (``fill_hole``): where both sides found one and the farther is less than ``blend_ratio`` times the
+   nearer (one surface), the inverse distances interpolated by the steps marched; else the farther
+   (background into an occlusion hole). The march's path per pixel is planned once (``inpaint_path_plan``: a
    cubic in the step where it follows the exact path within 0.1 px, with the box of panorama tiles it
    reads), so that a frame's probe costs a few multiply-adds and a side with no distance in its tiles
    (``tile_occupancy``) is not marched at all.
@@ -182,9 +184,24 @@ def _depth_at_pixel(depth: wp.array2d(dtype=wp.float32), p: wp.vec2):
 
 
 @wp.func
-def _march_exact(depth: wp.array2d(dtype=wp.float32), g: wp.vec3, t: wp.vec3, max_steps: int):
+def fill_hole(found_pos: float, k_pos: int, found_neg: float, k_neg: int, blend_ratio: float):
+    """A hole's distance from the first distances found on the + and - side (0: none) at steps k_pos, k_neg:
+    where both found one and the farther is less than blend_ratio times the nearer, the inverse distance
+    interpolated by the steps (the nearer side weighs more); else the farther. blend_ratio <= 1: the farther."""
+    far = wp.max(found_pos, found_neg)
+    near = wp.min(found_pos, found_neg)
+    if near > 0.0 and far < blend_ratio * near:
+        w_pos = float(k_neg) / float(k_pos + k_neg)
+        return 1.0 / (w_pos / found_pos + (1.0 - w_pos) / found_neg)
+    return far
+
+
+@wp.func
+def _march_exact(depth: wp.array2d(dtype=wp.float32), g: wp.vec3, t: wp.vec3, max_steps: int, blend_ratio: float):
     found_pos = float(0.0)
     found_neg = float(0.0)
+    k_pos = int(0)
+    k_neg = int(0)
     width = depth.shape[1]
     height = depth.shape[0]
     for k in range(1, max_steps + 1):
@@ -192,16 +209,20 @@ def _march_exact(depth: wp.array2d(dtype=wp.float32), g: wp.vec3, t: wp.vec3, ma
             break
         if found_pos == 0.0:
             found_pos = _depth_at_pixel(depth, _path_pixel(g, t, float(k), width, height))
+            k_pos = k
         if found_neg == 0.0:
             found_neg = _depth_at_pixel(depth, _path_pixel(g, t, -float(k), width, height))
-    return wp.max(found_pos, found_neg)
+            k_neg = k
+    return fill_hole(found_pos, k_pos, found_neg, k_neg, blend_ratio)
 
 
 @wp.kernel(enable_backward=False)
 def inpaint_parallax(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
-                     axes: wp.array(dtype=wp.vec3), max_steps: int, out: wp.array2d(dtype=wp.float32)):
-    """Fill holes along the parallax direction of the reference facing the pixel; 0 where none found.
-    The exact path, every probe through dir_to_pixel (the reference of ``inpaint_parallax_planned``)."""
+                     axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
+                     out: wp.array2d(dtype=wp.float32)):
+    """Fill holes along the parallax direction of the reference facing the pixel (``fill_hole``); 0 where
+    none found. The exact path, every probe through dir_to_pixel (the reference of
+    ``inpaint_parallax_planned``)."""
     y, x = wp.tid()
     height = depth.shape[0]
     width = depth.shape[1]
@@ -214,7 +235,7 @@ def inpaint_parallax(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dt
     if wp.length(t) == 0.0:
         out[y, x] = 0.0
         return
-    out[y, x] = _march_exact(depth, g, t, max_steps)
+    out[y, x] = _march_exact(depth, g, t, max_steps, blend_ratio)
 
 
 # Path plan of the inpainting: per pixel and side, the march's pixel offsets as a cubic in the step k
@@ -390,9 +411,10 @@ def _box_occupied(occupied: wp.array2d(dtype=wp.uint8), box: wp.vec4us):
 
 @wp.kernel(enable_backward=False)
 def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
-                             axes: wp.array(dtype=wp.vec3), max_steps: int, coeffs: wp.array3d(dtype=wp.vec3),
-                             boxes: wp.array3d(dtype=wp.vec4us), mode: wp.array2d(dtype=wp.uint8),
-                             occupied: wp.array2d(dtype=wp.uint8), row0: int, out: wp.array2d(dtype=wp.float32)):
+                             axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
+                             coeffs: wp.array3d(dtype=wp.vec3), boxes: wp.array3d(dtype=wp.vec4us),
+                             mode: wp.array2d(dtype=wp.uint8), occupied: wp.array2d(dtype=wp.uint8), row0: int,
+                             out: wp.array2d(dtype=wp.float32)):
     """``inpaint_parallax`` with the path plan (``inpaint_path_plan``): the probes of a cubic path cost a
     few multiply-adds, and a side whose tiles hold no distance (``tile_occupancy``) is not marched.
     row0: the first row of the launch (``bands.launch_rows``)."""
@@ -427,6 +449,8 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
     cny = coeffs[3, y, x]
     found_pos = float(0.0)
     found_neg = float(0.0)
+    k_pos = int(0)
+    k_neg = int(0)
     for k in range(1, max_steps + 1):
         if not todo_pos and not todo_neg:
             break
@@ -434,11 +458,13 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
             found_pos = _depth_at_pixel(depth, _side_pixel(exact_pos, g, t, cpx, cpy, p0, 1.0, k, width, height))
             if found_pos > 0.0:
                 todo_pos = False
+                k_pos = k
         if todo_neg:
             found_neg = _depth_at_pixel(depth, _side_pixel(exact_neg, g, t, cnx, cny, p0, -1.0, k, width, height))
             if found_neg > 0.0:
                 todo_neg = False
-    out[y, x] = wp.max(found_pos, found_neg)
+                k_neg = k
+    out[y, x] = fill_hole(found_pos, k_pos, found_neg, k_neg, blend_ratio)
 
 
 def occupancy_tile(width: int) -> int:

@@ -52,6 +52,9 @@ def add_parser(sub, fmt=None) -> None:
     p.add_argument("--matching-size", type=int, default=1024, help="reference grid size (N x N)")
     p.add_argument("--pano-size", type=_size, default=(2048, 1024), help="panorama size WxH")
     p.add_argument("--references", type=int, nargs="+", default=[0, 1], help="reference camera indices")
+    p.add_argument("--inpaint-blend-ratio", type=float, default=None, metavar="R",
+                   help="a hole whose parallax march finds distances on both sides, the farther less than R times "
+                        "the nearer, takes their interpolation; else the farther (1: the farther everywhere; default: 2)")
     p.add_argument("--mosaic", action="store_true", help="each frame is one 2x2 mosaic image of four cameras")
     p.add_argument("--ply", action="store_true", help="also write ply/<frame>.ply coloured point clouds")
     p.add_argument("--exr", action="store_true", help="write distance maps as OpenEXR instead of .npy")
@@ -108,6 +111,8 @@ def run_stitch(args) -> int:
     cfg = StitchConfig(references=tuple(args.references), candidates=args.candidates, min_dist=args.min_dist,
                        max_dist=args.max_dist, matching_size=args.matching_size, pano_width=args.pano_size[0],
                        pano_height=args.pano_size[1])
+    if args.inpaint_blend_ratio is not None:
+        cfg = dataclasses.replace(cfg, inpaint_blend_ratio=args.inpaint_blend_ratio)
     _prepare_out(args.out, args.overwrite)
     t0 = time.perf_counter()
     stitcher = Stitcher(rig, cfg, device).build(cache_dir=None if args.no_plan_cache else args.plan_cache)

@@ -38,6 +38,11 @@ class StitchConfig:
     max_depth_ratio: float = 1.25      # quads whose corner distances differ more are disocclusions
     max_quad_span_px: float = 32.0
     inpaint_steps: int = 64            # how far (panorama pixels) the parallax inpainting searches
+    # A hole whose march found distances on both sides, the farther less than this many times the nearer,
+    # takes their inverse distances interpolated by the steps marched; otherwise (an occlusion: background
+    # into the hole) the farther. 1: the farther everywhere. 2 lowers the inverse-distance error of the
+    # inpainted pixels on every rendered case (profiling/results/2026-12-19-cpu/inpaint-fill-*.md).
+    inpaint_blend_ratio: float = 2.0
     motion_px: float = 4.0             # blend weight 1 / (1 + motion / motion_px)^2
     feather_deg: float = 10.0          # blend feather at the edge of each lens's field of view
     blend_nodes: int = 16              # per-pixel projection table for the colours (0: exact solve per frame)
@@ -56,6 +61,9 @@ class StitchConfig:
             problems.append(f"need 0 < min_dist < max_dist, got {self.min_dist}, {self.max_dist}")
         if self.matching_size < 8:
             problems.append(f"matching_size must be >= 8, got {self.matching_size}")
+        if not self.inpaint_blend_ratio >= 1.0:  # NaN fails too
+            problems.append(f"inpaint_blend_ratio must be >= 1 (1: the farther side everywhere), "
+                            f"got {self.inpaint_blend_ratio}")
         if self.blend_nodes != 0 and self.blend_nodes < 4:
             problems.append(f"blend_nodes must be 0 (exact per-frame solve) or >= 4, got {self.blend_nodes}")
         if self.cost_precision not in coststore.PRECISIONS:
@@ -364,7 +372,8 @@ class Stitcher:
             wp.launch(stitch.tile_occupancy, dim=self.occupied.shape, device=dev,
                       inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
             bands.launch_rows(stitch.inpaint_parallax_planned, (H, W),
-                              [self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps, self.inpaint_coeffs,
+                              [self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps,
+                               float(cfg.inpaint_blend_ratio), self.inpaint_coeffs,
                                self.inpaint_boxes, self.inpaint_mode, self.occupied], [self.pano_distance], dev, nb)
 
         def blend():

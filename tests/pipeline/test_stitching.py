@@ -185,6 +185,9 @@ def test_bad_input(scene, stitched, tmp_path):
         Stitcher(masked, _config(), "cpu").build()
     with pytest.raises(Uw360Error, match="references"):
         Stitcher(rig, _config(references=(0, 7)), "cpu")
+    for ratio in (0.5, float("nan")):
+        with pytest.raises(Uw360Error, match=r"inpaint_blend_ratio must be >= 1 .*got"):
+            Stitcher(rig, _config(inpaint_blend_ratio=ratio), "cpu")
 
 
 def test_cameras_that_do_not_overlap(scene):

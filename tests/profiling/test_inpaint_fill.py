@@ -21,7 +21,7 @@ def test_the_farther_rule_is_the_reference_inpainting_and_interp_lies_between(rn
     rows, cols, found, steps = stitch_ref.march_parallax(depth, baselines, axes, STEPS, FAR)
     assert len(rows) == np.count_nonzero(~(depth < FAR))
     rules = fill_rules(found, steps)
-    want = stitch_ref.inpaint_parallax(depth, baselines, axes, STEPS)[rows, cols]
+    want = stitch_ref.inpaint_parallax(depth, baselines, axes, STEPS, blend_ratio=1.0)[rows, cols]
     np.testing.assert_array_equal(rules["farther"], want)
     both = (found[0] > 0) & (found[1] > 0)
     assert 0.05 < both.mean() < 0.95

@@ -134,12 +134,25 @@ def march_parallax(depth, baselines, axes, max_steps, far=3.0e38):
     return rows, cols, found, steps
 
 
-def inpaint_parallax(depth, baselines, axes, max_steps, far=3.0e38):
-    """Holes of depth (entries >= far, or NaN) filled with the farther of the first distances found along
-    the parallax path on either side within max_steps; 0 where none is found."""
+def fill_holes(found, steps, blend_ratio):
+    """The holes' distances from march_parallax's found and steps (2, N): where both sides found one and the
+    farther is less than blend_ratio times the nearer, the inverse distance interpolated by the steps (the
+    side found in fewer steps weighs more); else the farther (0 where neither found one)."""
+    found = np.asarray(found, np.float64)
+    farther, nearer = found.max(axis=0), found.min(axis=0)
+    blend = (nearer > 0) & (farther / np.where(nearer > 0, nearer, 1.0) < blend_ratio)
+    s = np.where(blend, steps, 1).astype(np.float64)
+    w_pos = s[1] / (s[0] + s[1])
+    inv = w_pos / np.where(blend, found[0], 1.0) + (1.0 - w_pos) / np.where(blend, found[1], 1.0)
+    return np.where(blend, 1.0 / inv, farther)
+
+
+def inpaint_parallax(depth, baselines, axes, max_steps, far=3.0e38, *, blend_ratio):
+    """Holes of depth (entries >= far, or NaN) filled from the first distances found along the parallax path
+    on either side within max_steps (fill_holes); 0 where none is found."""
     out = np.where(depth < far, depth, 0.0).astype(np.float64)
-    rows, cols, found, _ = march_parallax(depth, baselines, axes, max_steps, far)
-    out[rows, cols] = np.maximum(found[0], found[1])
+    rows, cols, found, steps = march_parallax(depth, baselines, axes, max_steps, far)
+    out[rows, cols] = fill_holes(found, steps, blend_ratio)
     return out
 
 

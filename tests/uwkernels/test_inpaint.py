@@ -50,10 +50,14 @@ def _occupancy(dep, device):
     return occ
 
 
-def _inpaint(kernel, depth_np, baselines, axes, device, plan=None):
+BLENDS = (1.0, 2.0)  # the farther side everywhere; the default blend of one surface's two sides
+
+
+def _inpaint(kernel, depth_np, baselines, axes, device, plan=None, blend=1.0):
     dep = wp.array(depth_np, dtype=wp.float32, device=device)
     out = wp.empty((H, W), dtype=wp.float32, device=device)
-    inputs = [dep, wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device), STEPS]
+    inputs = [dep, wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device), STEPS,
+              blend]
     if plan is None:
         wp.launch(kernel, dim=(H, W), device=device, inputs=inputs, outputs=[out])
     else:  # in three row bands, as the stitcher launches it on the CPU
@@ -78,16 +82,30 @@ def _cubic_pixels(c, side, rows, cols, p0, k):
                           k * (cy[:, 0] + k * (cy[:, 1] + k * cy[:, 2]))], -1)
 
 
-def test_exact_march_matches_reference(device, rng):
+def _same(got, ref):
+    """Share of pixels where the float32 fill is the float64 one (the same distances found; rounding)."""
+    return np.mean(np.isclose(got, ref, rtol=2e-6, atol=0.0))
+
+
+def _blended_share(got, dep):
+    """Share of the filled holes whose distance is none of the buffer's own (an interpolation)."""
+    holes = (dep >= 3.0e38) & (got > 0)
+    return np.mean(~np.isin(got[holes], dep[dep < 3.0e38]))
+
+
+@pytest.mark.parametrize("blend", BLENDS)
+def test_exact_march_matches_reference(device, rng, blend):
     baselines, axes = _rig(rng)
     dep = _depth(rng)
-    got = _inpaint(stitch.inpaint_parallax, dep, baselines, axes, device)
-    ref = stitch_ref.inpaint_parallax(dep, baselines, axes, STEPS)
+    got = _inpaint(stitch.inpaint_parallax, dep, baselines, axes, device, blend=blend)
+    ref = stitch_ref.inpaint_parallax(dep, baselines, axes, STEPS, blend_ratio=blend)
     filled = (dep >= 3.0e38) & (ref > 0)
     assert filled.mean() > 0.2  # the test has holes to fill
     assert np.array_equal(got[dep < 3.0e38], dep[dep < 3.0e38])
     # float32 against float64 probes: the same pixel except where a probe lies within rounding of a pixel edge
-    assert np.mean(got == ref) > 0.995, np.mean(got == ref)
+    assert _same(got, ref) > 0.995, _same(got, ref)
+    blended = _blended_share(got, dep)
+    assert blended == 0.0 if blend == 1.0 else blended > 0.1, blended
 
 
 def test_path_plan_follows_the_exact_path(device, rng):
@@ -120,19 +138,22 @@ def test_path_plan_follows_the_exact_path(device, rng):
     assert worst < float(stitch.PATH_MAX_ERROR_PX) + 0.02, worst
 
 
-def test_planned_march_matches_reference(device, rng):
+@pytest.mark.parametrize("blend", BLENDS)
+def test_planned_march_matches_reference(device, rng, blend):
     baselines, axes = _rig(rng)
     plan = _plan(baselines, axes, device)
     for fill in (0.3, 0.05):
         dep = _depth(rng, fill)
-        got = _inpaint(stitch.inpaint_parallax_planned, dep, baselines, axes, device, plan)
-        exact = _inpaint(stitch.inpaint_parallax, dep, baselines, axes, device)
-        ref = stitch_ref.inpaint_parallax(dep, baselines, axes, STEPS)
+        got = _inpaint(stitch.inpaint_parallax_planned, dep, baselines, axes, device, plan, blend)
+        exact = _inpaint(stitch.inpaint_parallax, dep, baselines, axes, device, blend=blend)
+        ref = stitch_ref.inpaint_parallax(dep, baselines, axes, STEPS, blend_ratio=blend)
         assert np.array_equal(got[dep < 3.0e38], dep[dep < 3.0e38])
-        assert np.mean(got == ref) > 0.99, np.mean(got == ref)
-        assert np.mean(got == exact) > 0.99
-        # where a probe lands on a neighbouring pixel the fill is still a distance found nearby, or none
-        assert np.all((got == 0) | np.isin(got, dep[dep < 3.0e38]))
+        assert _same(got, ref) > 0.99, _same(got, ref)
+        assert _same(got, exact) > 0.99
+        if blend == 1.0:  # where a probe lands on a neighbouring pixel the fill is still a distance found nearby
+            assert np.all((got == 0) | np.isin(got, dep[dep < 3.0e38]))
+        else:
+            assert _blended_share(got, dep) > 0.02  # the sparse buffer has few two-sided holes
         assert abs(np.mean(got > 0) - np.mean(ref > 0)) < 0.005
 
 
@@ -141,13 +162,45 @@ def test_inpainting_without_distances_and_with_nan(device, rng):
     plan = _plan(baselines, axes, device)
     empty = np.full((H, W), 3.0e38, np.float32)
     for kernel, extra in ((stitch.inpaint_parallax, None), (stitch.inpaint_parallax_planned, plan)):
-        assert np.all(_inpaint(kernel, empty, baselines, axes, device, extra) == 0.0)
+        assert np.all(_inpaint(kernel, empty, baselines, axes, device, extra, 2.0) == 0.0)
         dep = _depth(rng)
         dep[rng.random((H, W)) < 0.05] = np.nan  # NaN distances count as holes, never spread
-        got = _inpaint(kernel, dep, baselines, axes, device, extra)
+        got = _inpaint(kernel, dep, baselines, axes, device, extra, 2.0)
         assert np.all(np.isfinite(got))
-        ref = stitch_ref.inpaint_parallax(np.where(np.isnan(dep), 3.0e38, dep), baselines, axes, STEPS)
-        assert np.mean(got == ref) > 0.99
+        ref = stitch_ref.inpaint_parallax(np.where(np.isnan(dep), 3.0e38, dep), baselines, axes, STEPS, blend_ratio=2.0)
+        assert _same(got, ref) > 0.99
+
+
+@wp.kernel
+def _fill_hole_kernel(found: wp.array2d(dtype=wp.float32), steps: wp.array2d(dtype=wp.int32), ratio: float,
+                      out: wp.array(dtype=wp.float32)):
+    i = wp.tid()
+    out[i] = stitch.fill_hole(found[0, i], steps[0, i], found[1, i], steps[1, i], ratio)
+
+
+@pytest.mark.parametrize("ratio", (1.0, 1.5, 2.0, 1.0e30))
+def test_fill_hole_against_reference(device, rng, ratio):
+    """The kernel's rule against fill_holes: one side, both sides near and far apart, none, and sides at
+    ratio exactly (the farther then: the blend needs a ratio below it)."""
+    n = 4000
+    found = rng.uniform(0.3, 9.0, (2, n))
+    found[:, rng.random(n) < 0.1] = 0.0
+    found[rng.integers(0, 2, n), np.arange(n)] *= rng.random(n) < 0.8  # one side only on about 10 %
+    found = found.astype(np.float32)
+    at = rng.random(n) < 0.05  # sides at the ratio exactly (few mantissa bits: exact products in float32)
+    found[0, at] = rng.integers(20, 500, at.sum()) / 64.0
+    found[1, at] = found[0, at] * np.float32(ratio if ratio < 1e29 else 1.0)
+    steps = np.where(found > 0, rng.integers(1, STEPS + 1, (2, n)), 0).astype(np.int32)
+    out = wp.empty(n, dtype=wp.float32, device=device)
+    wp.launch(_fill_hole_kernel, dim=n, device=device, inputs=[wp.array(found, device=device),
+                                                             wp.array(steps, device=device), ratio], outputs=[out])
+    got, ref = out.numpy(), stitch_ref.fill_holes(found, steps, ratio)
+    np.testing.assert_allclose(got, ref, rtol=2e-6, atol=0)
+    both = np.all(found > 0, axis=0)
+    blended = both & ~np.isin(got, found)
+    assert blended.any() == (ratio > 1.0) and np.all(got[~both] == found.max(axis=0)[~both])
+    lo, hi = found.min(axis=0), found.max(axis=0)
+    assert np.all((got >= lo * (1 - 1e-6)) & (got <= hi * (1 + 1e-6)))
 
 
 def test_measured_mask_marks_the_distances_the_references_measured(device, rng):

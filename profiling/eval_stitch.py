@@ -111,6 +111,8 @@ def main(argv=None) -> int:
     ap.add_argument("--supersample", type=int, default=2)
     ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=coststore.DEFAULT_PRECISION,
                     help="storage of the cost volume (StitchConfig.cost_precision)")
+    ap.add_argument("--inpaint-blend-ratio", type=float, default=None,
+                    help="StitchConfig.inpaint_blend_ratio (default: StitchConfig's; 1: the farther side everywhere)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
@@ -133,6 +135,8 @@ def main(argv=None) -> int:
     T_world_rig = np.eye(4)
     cfg = StitchConfig(candidates=args.candidates, matching_size=matching, pano_width=pw, pano_height=ph,
                        cost_precision=args.cost_precision)
+    if args.inpaint_blend_ratio is not None:
+        cfg = dataclasses.replace(cfg, inpaint_blend_ratio=args.inpaint_blend_ratio)
     centre = rig.panorama_centre(cfg.references)
     results = []
 
@@ -169,7 +173,7 @@ def main(argv=None) -> int:
     setting = dict(device=args.device, scale=scale, cameras=f"4x{rig.cameras[0].width}x{rig.cameras[0].height}",
                    matching=matching, candidates=args.candidates, pano=f"{pw}x{ph}", supersample=args.supersample,
                    scene="tank", rig_pose="identity",
-                   cost_precision=args.cost_precision)
+                   cost_precision=args.cost_precision, inpaint_blend_ratio=cfg.inpaint_blend_ratio)
     keys = ["label", "coverage", "inv_mae", "inv_rmse", "bad_0.1", "bad_0.4", "measured_coverage", "measured_inv_mae",
             "measured_bad_0.1", "psnr", "ssim", "frame_s"]
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]

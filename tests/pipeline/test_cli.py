@@ -231,3 +231,17 @@ def test_usage_errors_and_help(capsys):
         text = capsys.readouterr().out
         for option in options:
             assert option in text, (argv, option)
+
+
+def test_run_stitch_options_reach_the_config():
+    """uw360 run's stitching options build the StitchConfig: given values win, absent ones take the defaults."""
+    from pipeline.live import CPU_STITCH, stitch_config
+    from pipeline.stitching import StitchConfig
+
+    args = cli.build_parser().parse_args(["run", "--rig", "uwa360", "--source", "synthetic", "--inpaint-blend-ratio", "1",
+                                          "--candidates", "12"])
+    cfg = stitch_config("cpu", CPU_STITCH, args)
+    assert (cfg.inpaint_blend_ratio, cfg.candidates) == (1.0, 12)
+    cfg = stitch_config("cpu", CPU_STITCH, cli.build_parser().parse_args(["run", "--rig", "uwa360", "--source", "synthetic"]))
+    assert cfg.inpaint_blend_ratio == StitchConfig.inpaint_blend_ratio
+    assert cfg.candidates == CPU_STITCH["candidates"]

@@ -95,3 +95,17 @@ def test_refuses_to_overwrite_and_unknown_rig(synth_dir, tmp_path, capsys):
     assert main(["stitch", "--rig", str(tmp_path / "nope.json"), "--input", str(synth_dir), "--out",
                  str(tmp_path / "o2"), *SMALL]) == 2
     assert "nope.json" in capsys.readouterr().err
+
+
+def test_inpaint_blend_ratio_option(synth_dir, tmp_path, capsys):
+    """--inpaint-blend-ratio reaches the stitcher: 1 (the farther side everywhere) stitches, below 1 is
+    refused with the reason before anything is written."""
+    out = tmp_path / "o"
+    assert main(["stitch", "--rig", str(synth_dir / "rig.json"), "--input", str(synth_dir), "--out", str(out),
+                 *SMALL, "--inpaint-blend-ratio", "1", "--no-plan-cache"]) == 0
+    assert len(list((out / "pano").glob("*.png"))) == 2
+    bad = tmp_path / "bad"
+    assert main(["stitch", "--rig", str(synth_dir / "rig.json"), "--input", str(synth_dir), "--out", str(bad),
+                 *SMALL, "--inpaint-blend-ratio", "0.5", "--no-plan-cache"]) == 2
+    assert "inpaint_blend_ratio must be >= 1" in capsys.readouterr().err
+    assert not bad.exists() or not any(bad.iterdir())

@@ -558,7 +558,9 @@ class RerunSink:
         rr = self._rr
         entries = []  # (entity, archetype), built once and logged to every target
         rgb, distance = result.rgb, result.distance
-        measured = None if result.measured is None else result.measured.view(np.uint8)
+        # The mask may have been copied back for another sink; this one logs it every measured_every sets.
+        wanted = result.measured is not None and self.wants_measured(result.index)
+        measured = result.measured.view(np.uint8) if wanted else None
         if rgb.shape[1] > PANORAMA_MAX_WIDTH:
             size = (PANORAMA_MAX_WIDTH, max(1, round(rgb.shape[0] * PANORAMA_MAX_WIDTH / rgb.shape[1])))
             rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
@@ -569,7 +571,7 @@ class RerunSink:
         entries.append(("panorama/rgb", self._image(rgb)))
         depth = np.clip(np.round(distance * DEPTH_UNITS_PER_M), 0, 65535).astype(np.uint16)
         entries.append(("panorama/distance", rr.DepthImage(depth, meter=DEPTH_UNITS_PER_M)))
-        if measured is not None and self.wants_measured(result.index):
+        if measured is not None:
             entries.append(("panorama/measured", rr.SegmentationImage(measured)))
             entries.append(("stereo/measured_percent", rr.Scalars(100.0 * float(result.measured.mean()))))
         if result.points is not None:

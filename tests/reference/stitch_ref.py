@@ -134,13 +134,21 @@ def march_parallax(depth, baselines, axes, max_steps, far=3.0e38):
     return rows, cols, found, steps
 
 
+def side_ratio(found):
+    """(N,) the farther of march_parallax's two found distances (2, N) over the nearer where both sides
+    found one, else 1."""
+    found = np.asarray(found, np.float64)
+    farther, nearer = found.max(axis=0), found.min(axis=0)
+    return np.where(nearer > 0, farther / np.where(nearer > 0, nearer, 1.0), 1.0)
+
+
 def fill_holes(found, steps, blend_ratio):
     """The holes' distances from march_parallax's found and steps (2, N): where both sides found one and the
     farther is less than blend_ratio times the nearer, the inverse distance interpolated by the steps (the
     side found in fewer steps weighs more); else the farther (0 where neither found one)."""
     found = np.asarray(found, np.float64)
     farther, nearer = found.max(axis=0), found.min(axis=0)
-    blend = (nearer > 0) & (farther / np.where(nearer > 0, nearer, 1.0) < blend_ratio)
+    blend = (nearer > 0) & (side_ratio(found) < blend_ratio)
     s = np.where(blend, steps, 1).astype(np.float64)
     w_pos = s[1] / (s[0] + s[1])
     inv = w_pos / np.where(blend, found[0], 1.0) + (1.0 - w_pos) / np.where(blend, found[1], 1.0)

@@ -187,7 +187,8 @@ def _depth_at_pixel(depth: wp.array2d(dtype=wp.float32), p: wp.vec2):
 def fill_hole(found_pos: float, k_pos: int, found_neg: float, k_neg: int, blend_ratio: float):
     """A hole's distance from the first distances found on the + and - side (0: none) at steps k_pos, k_neg:
     where both found one and the farther is less than blend_ratio times the nearer, the inverse distance
-    interpolated by the steps (the nearer side weighs more); else the farther. blend_ratio <= 1: the farther."""
+    interpolated by the steps (the side found in fewer steps weighs more); else the farther. blend_ratio <= 1:
+    the farther."""
     far = wp.max(found_pos, found_neg)
     near = wp.min(found_pos, found_neg)
     if near > 0.0 and far < blend_ratio * near:

@@ -11,7 +11,7 @@ DEVICE_PATTERN = re.compile(r"^(cpu|cuda(:\d+)?)$")
 # checks that they agree).
 COST_PRECISIONS = ("single", "half", "fixed16")
 DEFAULT_COST_PRECISION = "fixed16"
-SIZE_PATTERN = re.compile(r"^(\d+)x(\d+)$")
+SIZE_PATTERN = re.compile(r"^(\d+)[xX](\d+)$")
 
 
 def positive_int(text: str) -> int:
@@ -58,3 +58,11 @@ def device(text: str) -> str:
     if not DEVICE_PATTERN.match(text):
         raise argparse.ArgumentTypeError(f"expected cpu, cuda or cuda:N, got {text!r}")
     return text
+
+
+def size(text: str) -> tuple[int, int]:
+    """WIDTHxHEIGHT, at least 8x4."""
+    m = SIZE_PATTERN.match(text)
+    if not m or int(m.group(1)) < 8 or int(m.group(2)) < 4:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT (at least 8x4), e.g. 512x256, got {text!r}")
+    return int(m.group(1)), int(m.group(2))

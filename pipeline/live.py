@@ -18,7 +18,6 @@ import contextlib
 import json
 import logging
 import os
-import re
 import signal
 import sys
 import tempfile
@@ -29,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import Uw360Error
-from .argtypes import COST_PRECISIONS, DEFAULT_COST_PRECISION
-from .argtypes import positive_int as _positive_int, non_negative_int as _non_negative_int, positive_float as _positive_float, non_negative_float as _non_negative_float, device as _device
+from .argtypes import positive_int as _positive_int, non_negative_int as _non_negative_int, positive_float as _positive_float, non_negative_float as _non_negative_float, device as _device, size as _size_arg
+from .stitching.options import add_stitch_options, plan_cache, stitch_config
 
 log = logging.getLogger("uw360.live")
 
@@ -57,17 +56,9 @@ DEMO_FPS = 10.0
 
 _SAVED_FILES = {"png": "pano/*.png", "exr": "distance/*.exr with measured/*.png", "ply": "ply/*.ply"}
 SAVE_KINDS = tuple(_SAVED_FILES)
-_SIZE = re.compile(r"^(\d+)[xX](\d+)$")
 
 
 # ----------------------------------------------------------------------------------------- parsing
-
-
-def _size(text: str) -> tuple:
-    m = _SIZE.match(text)
-    if not m or int(m.group(1)) < 8 or int(m.group(2)) < 4:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT (at least 8x4), e.g. 512x256, got {text!r}")
-    return int(m.group(1)), int(m.group(2))
 
 
 
@@ -179,40 +170,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
                    help="stop after N sets were processed (default: run until the input ends or Ctrl-C)")
     g = p.add_argument_group("synthetic source")
-    g.add_argument("--size", type=_size, default=None, metavar="WxH",
+    g.add_argument("--size", type=_size_arg, default=None, metavar="WxH",
                    help=f"render the cameras at W x H (default: {SYNTHETIC_SCALE['cpu']:g} of the rig's size on the "
                         f"CPU, the rig's size on CUDA)")
     g.add_argument("--fps", type=_non_negative_float, default=SYNTHETIC_FPS, metavar="F",
                    help=f"frame rate of the synthetic cameras; 0 renders on demand so that every frame is "
                         f"stitched (default: {SYNTHETIC_FPS:g})")
     g = p.add_argument_group("stitching")
-    g.add_argument("--matching-size", type=_positive_int, default=None, metavar="N",
-                   help=f"reference grid N x N (default: {CUDA_STITCH['matching_size']} on CUDA, "
-                        f"{CPU_STITCH['matching_size']} on the CPU)")
-    g.add_argument("--candidates", type=_positive_int, default=None, metavar="N",
-                   help=f"distance candidates, uniform in inverse distance (default: {CUDA_STITCH['candidates']} on "
-                        f"CUDA, {CPU_STITCH['candidates']} on the CPU)")
-    g.add_argument("--pano-size", type=_size, default=None, metavar="WxH",
-                   help="panorama size (default: {}x{} on CUDA, {}x{} on the CPU)".format(*CUDA_STITCH["pano"],
-                                                                                        *CPU_STITCH["pano"]))
-    g.add_argument("--min-dist", type=_positive_float, default=0.55, metavar="M",
-                   help="nearest candidate in metres (default: 0.55)")
-    g.add_argument("--max-dist", type=_positive_float, default=100.0, metavar="M",
-                   help="farthest candidate in metres (default: 100)")
-    g.add_argument("--cost-precision", choices=COST_PRECISIONS, default=DEFAULT_COST_PRECISION,
-                   help="storage of the cost volume and its pyramid: float32, float16 or 16-bit fixed point "
-                        f"(default: {DEFAULT_COST_PRECISION})")
-    g.add_argument("--inpaint-blend-ratio", type=float, default=None, metavar="R",
-                   help="a hole whose parallax march finds distances on both sides, the farther less than R times "
-                        "the nearer, takes their interpolation; else the farther (1: the farther everywhere; "
-                        "default: 2)")
-    g.add_argument("--references", type=int, nargs="+", default=[0, 1], metavar="I",
-                   help="reference camera indices (default: 0 1, the uwa360 rig's two top cameras)")
-    g.add_argument("--plan-cache", default=None, metavar="DIR",
-                   help="folder of cached stitching plans, one per rig, masks and setting (default: "
-                        "~/.cache/uw360/plans, or $XDG_CACHE_HOME/uw360/plans); the plan takes seconds on a GPU, "
-                        "minutes on a CPU at full size")
-    g.add_argument("--no-plan-cache", action="store_true", help="always compute the plan, cache nothing")
+    add_stitch_options(g, {"on CUDA": CUDA_STITCH, "on the CPU": CPU_STITCH})
     g.add_argument("--cuda-graph", choices=("auto", "on", "off"), default="auto",
                    help="replay the per-frame kernels as a captured graph (default auto: on CUDA)")
     g = p.add_argument_group("synchronisation and streams")
@@ -331,21 +296,6 @@ def _prepare_folder(path: Path, overwrite: bool, option: str) -> None:
         raise Uw360Error(f"{path}: cannot create the folder: {exc.strerror or exc}") from None
 
 
-def stitch_config(device: str, base: dict, args=None):
-    """A StitchConfig from the defaults ``base`` (CUDA_STITCH, CPU_STITCH, ...) and the command's options."""
-    from .stitching import StitchConfig
-
-    get = (lambda name: getattr(args, name, None)) if args is not None else (lambda name: None)
-    pano = get("pano_size") or base["pano"]
-    blend = get("inpaint_blend_ratio")
-    return StitchConfig(
-        references=tuple(get("references") or (0, 1)), candidates=get("candidates") or base["candidates"],
-        min_dist=get("min_dist") or 0.55, max_dist=get("max_dist") or 100.0,
-        matching_size=get("matching_size") or base["matching_size"], pano_width=pano[0], pano_height=pano[1],
-        blend_nodes=base.get("blend_nodes", 16), cost_precision=get("cost_precision") or StitchConfig.cost_precision,
-        inpaint_blend_ratio=StitchConfig.inpaint_blend_ratio if blend is None else blend)
-
-
 def _rig_for_synthetic(rig, size, scale, workdir: Path):
     """The rig resampled to ``size`` (or by ``scale``), and its masks (written into workdir for the
     stitcher, which reads masks from files)."""
@@ -372,18 +322,6 @@ def _rig_for_synthetic(rig, size, scale, workdir: Path):
             cams.append(cam)
         small = dataclasses.replace(small, cameras=cams)
     return small, masks
-
-
-def _plan_cache(args):
-    """The plan cache folder of the options (None: no cache)."""
-    if getattr(args, "no_plan_cache", False):
-        return None
-    folder = getattr(args, "plan_cache", None)
-    if folder is None:
-        from .stitching.command import default_plan_cache
-
-        return default_plan_cache()
-    return Path(folder).expanduser()
 
 
 def _check_stitchable(rig) -> None:
@@ -483,12 +421,12 @@ def run(args) -> int:
         record = Path(args.record).expanduser() if args.record else None
         if record is not None:
             _prepare_folder(record, args.overwrite, "--record")
-        cfg = stitch_config(device, CUDA_STITCH if kind == "cuda" else CPU_STITCH, args)
+        cfg = stitch_config(CUDA_STITCH if kind == "cuda" else CPU_STITCH, args)
         log.info(f"rig {rig.name!r}: {len(rig.cameras)} cameras of {rig.cameras[0].width}x{rig.cameras[0].height}; "
                  f"building the stitching plan on {device} ({cfg.matching_size}x{cfg.matching_size} matching, "
                  f"{cfg.candidates} candidates, {cfg.pano_width}x{cfg.pano_height} panorama) ...")
         t0 = time.perf_counter()
-        stitcher = Stitcher(rig, cfg, device).build(cache_dir=_plan_cache(args))
+        stitcher = Stitcher(rig, cfg, device).build(cache_dir=plan_cache(args))
         wp.synchronize_device(device)
         log.info(f"plan ready in {time.perf_counter() - t0:.1f} s")
 
@@ -621,7 +559,7 @@ def demo_main(args) -> int:
         workdir = tempfile.TemporaryDirectory(prefix="uw360-demo-")
         rig, masks = _rig_for_synthetic(rig, None, scale, Path(workdir.name))
         _check_stitchable(rig)
-        cfg = stitch_config(device, DEMO_STITCH[kind])
+        cfg = stitch_config(DEMO_STITCH[kind])
         cam = rig.cameras[0]
         print(f"[1/3] building the stitching plan on {device}: {len(rig.cameras)} cameras of {cam.width}x{cam.height}, "
               f"{cfg.matching_size}x{cfg.matching_size} matching, {cfg.candidates} candidates, "

@@ -115,11 +115,11 @@ def _run(streams, stitcher, max_frames=None):
 
 def run(device: str, setting_name: str, frames: int | None = None, fps: float | None = None,
         repeats: int = 20, decode: bool = True):
-    from pipeline.live import stitch_config
     from pipeline.rig import load_rig
     from pipeline.runtime import StitchStage
     from pipeline.sources import ArrayStream, VideoStream
     from pipeline.stitching import Stitcher
+    from pipeline.stitching.options import stitch_config
     from pipeline.synth import resize_rig
 
     setting = SETTINGS[setting_name]
@@ -129,8 +129,8 @@ def run(device: str, setting_name: str, frames: int | None = None, fps: float | 
     if setting["scale"] != 1.0:
         rig, _ = resize_rig(rig, round(rig.cameras[0].width * setting["scale"]),
                             round(rig.cameras[0].height * setting["scale"]))
-    cfg = stitch_config(device, dict(matching_size=setting["matching"], candidates=setting["candidates"],
-                                     pano=setting["pano"], blend_nodes=setting["blend_nodes"]))
+    cfg = stitch_config(dict(matching_size=setting["matching"], candidates=setting["candidates"],
+                             pano=setting["pano"], blend_nodes=setting["blend_nodes"]))
     t0 = time.perf_counter()
     stitcher = Stitcher(rig, cfg, device).build()
     wp.synchronize_device(device)

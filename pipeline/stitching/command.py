@@ -10,24 +10,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import Uw360Error
+from ..argtypes import size
 from ..sinks import measured_annotation, measured_png
+from .options import add_stitch_options, plan_cache, stitch_config
 
-
-def _size(text: str):
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"expected WxH, e.g. 2048x1024, got {text!r}") from None
-    if w < 8 or h < 4:
-        raise ValueError(f"size {text} is too small")
-    return w, h
-
-
-def default_plan_cache() -> Path:
-    import os
-
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "uw360" / "plans"
+# The sizes of ``uw360 stitch``: the published setting whatever the device (recorded frames, full quality).
+STITCH_DEFAULTS = dict(matching_size=1024, candidates=32, pano=(2048, 1024))
 
 
 def add_parser(sub, fmt=None) -> None:
@@ -46,24 +34,12 @@ def add_parser(sub, fmt=None) -> None:
     p.add_argument("--input", required=True, type=Path, help="folder of frames")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--device", default=None, help="cpu or cuda:0 (default: cuda:0 when present, else cpu)")
-    p.add_argument("--candidates", type=int, default=32, help="distance candidates (uniform in inverse distance)")
-    p.add_argument("--min-dist", type=float, default=0.55, help="nearest candidate (m)")
-    p.add_argument("--max-dist", type=float, default=100.0, help="farthest candidate (m)")
-    p.add_argument("--matching-size", type=int, default=1024, help="reference grid size (N x N)")
-    p.add_argument("--pano-size", type=_size, default=(2048, 1024), help="panorama size WxH")
-    p.add_argument("--references", type=int, nargs="+", default=[0, 1], help="reference camera indices")
-    p.add_argument("--inpaint-blend-ratio", type=float, default=None, metavar="R",
-                   help="a hole whose parallax march finds distances on both sides, the farther less than R times "
-                        "the nearer, takes their interpolation; else the farther (1: the farther everywhere; default: 2)")
     p.add_argument("--mosaic", action="store_true", help="each frame is one 2x2 mosaic image of four cameras")
     p.add_argument("--ply", action="store_true", help="also write ply/<frame>.ply coloured point clouds")
     p.add_argument("--exr", action="store_true", help="write distance maps as OpenEXR instead of .npy")
     p.add_argument("--rerun", type=Path, default=None, help="write a Rerun recording (.rrd)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty output folder")
-    p.add_argument("--plan-cache", type=Path, default=default_plan_cache(),
-                   help="folder of cached stitching plans (one per rig, masks and setting); the plan takes "
-                        "seconds on a GPU but minutes on a CPU")
-    p.add_argument("--no-plan-cache", action="store_true", help="always compute the plan, cache nothing")
+    add_stitch_options(p.add_argument_group("stitching"), {"": STITCH_DEFAULTS})
 
     r = sub.add_parser(
         "remap", formatter_class=fmt, help="rectified views of each camera (equirect, perspective, cube map)",
@@ -73,7 +49,7 @@ def add_parser(sub, fmt=None) -> None:
     r.add_argument("--input", required=True, type=Path, help="folder of frames (camN/<frame>.<ext>)")
     r.add_argument("--out", required=True, type=Path, help="output folder")
     r.add_argument("--view", choices=("equirect", "perspective", "cubemap"), default="equirect", help="view type")
-    r.add_argument("--size", type=_size, default=(1024, 512), help="output size WxH (cube map: face size = H)")
+    r.add_argument("--size", type=size, default=(1024, 512), help="output size WxH (cube map: face size = H)")
     r.add_argument("--focal", type=float, default=None, help="perspective focal length in pixels (default: 90 deg wide)")
     r.add_argument("--distance", type=float, default=10.0, help="distance (m) at which view rays meet the scene")
     r.add_argument("--device", default=None, help="cpu or cuda:0")
@@ -101,21 +77,17 @@ def run_stitch(args) -> int:
 
     from ..cli import init_warp, load_rig_arg, resolve_device
     from . import frames as frames_mod
-    from .stitcher import StitchConfig, Stitcher
+    from .stitcher import Stitcher
 
     wp = init_warp()
     device = resolve_device(args.device, wp)
     rig = load_rig_arg(args.rig)
     frameset = frames_mod.discover(args.input, len(rig.cameras), args.mosaic)
     rig = _rig_with_masks(rig, frameset)
-    cfg = StitchConfig(references=tuple(args.references), candidates=args.candidates, min_dist=args.min_dist,
-                       max_dist=args.max_dist, matching_size=args.matching_size, pano_width=args.pano_size[0],
-                       pano_height=args.pano_size[1])
-    if args.inpaint_blend_ratio is not None:
-        cfg = dataclasses.replace(cfg, inpaint_blend_ratio=args.inpaint_blend_ratio)
+    cfg = stitch_config(STITCH_DEFAULTS, args)
     _prepare_out(args.out, args.overwrite)
     t0 = time.perf_counter()
-    stitcher = Stitcher(rig, cfg, device).build(cache_dir=None if args.no_plan_cache else args.plan_cache)
+    stitcher = Stitcher(rig, cfg, device).build(cache_dir=plan_cache(args))
     wp.synchronize_device(device)
     print(f"plan built in {time.perf_counter() - t0:.2f} s on {device}", file=sys.stderr)
     for sub in ("pano", "distance", "measured") + (("ply",) if args.ply else ()):

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import io
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -233,15 +234,53 @@ def test_usage_errors_and_help(capsys):
             assert option in text, (argv, option)
 
 
-def test_run_stitch_options_reach_the_config():
-    """uw360 run's stitching options build the StitchConfig: given values win, absent ones take the defaults."""
-    from pipeline.live import CPU_STITCH, stitch_config
+@pytest.mark.parametrize("command", ["run", "stitch"])
+def test_stitch_options_reach_the_config(command):
+    """uw360 run's and uw360 stitch's stitching options build the StitchConfig: given values win, absent
+    ones take the command's defaults (run: by device; stitch: the published setting)."""
+    from pipeline.live import CPU_STITCH
     from pipeline.stitching import StitchConfig
+    from pipeline.stitching.command import STITCH_DEFAULTS
+    from pipeline.stitching.options import plan_cache, stitch_config
 
-    args = cli.build_parser().parse_args(["run", "--rig", "uwa360", "--source", "synthetic", "--inpaint-blend-ratio", "1",
-                                          "--candidates", "12"])
-    cfg = stitch_config("cpu", CPU_STITCH, args)
-    assert (cfg.inpaint_blend_ratio, cfg.candidates) == (1.0, 12)
-    cfg = stitch_config("cpu", CPU_STITCH, cli.build_parser().parse_args(["run", "--rig", "uwa360", "--source", "synthetic"]))
-    assert cfg.inpaint_blend_ratio == StitchConfig.inpaint_blend_ratio
-    assert cfg.candidates == CPU_STITCH["candidates"]
+    base, argv = ((CPU_STITCH, ["run", "--rig", "uwa360", "--source", "synthetic"]) if command == "run" else
+                  (STITCH_DEFAULTS, ["stitch", "--rig", "uwa360", "--input", "in", "--out", "out"]))
+    parse = cli.build_parser().parse_args
+    given = ["--inpaint-blend-ratio", "1", "--candidates", "12", "--min-dist", "0.8", "--max-dist", "40",
+             "--matching-size", "64", "--pano-size", "96x48", "--cost-precision", "half", "--references", "1", "2",
+             "--plan-cache", "~/plans"]
+    args = parse(argv + given)
+    cfg = stitch_config(base, args)
+    assert (cfg.inpaint_blend_ratio, cfg.candidates, cfg.min_dist, cfg.max_dist, cfg.matching_size) == (1.0, 12, 0.8, 40.0, 64)
+    assert (cfg.pano_width, cfg.pano_height, cfg.cost_precision, cfg.references) == (96, 48, "half", (1, 2))
+    assert plan_cache(args) == Path("~/plans").expanduser()
+    assert plan_cache(parse(argv + ["--no-plan-cache"])) is None
+
+    cfg = stitch_config(base, parse(argv))
+    default = StitchConfig()
+    for name in ("inpaint_blend_ratio", "min_dist", "max_dist", "references", "cost_precision"):
+        assert getattr(cfg, name) == getattr(default, name), name
+    assert (cfg.candidates, cfg.matching_size, (cfg.pano_width, cfg.pano_height)) == (
+        base["candidates"], base["matching_size"], base["pano"])
+    assert cfg.blend_nodes == base.get("blend_nodes", default.blend_nodes)
+
+
+@pytest.mark.parametrize("bad", [["--candidates", "0"], ["--min-dist", "-1"], ["--max-dist", "nan"],
+                                 ["--pano-size", "2048"], ["--matching-size", "x"]])
+def test_stitch_options_refuse_bad_values(bad, capsys):
+    """Both commands refuse a bad stitching option while parsing, naming the option."""
+    for argv in (["run", "--rig", "uwa360", "--source", "synthetic"], ["stitch", "--rig", "uwa360", "--input", "i",
+                                                                       "--out", "o"]):
+        with pytest.raises(SystemExit):
+            cli.build_parser().parse_args(argv + bad)
+        assert bad[0] in capsys.readouterr().err
+
+
+def test_stitch_option_defaults_match_the_config():
+    """The defaults the options module names without importing Warp are StitchConfig's."""
+    from pipeline.stitching import StitchConfig
+    from pipeline.stitching import options
+
+    cfg = StitchConfig()
+    assert (options.DEFAULT_MIN_DIST_M, options.DEFAULT_MAX_DIST_M, options.DEFAULT_REFERENCES,
+            options.DEFAULT_INPAINT_BLEND_RATIO) == (cfg.min_dist, cfg.max_dist, cfg.references, cfg.inpaint_blend_ratio)

@@ -10,11 +10,11 @@ Public API:
 - the ``uw360 calibrate`` command: ``command.add_parser`` / ``command.run``
 """
 
-from .boards import Board, parse_board
-from .detect import Detection, detect_folder, detect_image
-from .extrinsics import RigCalibration, calibrate_rig
-from .housing import HousingCalibration, calibrate_housing
-from .intrinsics import CameraCalibration, calibrate_camera
+from ..lazy import lazy_exports
 
-__all__ = ["Board", "parse_board", "Detection", "detect_folder", "detect_image", "CameraCalibration",
-           "calibrate_camera", "RigCalibration", "calibrate_rig", "HousingCalibration", "calibrate_housing"]
+_EXPORTS = {"Board": "boards", "parse_board": "boards", "Detection": "detect", "detect_folder": "detect",
+            "detect_image": "detect", "CameraCalibration": "intrinsics", "calibrate_camera": "intrinsics",
+            "RigCalibration": "extrinsics", "calibrate_rig": "extrinsics", "HousingCalibration": "housing",
+            "calibrate_housing": "housing"}
+__all__ = list(_EXPORTS)
+__getattr__ = lazy_exports(__name__, _EXPORTS)

@@ -18,8 +18,11 @@ pcv comparison), ``oracles`` (pycolmap, for comparisons), ``progress``, ``comman
 """
 
 from .errors import DegenerateConfigurationError, InsufficientMatchesError, ReconstructionError, ReconstructionWarning
-from .robust import RelativePose, relative_pose
-from .triangulation import triangulate
+from ..lazy import lazy_exports
+
+# The solvers need SciPy: imported on first use, so that building the command line does not.
+__getattr__ = lazy_exports(__name__, {"RelativePose": "robust", "relative_pose": "robust",
+                                      "triangulate": "triangulation"})
 
 __all__ = [
     "DegenerateConfigurationError",

@@ -5,13 +5,7 @@ grids, camera selection, sweep grids, blend weights, all resident on the device)
 stacked uint8 frame array runs the fixed per-frame kernel sequence and returns device arrays.
 """
 
+from ..lazy import lazy_exports
+
 __all__ = ["StitchConfig", "StitchOutput", "Stitcher"]
-
-
-def __getattr__(name):
-    # Imported on first use, so that the commands' option parsing (stitching.options) imports no Warp.
-    if name in __all__:
-        from . import stitcher
-
-        return getattr(stitcher, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_exports(__name__, dict.fromkeys(__all__, "stitcher"))

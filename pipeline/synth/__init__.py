@@ -6,8 +6,10 @@ any housing) with the kernels of ``uwkernels.render``, and writes per-pixel dist
 3-D points, masks, poses, board corners and an equirectangular ground-truth panorama.
 """
 
-from .render import SceneRenderer, SynthSettings, panorama_centre, resize_rig, synthesize
-from .scenes import SCENES, Scene, make_scene
+from ..lazy import lazy_exports
 
-__all__ = ["SCENES", "Scene", "SceneRenderer", "SynthSettings", "make_scene", "panorama_centre", "resize_rig",
-           "synthesize"]
+_EXPORTS = {"SceneRenderer": "render", "SynthSettings": "render", "panorama_centre": "render",
+            "resize_rig": "render", "synthesize": "render", "SCENES": "scenes", "Scene": "scenes",
+            "make_scene": "scenes"}
+__all__ = sorted(_EXPORTS)
+__getattr__ = lazy_exports(__name__, _EXPORTS)

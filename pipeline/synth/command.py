@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FormatError, Uw360Error
-from . import render, scenes
+from . import render
+from .catalogue import DEFAULT_BEAM_ANGLE_DEG, SCENES
 from ..argtypes import positive_int as _positive_int, device as _device
 
 _SIZE = re.compile(r"^(\d+)[xX](\d+)$")
@@ -62,11 +63,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "  gt/corners.json             board scene: inner corners in the world and in every image\n"
             "  gt/scene.json, manifest.json  scene facts (dimensions, beam angle) and what was rendered\n"
             "Scenes:\n"
-            + "".join(f"  {k:7s} {v}\n" for k, v in scenes.SCENES.items())
+            + "".join(f"  {k:7s} {v}\n" for k, v in SCENES.items())
             + "Frames follow the scene's path (tank, pcv) or random board views (board), or --poses.\n"
             "Conventions: metres; world y down; camera x right, y down, z forward; pixel centres at integers."),
     )
-    p.add_argument("--scene", required=True, choices=tuple(scenes.SCENES), help="the scene to render")
+    p.add_argument("--scene", required=True, choices=tuple(SCENES), help="the scene to render")
     p.add_argument("--rig", default="uwa360", metavar="uwa360|fukushima|FILE",
                    help="a preset or a calibration file (native uw360 JSON, Basalt JSON, Kalibr YAML, OpenCV TSCM "
                         "YAML) (default: uwa360)")
@@ -97,8 +98,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="share of ambient light in [0, 1]; the rest is a fixed light from above (1 = bare texture; "
                         f"default: {render.DEFAULT_AMBIENT})")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and of random board poses (default: 0)")
-    p.add_argument("--beam-angle", type=float, default=scenes.DEFAULT_BEAM_ANGLE_DEG, metavar="DEG",
-                   help=f"pcv scene: angle between the two beams in degrees (default: {scenes.DEFAULT_BEAM_ANGLE_DEG:g})")
+    p.add_argument("--beam-angle", type=float, default=DEFAULT_BEAM_ANGLE_DEG, metavar="DEG",
+                   help=f"pcv scene: angle between the two beams in degrees (default: {DEFAULT_BEAM_ANGLE_DEG:g})")
     p.add_argument("--board", type=_grid, default=(9, 6), metavar="COLSxROWS",
                    help="board scene: inner corners of the chessboard (default: 9x6)")
     p.add_argument("--board-square", type=float, default=0.05, metavar="M",
@@ -160,6 +161,7 @@ def load_poses(path) -> list[np.ndarray]:
 def run(args) -> int:
     """Run ``uw360 synth`` with parsed ``args``; returns the exit code (errors raise Uw360Error)."""
     from ..cli import init_warp, load_rig_arg, resolve_device
+    from . import scenes
 
     if not 0.0 <= args.ambient <= 1.0:
         raise Uw360Error(f"--ambient must be in [0, 1], got {args.ambient}")

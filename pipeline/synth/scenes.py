@@ -42,12 +42,8 @@ from uwkernels.render import (M_AXIS_X, M_AXIS_Y, M_BACK, M_BASE, M_COLS, M_CONT
                               MAT_SLOTS, MAT_SOLID)
 
 from ..errors import Uw360Error
+from .catalogue import DEFAULT_BEAM_ANGLE_DEG, SCENES  # noqa: F401  (SCENES: part of this module's interface)
 
-SCENES = {
-    "tank": "a 10 x 5 x 16 m textured tank with objects 0.5 to 10 m away (the UWA360CAM setting)",
-    "pcv": "a flooded containment: pipes, a wall and two beams meeting at a known angle (Fukushima style)",
-    "board": "a chessboard target with exact corner ground truth, at random or given poses",
-}
 
 # Colours of the chessboard (linear RGB): high contrast with a light margin, grey on the back.
 BOARD_LIGHT = (0.92, 0.92, 0.92)
@@ -478,7 +474,6 @@ PCV_BEAM_VERTEX = (-0.4, 0.3, 2.0)
 PCV_BEAM_SECTION_M = 0.12
 PCV_BEAM_A_LENGTH_M = 0.9
 PCV_BEAM_B_LENGTH_M = 0.8
-DEFAULT_BEAM_ANGLE_DEG = 90.0
 PCV_PATH_LENGTH_M = 0.3
 PCV_PATH_YAW_DEG = 3.0
 

@@ -284,3 +284,15 @@ def test_stitch_option_defaults_match_the_config():
     cfg = StitchConfig()
     assert (options.DEFAULT_MIN_DIST_M, options.DEFAULT_MAX_DIST_M, options.DEFAULT_REFERENCES,
             options.DEFAULT_INPAINT_BLEND_RATIO) == (cfg.min_dist, cfg.max_dist, cfg.references, cfg.inpaint_blend_ratio)
+
+
+def test_command_line_builds_without_warp_or_scipy():
+    """`uw360 --help` and option errors answer at once: building the parser imports neither Warp nor SciPy
+    (the packages export their heavy parts on first use)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from pipeline import cli; cli.build_parser(); "
+            "print(sorted(m for m in ('warp', 'scipy', 'uwkernels') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -3,6 +3,11 @@
 ``winner_takes_all`` reads an aggregated cost volume; ``upsample_winner_takes_all`` is the same selection
 fused with the pyramid's last (full-resolution) guided upsampling, so that the aggregated full-resolution
 volume is never written and read back (``aggregate_and_select`` launches the pair).
+
+A cell whose raw (unaggregated) cost is INVALID_COST at every candidate was seen by no camera: its distance
+is 0 (unknown, for the inpainting), whatever the aggregation mixed into it from seen neighbours. The
+aggregated cost alone cannot tell: near seen cells it falls below INVALID_COST by an amount that depends on
+the guide and on rounding, so that the same cell came out unknown on one device and measured on another.
 """
 
 from typing import Any
@@ -25,11 +30,20 @@ def parabola_offset(c_minus: float, c0: float, c_plus: float):
 
 
 @wp.func
-def winner_distance(best: int, cbest: float, c_minus: float, c_plus: float, n: int, inv_near: float, inv_far: float):
-    """Distance of the winning candidate refined by the parabola through its neighbours; 0 when even the
-    winner is an invalid candidate. Candidates are uniform in inverse distance, so the sub-candidate
-    offset is linear there: 1/d = inv_near + (i* + delta) / (N - 1) * (inv_far - inv_near)."""
-    if cbest >= INVALID_COST * 0.999:
+def seen_at(raw: wp.array3d(dtype=Any), i: int, y: int, x: int):
+    """Whether a camera saw candidate i of cell (y, x): its raw cost is not INVALID_COST (which every storage
+    holds exactly)."""
+    return load_cost(raw, i, y, x) != INVALID_COST
+
+
+@wp.func
+def winner_distance(seen: bool, best: int, cbest: float, c_minus: float, c_plus: float, n: int, inv_near: float,
+                    inv_far: float):
+    """Distance of the winning candidate refined by the parabola through its neighbours; 0 when no camera
+    saw the cell (``seen`` false) or even the winner costs INVALID_COST or more. Candidates are uniform in
+    inverse distance, so the sub-candidate offset is linear there:
+    1/d = inv_near + (i* + delta) / (N - 1) * (inv_far - inv_near)."""
+    if not seen or cbest >= INVALID_COST * 0.999:
         return 0.0
     delta = float(0.0)
     if best > 0 and best < n - 1:
@@ -39,10 +53,11 @@ def winner_distance(best: int, cbest: float, c_minus: float, c_plus: float, n: i
 
 
 @wp.kernel(enable_backward=False)
-def winner_takes_all(cost: wp.array3d(dtype=Any), selected: wp.array2d(dtype=wp.int32),
+def winner_takes_all(cost: wp.array3d(dtype=Any), raw: wp.array3d(dtype=Any), selected: wp.array2d(dtype=wp.int32),
                      valid: wp.array2d(dtype=wp.uint8), inv_near: float, inv_far: float,
                      distance: wp.array2d(dtype=wp.float32)):
-    """Distance along the cell's water ray (metres), 0 where no camera could match the cell."""
+    """Distance along the cell's water ray (metres) from the aggregated ``cost``, 0 where no camera could
+    match the cell (``raw``: the cost before aggregation, which tells; ``cost`` itself without a pyramid)."""
     y, x = wp.tid()
     n = cost.shape[0]
     if selected[y, x] < 0 or valid[y, x] == wp.uint8(0):
@@ -50,17 +65,20 @@ def winner_takes_all(cost: wp.array3d(dtype=Any), selected: wp.array2d(dtype=wp.
         return
     best = int(0)
     cbest = load_cost(cost, 0, y, x)
+    seen = seen_at(raw, 0, y, x)
     for i in range(1, n):
         c = load_cost(cost, i, y, x)
         if c < cbest:
             cbest = c
             best = i
+        if not seen:
+            seen = seen_at(raw, i, y, x)
     c_minus = float(0.0)
     c_plus = float(0.0)
     if best > 0 and best < n - 1:
         c_minus = load_cost(cost, best - 1, y, x)
         c_plus = load_cost(cost, best + 1, y, x)
-    distance[y, x] = winner_distance(best, cbest, c_minus, c_plus, n, inv_near, inv_far)
+    distance[y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
 
 
 @wp.kernel(enable_backward=False)
@@ -71,7 +89,8 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2
                               distance: wp.array2d(dtype=wp.float32)):
     """The last guided upsampling (``aggregate.upsample_mix``) and the winner-takes-all in one pass: each
     candidate's aggregated cost is formed in registers and only the winner and its two neighbours are
-    kept, with the same result as the two kernels in sequence. row0: the first row of the launch."""
+    kept, with the same result as the two kernels in sequence (``fine`` is the raw cost, which tells whether a
+    camera saw the cell). row0: the first row of the launch."""
     y, x = wp.tid()
     y = y + row0
     n = fine.shape[0]
@@ -85,8 +104,11 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2
     c_plus = float(0.0)
     prev = float(0.0)
     want_plus = bool(False)
+    seen = bool(False)
     for i in range(n):
         v = mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up)
+        if not seen:
+            seen = seen_at(fine, i, y, x)
         if want_plus:
             c_plus = v
             want_plus = False
@@ -96,7 +118,7 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2
             c_minus = prev
             want_plus = True
         prev = v
-    distance[y, x] = winner_distance(best, cbest, c_minus, c_plus, n, inv_near, inv_far)
+    distance[y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
 
 
 def aggregate_and_select(pyramid: Pyramid, cost: wp.array, guide: wp.array, selected: wp.array, valid: wp.array,
@@ -106,7 +128,7 @@ def aggregate_and_select(pyramid: Pyramid, cost: wp.array, guide: wp.array, sele
     dev = pyramid.device
     if pyramid.levels == 1:
         wp.launch(winner_takes_all, dim=distance.shape, device=dev,
-                  inputs=[cost, selected, valid, inv_near, inv_far], outputs=[distance])
+                  inputs=[cost, cost, selected, valid, inv_near, inv_far], outputs=[distance])
         return
     upper = pyramid.run_to_level1(cost, guide)
     launch_rows(upsample_winner_takes_all, distance.shape,

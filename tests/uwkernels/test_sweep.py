@@ -177,7 +177,7 @@ def test_parabola_fit_and_winner_takes_all(device, rng):
     valid[1, 1] = 0
     out = wp.zeros((h, w), dtype=wp.float32, device=device)
     wp.launch(depth.winner_takes_all, dim=(h, w), device=device,
-              inputs=[wp.array(cost.astype(np.float32), device=device), wp.array(selected, device=device),
+              inputs=[raw := wp.array(cost.astype(np.float32), device=device), raw, wp.array(selected, device=device),
                       wp.array(valid, device=device), inv_near, inv_far], outputs=[out])
     d = out.numpy()
     best = np.argmin(cost, axis=0)
@@ -266,6 +266,10 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, p
     vertex = rng.uniform(0.5, n - 1.5, size=(m, m))
     cost = 2.0 * (np.arange(n)[:, None, None] - vertex[None]) ** 2 + rng.uniform(0, 6, size=(n, m, m))
     cost[:, :3, :3] = float(sweep.INVALID_COST)  # cells no camera matched
+    # unseen cells among seen ones of the same colour, into which the aggregation mixes their costs
+    unseen = (slice(10, 13), slice(m - 8, m - 5))
+    cost[(slice(None),) + unseen] = float(sweep.INVALID_COST)
+    cost[: n // 2, 20, m - 3] = float(sweep.INVALID_COST)  # seen at the far candidates only
     selected = np.zeros((m, m), dtype=np.int32)
     selected[5, 5] = -1
     valid = np.ones((m, m), dtype=np.uint8)
@@ -285,9 +289,11 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, p
     volume = pyr.run(c, g)
     assert volume.dtype == dtype
     two = wp.zeros((m, m), dtype=wp.float32, device=device)
-    wp.launch(depth.winner_takes_all, dim=(m, m), device=device, inputs=[volume, sel, val, inv_near, inv_far], outputs=[two])
+    wp.launch(depth.winner_takes_all, dim=(m, m), device=device, inputs=[volume, c, sel, val, inv_near, inv_far], outputs=[two])
     f, t = fused.numpy(), two.numpy()
-    assert f[5, 5] == 0 and f[6, 7] == 0 and (f[:3, :3] == 0).all()
+    assert coststore.decode(volume.numpy())[(slice(None),) + unseen].min() < 0.99 * float(sweep.INVALID_COST)
+    assert f[5, 5] == 0 and f[6, 7] == 0 and (f[:3, :3] == 0).all() and (f[unseen] == 0).all()
+    assert f[20, m - 3] > 0
     assert (f > 0).mean() > 0.9
     if dtype == wp.float32:
         np.testing.assert_allclose(f, t, rtol=1e-5)

@@ -182,7 +182,64 @@ def make_from_water(shape: str, to_water):
         err = wp.length(wp.normalize(X - o) - w)
         return d, ok and ahead > zero and err < tol_accept
 
-    return from_water
+    if shape != flat.NAME:
+        return from_water
+
+    @wp.func
+    def _slab_tan(k: Any, u: Any):
+        # tan of the angle in a layer whose sine is k times the air ray's, u = tan of the air angle:
+        # k u / sqrt(1 + (1 - k^2) u^2), and its derivative in u.
+        q = type(u)(1.0) + (type(u)(1.0) - k * k) * u * u
+        s = wp.sqrt(q)
+        return k * u / s, k / (q * s)
+
+    @wp.func
+    def from_water_flat(h: Any, X: Any):
+        """Flat port: the ray stays in the plane of the port normal and X, so the air direction is one
+        unknown, u = tan of its angle to the normal, with a lateral reach a u + T tan_g(u) + b tan_w(u)
+        that is increasing and concave in u: Newton from the straight line's u (a lower bound) climbs to
+        the root without overshooting, and stays well conditioned up to grazing incidence, where the
+        generic two-dimensional solve above does not converge. Ports whose outer media are less dense
+        than air (no such housing is built today) keep the generic solve."""
+        zero = type(X[0])(0.0)
+        one = type(X[0])(1.0)
+        kg = h[H_N_AIR] / h[H_N_HOUSING]
+        kw = h[H_N_AIR] / h[H_N_WATER]
+        if kg > one or kw > one:
+            return from_water(h, X)
+        tol = type(X[0])(1.0e-7)
+        if is_float64(X[0]):
+            tol = type(X[0])(1.0e-15)
+        R = _rotation(h)
+        o_h = wp.vector(h[H_T], h[H_T + 1], h[H_T + 2])
+        rel = R * X  # x_h - o_h
+        a = h[H_SIZE] - o_h[2]  # camera to the inner surface along the normal
+        t = h[H_THICKNESS]
+        b = rel[2] - a - t  # outer surface to X
+        if not (a > zero and b > zero and wp.length(X) > zero):
+            return wp.vector(zero, zero, one), False
+        rho = wp.sqrt(rel[0] * rel[0] + rel[1] * rel[1])
+        u = rho / rel[2]
+        for _ in range(NEWTON_ITERATIONS):
+            tg, dtg = _slab_tan(kg, u)
+            tw, dtw = _slab_tan(kw, u)
+            du = -(a * u + t * tg + b * tw - rho) / (a + t * dtg + b * dtw)
+            u = u + du
+            if wp.abs(du) <= tol * u:
+                break
+        d_h = wp.vector(zero, zero, one)
+        if rho > zero:
+            d_h = wp.normalize(wp.vector(u * rel[0] / rho, u * rel[1] / rho, one))
+        d = wp.transpose(R) * d_h
+        o, w, ok = to_water(h, d)
+        ahead = wp.dot(X - o, w)
+        err = wp.length(wp.normalize(X - o) - w)
+        tol_accept = type(X[0])(3.0e-5)
+        if is_float64(X[0]):
+            tol_accept = type(X[0])(1.0e-12)
+        return d, ok and ahead > zero and err < tol_accept
+
+    return from_water_flat
 
 
 TO_WATER = {name: make_to_water(name) for name in (NONE, *SHAPES)}

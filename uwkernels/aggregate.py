@@ -23,6 +23,9 @@ from .coststore import load_cost, store_cost
 
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
 SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
+# On CUDA, levels of fewer cells than this run one thread per cell and slice (``*_slices`` kernels); a level
+# of 512 x 512 cells fills an H100 or H200 with one thread per cell already.
+SLICE_PARALLEL_CELLS = 1 << 18
 
 
 @wp.func
@@ -63,19 +66,11 @@ def downsample_guide(fine: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float, coa
     coarse[y, x] = acc / tau
 
 
-@wp.kernel(enable_backward=False)
-def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
-                    row0: int, coarse: wp.array3d(dtype=Any)):
-    """eq. 19 on every cost slice: (N, h, w) -> (N, ceil(h/2), ceil(w/2)). One thread per coarse cell
-    computes the nine weights once and applies them to all N slices. Cost arrays in any ``coststore``
-    storage (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``)."""
-    y, x = wp.tid()
-    y = y + row0
-    n = fine.shape[0]
-    hf = fine.shape[1]
-    wf = fine.shape[2]
-    cy = wp.min(2 * y, hf - 1)
-    cx = wp.min(2 * x, wf - 1)
+@wp.func
+def _down_weights(guide: wp.array2d(dtype=wp.vec3), cy: int, cx: int, inv_two_sigma2: float):
+    """eq. 19's nine weights around fine cell (cy, cx) (0 outside the grid) and 1 / their sum."""
+    hf = guide.shape[0]
+    wf = guide.shape[1]
     centre = guide[cy, cx]
     wgt = wp.vector(dtype=wp.float32, length=9)
     tau = float(0.0)
@@ -86,13 +81,45 @@ def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3
             wv = _spatial(n9 % 3 - 1, n9 / 3 - 1) * _colour_weight(centre, guide[yy, xx], inv_two_sigma2)
             wgt[n9] = wv
             tau = tau + wv
-    inv_tau = 1.0 / tau
-    for i in range(n):
-        acc = float(0.0)
-        for n9 in range(9):
-            if wgt[n9] > 0.0:
-                acc = acc + wgt[n9] * load_cost(fine, i, cy + n9 / 3 - 1, cx + n9 % 3 - 1)
-        store_cost(coarse, i, y, x, acc * inv_tau)
+    return wgt, 1.0 / tau
+
+
+@wp.func
+def _down_slice(fine: wp.array3d(dtype=Any), i: int, cy: int, cx: int, wgt: wp.types.vector(length=9, dtype=wp.float32),
+                inv_tau: float):
+    acc = float(0.0)
+    for n9 in range(9):
+        if wgt[n9] > 0.0:
+            acc = acc + wgt[n9] * load_cost(fine, i, cy + n9 / 3 - 1, cx + n9 % 3 - 1)
+    return acc * inv_tau
+
+
+@wp.kernel(enable_backward=False)
+def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
+                    row0: int, coarse: wp.array3d(dtype=Any)):
+    """eq. 19 on every cost slice: (N, h, w) -> (N, ceil(h/2), ceil(w/2)). One thread per coarse cell
+    computes the nine weights once and applies them to all N slices. Cost arrays in any ``coststore``
+    storage (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``)."""
+    y, x = wp.tid()
+    y = y + row0
+    cy = wp.min(2 * y, fine.shape[1] - 1)
+    cx = wp.min(2 * x, fine.shape[2] - 1)
+    wgt, inv_tau = _down_weights(guide, cy, cx, inv_two_sigma2)
+    for i in range(fine.shape[0]):
+        store_cost(coarse, i, y, x, _down_slice(fine, i, cy, cx, wgt, inv_tau))
+
+
+@wp.kernel(enable_backward=False)
+def downsample_cost_slices(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
+                           coarse: wp.array3d(dtype=Any)):
+    """``downsample_cost`` with one thread per coarse cell and slice, for the small levels: there one thread
+    per cell leaves the device mostly idle and each thread waits on N loads in turn; the nine weights are
+    computed once per slice instead (the same functions: the same values)."""
+    i, y, x = wp.tid()
+    cy = wp.min(2 * y, fine.shape[1] - 1)
+    cx = wp.min(2 * x, fine.shape[2] - 1)
+    wgt, inv_tau = _down_weights(guide, cy, cx, inv_two_sigma2)
+    store_cost(coarse, i, y, x, _down_slice(fine, i, cy, cx, wgt, inv_tau))
 
 
 @wp.func
@@ -158,6 +185,17 @@ def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.ve
         store_cost(out, i, y, x, mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up))
 
 
+@wp.kernel(enable_backward=False)
+def upsample_mix_slices(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.vec3),
+                        coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3),
+                        inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=Any)):
+    """``upsample_mix`` with one thread per fine cell and slice, for the small levels (see
+    ``downsample_cost_slices``)."""
+    i, y, x = wp.tid()
+    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
+    store_cost(out, i, y, x, mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up))
+
+
 class Pyramid:
     """Preallocated levels for an (N, M, M) cost volume; ``run`` launches the fixed kernel sequence.
 
@@ -166,13 +204,18 @@ class Pyramid:
     ``run_to_level1`` stops before the last (full-resolution) upsampling, for callers that fuse it with
     what consumes the volume (``uwkernels.depth.aggregate_and_select``: no full-resolution aggregated
     volume is ever written). ``dtype`` is the storage of the coarse levels (a ``coststore`` dtype);
-    ``row_bands`` CPU threads run the cost kernels (``bands.launch_rows``; one launch on CUDA).
+    ``row_bands`` CPU threads run the cost kernels (``bands.launch_rows``; one launch on CUDA). Levels of
+    fewer than ``slice_cells`` cells launch one thread per cell and slice (default: SLICE_PARALLEL_CELLS on
+    CUDA, none on the CPU, whose one thread per band gains nothing from it); the volumes are the same.
     """
 
     def __init__(self, n: int, height: int, width: int, device, sigma_i: float = SIGMA_I, sigma_s: float = SIGMA_S,
-                 min_size: int = 4, dtype=wp.float32, row_bands: int = 1):
+                 min_size: int = 4, dtype=wp.float32, row_bands: int = 1, slice_cells: int | None = None):
         self.device = device
         self.row_bands = row_bands
+        if slice_cells is None:
+            slice_cells = SLICE_PARALLEL_CELLS if wp.get_device(device).is_cuda else 0
+        self.slice_cells = int(slice_cells)
         self.inv_i = 1.0 / (2.0 * sigma_i * sigma_i)
         self.inv_s = 1.0 / (2.0 * sigma_s * sigma_s)
         self.shapes = [(height, width)]
@@ -197,15 +240,26 @@ class Pyramid:
         for l in range(1, len(self.shapes)):
             wp.launch(downsample_guide, dim=self.shapes[l], inputs=[self.guides[l - 1], self.inv_i],
                       outputs=[self.guides[l]], device=self.device)
-            launch_rows(downsample_cost, self.shapes[l], [self.costs[l - 1], self.guides[l - 1], self.inv_i],
-                        [self.costs[l]], self.device, self.row_bands)
+            inputs = [self.costs[l - 1], self.guides[l - 1], self.inv_i]
+            if self._per_slice(l):
+                wp.launch(downsample_cost_slices, dim=(self.n, *self.shapes[l]), inputs=inputs,
+                          outputs=[self.costs[l]], device=self.device)
+            else:
+                launch_rows(downsample_cost, self.shapes[l], inputs, [self.costs[l]], self.device, self.row_bands)
         upper = self.costs[-1]
         for l in range(len(self.shapes) - 2, 0, -1):
-            launch_rows(upsample_mix, self.shapes[l],
-                        [self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s],
-                        [self.mixed[l]], self.device, self.row_bands)
+            inputs = [self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s]
+            if self._per_slice(l):
+                wp.launch(upsample_mix_slices, dim=(self.n, *self.shapes[l]), inputs=inputs, outputs=[self.mixed[l]],
+                          device=self.device)
+            else:
+                launch_rows(upsample_mix, self.shapes[l], inputs, [self.mixed[l]], self.device, self.row_bands)
             upper = self.mixed[l]
         return upper
+
+    def _per_slice(self, level: int) -> bool:
+        h, w = self.shapes[level]
+        return h * w < self.slice_cells
 
     def run(self, cost: wp.array, guide: wp.array) -> wp.array:
         if len(self.shapes) == 1:

@@ -301,3 +301,26 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, p
         # The two-pass path rounds the aggregated volume to 16 bits before selecting; the fused path
         # selects in single precision: equal except where two candidates are within rounding.
         assert np.mean(np.abs(f - t) <= 1e-3 * t + 1e-6) > 0.97
+
+
+@pytest.mark.parametrize("precision", ["single", "fixed16"])
+def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, precision):
+    """Levels run one thread per cell and slice (the small levels on CUDA) give the volumes of one thread
+    per cell: the same weights, the same sums."""
+    dtype = coststore.dtype_of(precision)
+    n, m = 5, 37  # odd sizes: the clamped last row and column
+    guide = wp.array(rng.uniform(0, 255, size=(m, m, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+    cost = wp.array(coststore.encode(rng.uniform(0, 120, size=(n, m, m)), precision), dtype=dtype, device=device)
+    per_cell = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=0)
+    per_slice = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=m * m)  # every level below 0
+    mixed = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=100)  # the small levels only
+    assert per_slice._per_slice(1) and not mixed._per_slice(1) and mixed._per_slice(mixed.levels - 1)
+    ref = per_cell.run(cost, guide).numpy()
+    for pyr in (per_slice, mixed):
+        out = pyr.run(cost, guide).numpy()
+        if device == "cpu":
+            np.testing.assert_array_equal(out, ref)
+        else:  # another kernel: the compiler may contract the sums differently
+            np.testing.assert_allclose(coststore.decode(out), coststore.decode(ref), rtol=1e-5, atol=1.5 / 256)
+        for l in range(1, pyr.levels):
+            np.testing.assert_array_equal(pyr.guides[l].numpy(), per_cell.guides[l].numpy())

@@ -1,0 +1,85 @@
+"""The cost pyramid with the winner-takes-all alone (``uwkernels.depth.aggregate_and_select``), at each
+threshold below which a level runs one thread per cell and slice (``aggregate.Pyramid(slice_cells=...)``).
+
+Random costs and guide at the published matching size; on CUDA the sequence is captured once as a graph
+and the replays are timed (as the stitcher runs it), so that launch overhead does not hide what the small
+levels cost. Every threshold must give the distances of the per-cell kernels (checked, reported).
+Run: python -m profiling.bench_pyramid --device cuda:0 [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+import warp as wp
+
+THRESHOLDS = (0, 1 << 12, 1 << 14, 1 << 16, 1 << 18, 1 << 20)
+
+
+def run(device: str, matching: int, candidates: int, precision: str, repeats: int, thresholds=THRESHOLDS):
+    from profiling.harness import StageTimer
+    from uwkernels import aggregate, coststore, depth
+
+    rng = np.random.default_rng(0)
+    dtype = coststore.dtype_of(precision)
+    m, n = matching, candidates
+    # a smooth guide with edges, costs with a minimum per cell: the selection has work to do
+    yy, xx = np.mgrid[0:m, 0:m] / m
+    guide = np.stack([255 * (xx > 0.5), 128 + 100 * np.sin(9 * yy), 60 + 50 * np.cos(7 * xx)], -1)
+    guide = (guide + rng.normal(0, 4, guide.shape)).astype(np.float32)
+    vertex = rng.uniform(0, n - 1, size=(m, m))
+    cost = np.minimum(2.0 * (np.arange(n)[:, None, None] - vertex[None]) ** 2 + rng.uniform(0, 8, (n, m, m)), 99.0)
+    c = wp.array(coststore.encode(cost, precision), dtype=dtype, device=device)
+    g = wp.array(guide, dtype=wp.vec3, device=device)
+    sel = wp.zeros((m, m), dtype=wp.int32, device=device)
+    val = wp.ones((m, m), dtype=wp.uint8, device=device)
+    timer = StageTimer(device, warmup=3, repeats=repeats)
+    is_cuda = wp.get_device(device).is_cuda
+    ref = None
+    for cells in thresholds:
+        pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=cells)
+        out = wp.zeros((m, m), dtype=wp.float32, device=device)
+
+        def step(pyr=pyr, out=out):
+            depth.aggregate_and_select(pyr, c, g, sel, val, 1 / 0.55, 1 / 100.0, out)
+
+        step()  # compiles
+        fn = step
+        if is_cuda:
+            with wp.ScopedCapture(device=device) as capture:
+                step()
+            graph = capture.graph
+            fn = lambda graph=graph: wp.capture_launch(graph)  # noqa: E731
+        per_slice = sum(pyr._per_slice(l) for l in range(1, pyr.levels))
+        record = timer.time(f"slice_cells={cells} ({per_slice} of {pyr.levels - 1} levels)", fn)
+        d = out.numpy()
+        if ref is None:
+            ref = d
+        record["max_distance_difference_m"] = float(np.abs(d - ref).max())
+    return timer
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cuda:0" if wp.get_cuda_device_count() else "cpu")
+    p.add_argument("--matching", type=int, default=None, help="grid size (default 1024 CUDA, 128 CPU)")
+    p.add_argument("--candidates", type=int, default=32)
+    p.add_argument("--precision", default="fixed16")
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    wp.init()
+    matching = a.matching or (1024 if wp.get_device(a.device).is_cuda else 128)
+    timer = run(a.device, matching, a.candidates, a.precision, a.repeats)
+    print(timer.table())
+    for s in timer.results():
+        print(f"{s['stage']}: max distance difference {s['max_distance_difference_m']:.3g} m")
+    if a.json:
+        timer.to_json(a.json, setting={"matching": matching, "candidates": a.candidates, "precision": a.precision})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -370,6 +370,19 @@ class StitchResult:
 
 
 UPLOADS = ("auto", "pinned", "direct")
+_COPY_POOL = None
+_COPY_POOL_LOCK = threading.Lock()
+
+
+def _copy_pool():
+    """Threads for the host copies of a set's images (shared by every stage; idle threads cost nothing)."""
+    global _COPY_POOL
+    with _COPY_POOL_LOCK:
+        if _COPY_POOL is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            _COPY_POOL = ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1), thread_name_prefix="uw360-copy")
+        return _COPY_POOL
 _UPLOAD_TRIALS = 3  # uploads timed per method when the stage chooses
 
 
@@ -451,21 +464,32 @@ class StitchStage:
 
     def _upload(self, images, method: str | None = None) -> None:
         """The set's images into the frame buffer by ``method`` (default: the chosen one); returns when
-        they are there."""
+        they are there. Host copies of the cameras run in parallel threads (NumPy releases the GIL while
+        it copies; one thread alone reaches a fraction of the host's memory bandwidth), and on CUDA each
+        camera's transfer from pinned memory starts as soon as its copy is done; every Warp call stays on
+        this thread."""
         wp = self._wp
-        if not self.is_cuda:
-            for c, img in enumerate(images):
-                np.copyto(self._staging_np[c], img)
-            return
-        method = method or self.upload_method
-        for c, img in enumerate(images):
-            if (method == "direct" and img.shape == self.frame_shape and img.dtype == np.uint8
-                    and img.flags.c_contiguous):
-                wp.copy(self._targets[c], wp.array(img, dtype=wp.uint8, device="cpu", copy=False))
-            else:
-                np.copyto(self._staging_np[c], img)
-                wp.copy(self._targets[c], self._staging_views[c])  # from pinned memory: asynchronous
-        wp.synchronize_device(self.device)
+        method = "host" if not self.is_cuda else (method or self.upload_method)
+        direct = [method == "direct" and img.shape == self.frame_shape and img.dtype == np.uint8
+                  and img.flags.c_contiguous for img in images]
+        copies = [None if d else _copy_pool().submit(np.copyto, self._staging_np[c], img)
+                  for c, (img, d) in enumerate(zip(images, direct))]
+        try:
+            for c, (img, copy) in enumerate(zip(images, copies)):
+                if copy is not None:
+                    copy.result()  # raises what np.copyto raised (a wrong shape: the caller's error)
+                if not self.is_cuda:
+                    continue
+                if copy is None:
+                    wp.copy(self._targets[c], wp.array(img, dtype=wp.uint8, device="cpu", copy=False))
+                else:
+                    wp.copy(self._targets[c], self._staging_views[c])  # from pinned memory: asynchronous
+        finally:
+            for copy in copies:  # no copy of this set may still write into the buffers when the next begins
+                if copy is not None:
+                    copy.exception()
+            if self.is_cuda:
+                wp.synchronize_device(self.device)
 
     def _stitch(self):
         """The kernel sequence on the frame buffer (a captured graph when ``graph``), device synchronised."""

@@ -526,6 +526,14 @@ def test_stitch_stage_matches_the_stitcher_with_and_without_a_captured_graph(rng
             assert set(timings) == {"upload", "stitch", "download"}
         assert stages[0].process(images)[2:4] == (None, None)  # neither asked for
     assert graph.graph  # the captured path ran (it falls back to plain launches only on failure)
+    # a camera of the wrong size: the caller hears of it, and the next set stitches as if it never came
+    for stage in stages:
+        bad = [img.copy() for img in sets[1]]
+        bad[0] = bad[0][:-1]
+        with pytest.raises(ValueError):
+            stage.process(bad)
+        rgb, distance = stage.process(sets[2])[:2]
+        np.testing.assert_array_equal(distance, stitcher.stitch_numpy(sets[2])["distance"])
 
 
 def test_file_sinks_write_video_stills_and_point_clouds(tmp_path, rng, tiny_stitcher):

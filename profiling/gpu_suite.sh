@@ -67,11 +67,16 @@ old_bench() {
 }
 # The three parts, in priority order. PART=N runs only part N, so that a device machine that may be taken
 # back mid-call loses at most one part: 1 the headline figures (fixed16 at the published setting and the
-# same-card baseline first, so that a short call still gives a before and after; then the full setting
-# and the live pipeline), 2 the accuracy on the GPU and the CUDA tests, 3 the rest.
+# same-card baseline first, so that a short call still gives a before and after; the pyramid by threshold
+# and the per-kernel profile; then the full setting and the live pipeline), 2 the accuracy on the GPU and
+# the CUDA tests, 3 the rest.
 part1() {
   stitch_bench published fixed16 90
   old_bench published
+  step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
+  limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
+  step "per-kernel profile, published"
+  limited 60 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
   stitch_bench full fixed16 90
   pipeline_bench 100 120
 }
@@ -82,8 +87,6 @@ part2() {
   cuda_tests 240
 }
 part3() {
-  step "per-kernel profile, published (compiles the stitch kernels)"
-  limited 150 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
   stitch_bench published single 60
   stitch_bench full single 60
   step "per-kernel profile, full"

@@ -66,3 +66,14 @@ def size(text: str) -> tuple[int, int]:
     if not m or int(m.group(1)) < 8 or int(m.group(2)) < 4:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT (at least 8x4), e.g. 512x256, got {text!r}")
     return int(m.group(1)), int(m.group(2))
+
+
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends '(default: X)' to an option's help, except where the help names its default itself, the
+    default is None (an option filled in later, whose help says how) or the option is a flag (False)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if action.default is None or action.default is False or "default:" in text:
+            return text
+        return super()._get_help_string(action)

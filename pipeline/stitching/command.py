@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import Uw360Error
-from ..argtypes import size
+from ..argtypes import DefaultsHelpFormatter, size
 from ..sinks import measured_annotation, measured_png
 from .options import add_stitch_options, plan_cache, stitch_config
 
@@ -21,7 +21,7 @@ STITCH_DEFAULTS = dict(matching_size=1024, candidates=32, pano=(2048, 1024))
 def add_parser(sub, fmt=None) -> None:
     import argparse
 
-    fmt = fmt or argparse.ArgumentDefaultsHelpFormatter
+    fmt = fmt or DefaultsHelpFormatter
     p = sub.add_parser(
         "stitch", formatter_class=fmt, help="stitch folders of rig frames into 360-degree RGB-D panoramas",
         description="Stitch synchronised frames of a fisheye rig into equirectangular colour and distance "
@@ -49,7 +49,8 @@ def add_parser(sub, fmt=None) -> None:
     r.add_argument("--input", required=True, type=Path, help="folder of frames (camN/<frame>.<ext>)")
     r.add_argument("--out", required=True, type=Path, help="output folder")
     r.add_argument("--view", choices=("equirect", "perspective", "cubemap"), default="equirect", help="view type")
-    r.add_argument("--size", type=size, default=(1024, 512), help="output size WxH (cube map: face size = H)")
+    r.add_argument("--size", type=size, default=(1024, 512), metavar="WxH",
+                   help="output size (cube map: face size = H; default: 1024x512)")
     r.add_argument("--focal", type=float, default=None, help="perspective focal length in pixels (default: 90 deg wide)")
     r.add_argument("--distance", type=float, default=10.0, help="distance (m) at which view rays meet the scene")
     r.add_argument("--device", default=None, help="cpu or cuda:0")

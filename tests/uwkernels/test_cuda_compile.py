@@ -50,6 +50,15 @@ def _exercise():
         cam = camera.KernelCamera(lens, MODELS[lens].pack(np.array(typ["params"])), 16, 12, housing=shape,
                                   housing_params=params)
         camera.ray_table(cam, "cpu", "float32")
+        if shape != housing.NONE:  # the projection through the housing (each shape's from_water)
+            camera.project(cam, wp.array(np.array([[0.1, 0.05, 2.0]]), dtype=wp.vec3, device="cpu"))
+    # The pyramid's per-slice kernels, which only CUDA launches by default, in every cost storage.
+    from uwkernels import aggregate
+
+    for precision in coststore.PRECISIONS:
+        dtype = coststore.dtype_of(precision)
+        pyr = aggregate.Pyramid(2, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30)
+        pyr.run(wp.zeros((2, 12, 12), dtype=dtype, device="cpu"), wp.zeros((12, 12), dtype=wp.vec3, device="cpu"))
 
 
 def _compile_loaded(arch: int) -> dict:
@@ -88,6 +97,7 @@ def test_kernels_compile_for_cuda(tmp_path):
         assert any(expected in n for n in names), f"{expected} was not loaded by the exercise: {sorted(names)}"
     pairs = len(MODELS) + len(housing.SHAPES)  # every lens in air, the fisheye in every housing shape
     assert sum("ray_table" in n for n in names) == pairs, sorted(names)
+    assert sum("project_points" in n for n in names) >= len(housing.SHAPES), sorted(names)
     failed = {n: e for n, e in result.items() if e is not None}
     assert not failed, "\n".join(f"{n}: {e}" for n, e in failed.items())
 

@@ -36,11 +36,13 @@ limited() {
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
 python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
 
-# stitch_bench SETTING PRECISION LIMIT_S; pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
+# pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
+# stitch_bench SETTING PRECISION LIMIT_S [IMAGE_PRECISION]
 stitch_bench() {
-  step "stitch $1 $2"
+  local images=${4:-}
+  step "stitch $1 $2${images:+ images $images}"
   limited "$3" python -m profiling.bench_stitch --device cuda:0 --setting "$1" --cost-precision "$2" --repeats 30 \
-    --json "$OUT_DIR/stitch-$1-$2-cuda.json"
+    ${images:+--image-precision "$images"} --json "$OUT_DIR/stitch-$1-$2${images:+-images-$images}-cuda.json"
 }
 pipeline_bench() {
   step "live pipeline, four 2028x1520 streams, $1 frames"
@@ -53,9 +55,12 @@ cuda_tests() {
   limited "$1" python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
   limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
 }
+# accuracy PRECISION [IMAGE_PRECISION]
 accuracy() {
-  step "stitching accuracy on the GPU, $1"
-  limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$1" --out "$OUT_DIR/stitch-accuracy-$1-cuda.json"
+  local images=${2:-}
+  step "stitching accuracy on the GPU, $1${images:+ images $images}"
+  limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$1" ${images:+--image-precision "$images"} \
+    --out "$OUT_DIR/stitch-accuracy-$1${images:+-images-$images}-cuda.json"
 }
 old_bench() {
   [ -z "$OLD" ] && return 0
@@ -73,6 +78,7 @@ old_bench() {
 part1() {
   stitch_bench published fixed16 90
   old_bench published
+  stitch_bench published fixed16 60 half
   step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
   limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
   step "per-kernel profile, published"
@@ -84,6 +90,7 @@ part2() {
   # The accuracy of the default (fixed16) and of float32 storage: "metrics within 1 %" is judged on them.
   accuracy fixed16
   accuracy single
+  accuracy fixed16 half
   cuda_tests 240
 }
 part3() {

@@ -1,14 +1,43 @@
-"""Image sampling on the device: bilinear lookups of float RGB images and image preparation."""
+"""Image sampling on the device: bilinear lookups of float RGB images and image preparation.
+
+The prepared images are stored as ``vec3`` (float32 RGB, 12 bytes a texel, three loads) or ``vec4h`` (RGB
+and a pad in float16, 8 bytes, one aligned load: a step of 1/8 of a colour level at 128-255);
+``texel`` and ``store_texel`` are overloaded on the array's dtype, so that one generic kernel serves both.
+"""
 
 from typing import Any
 
 import warp as wp
 
+IMAGE_PRECISIONS = {"single": wp.vec3, "half": wp.vec4h}
+DEFAULT_IMAGE_PRECISION = "single"
+
 
 @wp.func
-def bilinear(img: wp.array3d(dtype=wp.vec3), cam: int, uv: wp.vec2):
-    """Bilinear sample of camera ``cam`` of a stacked (ncam, H, W) vec3 image at pixel uv (centres at
-    integers). Returns (colour, valid); valid is False outside [0, W-1] x [0, H-1]."""
+def texel(img: wp.array3d(dtype=wp.vec3), cam: int, y: int, x: int):
+    return img[cam, y, x]
+
+
+@wp.func
+def texel(img: wp.array3d(dtype=wp.vec4h), cam: int, y: int, x: int):
+    t = img[cam, y, x]
+    return wp.vec3(float(t[0]), float(t[1]), float(t[2]))
+
+
+@wp.func
+def store_texel(img: wp.array3d(dtype=wp.vec3), cam: int, y: int, x: int, v: wp.vec3):
+    img[cam, y, x] = v
+
+
+@wp.func
+def store_texel(img: wp.array3d(dtype=wp.vec4h), cam: int, y: int, x: int, v: wp.vec3):
+    img[cam, y, x] = wp.vec4h(wp.float16(v[0]), wp.float16(v[1]), wp.float16(v[2]), wp.float16(0.0))
+
+
+@wp.func
+def bilinear(img: wp.array3d(dtype=Any), cam: int, uv: wp.vec2):
+    """Bilinear sample of camera ``cam`` of a stacked (ncam, H, W) image (``IMAGE_PRECISIONS``) at pixel uv
+    (centres at integers). Returns (colour, valid); valid is False outside [0, W-1] x [0, H-1]."""
     h = img.shape[1]
     w = img.shape[2]
     x = uv[0]
@@ -21,10 +50,10 @@ def bilinear(img: wp.array3d(dtype=wp.vec3), cam: int, uv: wp.vec2):
     y0 = wp.max(y0, 0)
     fx = x - float(x0)
     fy = y - float(y0)
-    c00 = img[cam, y0, x0]
-    c01 = img[cam, y0, x0 + 1]
-    c10 = img[cam, y0 + 1, x0]
-    c11 = img[cam, y0 + 1, x0 + 1]
+    c00 = texel(img, cam, y0, x0)
+    c01 = texel(img, cam, y0, x0 + 1)
+    c10 = texel(img, cam, y0 + 1, x0)
+    c11 = texel(img, cam, y0 + 1, x0 + 1)
     top = c00 + fx * (c01 - c00)
     bot = c10 + fx * (c11 - c10)
     return top + fy * (bot - top), True
@@ -33,8 +62,8 @@ def bilinear(img: wp.array3d(dtype=wp.vec3), cam: int, uv: wp.vec2):
 @wp.kernel(enable_backward=False)
 def prepare_images(raw: wp.array4d(dtype=wp.uint8), gain: wp.array(dtype=wp.vec3),
                    vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int,
-                   out: wp.array3d(dtype=wp.vec3)):
-    """uint8 (ncam, H, W, 3) BGR frames -> float RGB on 0-255, divided by the per-camera colour gain and,
+                   out: wp.array3d(dtype=Any)):
+    """uint8 (ncam, H, W, 3) BGR frames -> RGB on 0-255 (stored as ``out``'s dtype), divided by the per-camera colour gain and,
     when use_vignetting, by the per-camera radial vignetting polynomial 1 + v1 r^2 + v2 r^4 + v3 r^6
     (r normalised by the half-diagonal; coefficients in vignetting[cam, 0:3], centre in [3:5])."""
     c, y, x = wp.tid()
@@ -49,4 +78,4 @@ def prepare_images(raw: wp.array4d(dtype=wp.uint8), gain: wp.array(dtype=wp.vec3
         r2 = (dx * dx + dy * dy) / (0.25 * (w * w + h * h))
         v = 1.0 + r2 * (vignetting[c, 0] + r2 * (vignetting[c, 1] + r2 * vignetting[c, 2]))
         rgb = rgb / wp.max(v, 1.0e-3)
-    out[c, y, x] = rgb
+    store_texel(out, c, y, x, rgb)

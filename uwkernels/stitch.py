@@ -509,7 +509,7 @@ def _make_blend_kernels(lens: str, shape: str) -> dict:
     @wp.kernel(enable_backward=False, module="unique")
     def accumulate_colour(k: Any, h: Any, cos_half_fov: float, cam: int, R_c_rig: wp.mat33, t_c_rig: wp.vec3,
                           centre: wp.vec3, d_far: float, distance: wp.array2d(dtype=wp.float32),
-                          images: wp.array3d(dtype=wp.vec3), mask: wp.array3d(dtype=wp.uint8),
+                          images: wp.array3d(dtype=Any), mask: wp.array3d(dtype=wp.uint8),
                           weights: wp.array3d(dtype=wp.float32), acc: wp.array2d(dtype=wp.vec4)):
         y, x = wp.tid()
         wgt = weights[cam, y, x]
@@ -588,7 +588,7 @@ def _table_pixel(table: wp.array4d(dtype=wp.vec2), cam: int, y: int, x: int, t: 
 
 @wp.kernel(enable_backward=False)
 def accumulate_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
-                            distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=wp.vec3),
+                            distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=Any),
                             mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32), row0: int,
                             acc: wp.array2d(dtype=wp.vec4)):
     """All cameras' colours at the panorama point, pixels interpolated (Catmull-Rom in inverse distance)
@@ -614,7 +614,7 @@ def accumulate_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, i
 
 @wp.kernel(enable_backward=False)
 def camera_samples(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
-                   distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=wp.vec3),
+                   distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=Any),
                    mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32),
                    colour: wp.array3d(dtype=wp.vec3), pixel: wp.array3d(dtype=wp.vec2)):
     """Each camera's own colour and pixel at every panorama point it sees (pixel -1e9 where it does not):

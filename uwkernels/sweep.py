@@ -198,7 +198,7 @@ PLAN_KERNELS = {key: _make_plan_kernels(*key) for key in camera_mod.KERNELS}
 
 
 @wp.kernel(enable_backward=False)
-def reference_colours(images: wp.array3d(dtype=wp.vec3), cam: int, grid_uv: wp.array2d(dtype=wp.vec2),
+def reference_colours(images: wp.array3d(dtype=Any), cam: int, grid_uv: wp.array2d(dtype=wp.vec2),
                       valid: wp.array2d(dtype=wp.uint8), guide: wp.array2d(dtype=wp.vec3)):
     """The reference camera's colour at every grid cell (the guidance image of the aggregation)."""
     y, x = wp.tid()
@@ -209,7 +209,7 @@ def reference_colours(images: wp.array3d(dtype=wp.vec3), cam: int, grid_uv: wp.a
 
 
 @wp.kernel(enable_backward=False)
-def matching_cost(images: wp.array3d(dtype=wp.vec3), guide: wp.array2d(dtype=wp.vec3),
+def matching_cost(images: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3),
                   selected: wp.array2d(dtype=wp.int32), sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float,
                   row0: int, cost: wp.array3d(dtype=Any)):
     """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale).

@@ -35,6 +35,10 @@ class StitchConfig:
     # aggregation passes. fixed16 keeps every stitching metric within 0.6 % of float32, float16 moves some
     # by up to 1.8 % (profiling/PERFORMANCE.md).
     cost_precision: str = coststore.DEFAULT_PRECISION
+    # Storage of the prepared camera images that matching and blending sample (uwkernels.sample): "single"
+    # (float32 RGB, 12 bytes a texel) or "half" (float16 RGB and a pad, 8 bytes in one load; a step of 1/8
+    # of a colour level at 128-255). Not a plan field.
+    image_precision: str = sample.DEFAULT_IMAGE_PRECISION
     max_depth_ratio: float = 1.25      # quads whose corner distances differ more are disocclusions
     max_quad_span_px: float = 32.0
     inpaint_steps: int = 64            # how far (panorama pixels) the parallax inpainting searches
@@ -69,6 +73,9 @@ class StitchConfig:
         if self.cost_precision not in coststore.PRECISIONS:
             problems.append(f"cost_precision must be one of {', '.join(map(repr, coststore.PRECISIONS))}, "
                             f"got {self.cost_precision!r}")
+        if self.image_precision not in sample.IMAGE_PRECISIONS:
+            problems.append(f"image_precision must be one of {', '.join(map(repr, sample.IMAGE_PRECISIONS))}, "
+                            f"got {self.image_precision!r}")
         if self.pano_width < 8 or self.pano_height < 4:
             problems.append(f"panorama size {self.pano_width}x{self.pano_height} is too small")
         if ncam < 2:
@@ -184,7 +191,8 @@ class Stitcher:
         self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)
         self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
         self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
-        self.images = wp.empty((ncam, self.height, self.width), dtype=wp.vec3, device=dev)
+        self.images = wp.empty((ncam, self.height, self.width), dtype=sample.IMAGE_PRECISIONS[cfg.image_precision],
+                               device=dev)
         # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
         self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
         self._graph = None

@@ -162,6 +162,25 @@ def test_16_bit_cost_storage_keeps_the_distances(scene, stitched, stitched_singl
     assert abs(m_b["inv_mae"] - m_a["inv_mae"]) < 0.05 * m_a["inv_mae"] + 1e-4, (m_a, m_b)
 
 
+def test_half_precision_images_keep_the_panorama(scene, stitched):
+    """image_precision "half" stores the prepared images in float16 (1/8 of a colour level at 128-255): the
+    distances stay those of float32 images within a small share of the candidate spacing, the colours
+    within a level."""
+    rig, frames, _ = scene
+    st, a = stitched
+    half = Stitcher(rig, _config(image_precision="half"), "cpu").build()
+    assert half.images.dtype == wp.vec4h and st.images.dtype == wp.vec3
+    b = half.stitch_numpy(frames)
+    both = (a["distance"] > 0) & (b["distance"] > 0)
+    assert both.mean() > 0.99 * (a["distance"] > 0).mean()
+    spacing = (1.0 / st.config.min_dist - 1.0 / st.config.max_dist) / (st.config.candidates - 1)
+    d_inv = np.abs(1.0 / a["distance"][both] - 1.0 / b["distance"][both])
+    assert np.median(d_inv) < 0.002 * spacing, np.median(d_inv) / spacing
+    assert np.mean(d_inv < 0.25 * spacing) > 0.99
+    diff = np.abs(a["rgb"].astype(int) - b["rgb"].astype(int))
+    assert diff.max() <= 2 and np.mean(diff <= 1) > 0.999, (diff.max(), np.mean(diff <= 1))
+
+
 def test_repeatable(scene, stitched):
     _, frames, _ = scene
     st, a = stitched
@@ -188,6 +207,8 @@ def test_bad_input(scene, stitched, tmp_path):
     for ratio in (0.5, float("nan")):
         with pytest.raises(Uw360Error, match=r"inpaint_blend_ratio must be >= 1 .*got"):
             Stitcher(rig, _config(inpaint_blend_ratio=ratio), "cpu")
+    with pytest.raises(Uw360Error, match=r"image_precision must be one of 'single', 'half', got 'fp8'"):
+        Stitcher(rig, _config(image_precision="fp8"), "cpu")
 
 
 def test_cameras_that_do_not_overlap(scene):

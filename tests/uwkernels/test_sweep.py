@@ -1,5 +1,7 @@
 """Stitching kernels against small float64 NumPy references: cost, pyramid, winner-takes-all, blending."""
 
+from typing import Any
+
 import numpy as np
 import pytest
 import warp as wp
@@ -32,6 +34,49 @@ def test_bilinear_matches_reference(device, rng):
     inside = ~np.isnan(ref[:, 0])
     assert (ok.numpy().astype(bool) == inside).all()
     np.testing.assert_allclose(out.numpy()[inside], ref[inside], atol=2e-3)
+
+
+def test_half_images_sample_the_float16_texels(device, rng):
+    """Images prepared into float16 (vec4h) give the bilinear sample of their float16-rounded texels, within
+    float32 rounding of the weights: the colours of the float32 path to 1/8 of a level on 0-255."""
+    img = rng.uniform(0, 255, size=(1, 37, 53, 3))
+    img[0, :2, :2] = [[0.0, 255.0, 127.96], [255.0, 0.5, 128.06]]  # the ends and the steps of the range
+    raw = np.clip(np.round(img), 0, 255).astype(np.uint8)
+    gain = wp.array(np.array([[1.1, 0.9, 1.0]], np.float32), dtype=wp.vec3, device=device)
+    vig = wp.zeros((1, 5), dtype=wp.float32, device=device)
+    prepared = {}
+    for precision, dtype in sample.IMAGE_PRECISIONS.items():
+        out = wp.zeros((1, 37, 53), dtype=dtype, device=device)
+        wp.launch(sample.prepare_images, dim=out.shape, inputs=[wp.array(raw, dtype=wp.uint8, device=device), gain,
+                                                                vig, 0], outputs=[out], device=device)
+        prepared[precision] = out
+    single = prepared["single"].numpy()
+    half = prepared["half"].numpy()
+    assert half.dtype == np.float16 and half.shape == (1, 37, 53, 4) and (half[..., 3] == 0).all()
+    np.testing.assert_array_equal(half[..., :3], single.astype(np.float16))
+    uv = np.column_stack([rng.uniform(-2, 55, 3000), rng.uniform(-2, 39, 3000)]).astype(np.float32)
+    uv[:3] = [[0.0, 0.0], [52.0, 36.0], [np.nan, 3.0]]
+
+    @wp.kernel
+    def k(images: wp.array3d(dtype=Any), uv: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec3),
+          ok: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        c, v = sample.bilinear(images, 0, uv[i])
+        out[i] = c
+        ok[i] = wp.where(v, 1, 0)
+
+    results = {}
+    for precision, images in prepared.items():
+        out = wp.zeros(len(uv), dtype=wp.vec3, device=device)
+        ok = wp.zeros(len(uv), dtype=wp.int32, device=device)
+        wp.launch(k, dim=len(uv), inputs=[images, wp.array(uv, dtype=wp.vec2, device=device), out, ok], device=device)
+        results[precision] = out.numpy(), ok.numpy().astype(bool)
+    ref = stitch_ref.bilinear(half[0, ..., :3].astype(np.float64), uv[:, 0].astype(np.float64), uv[:, 1].astype(np.float64))
+    inside = ~np.isnan(ref[:, 0])
+    for precision, (out, ok) in results.items():
+        assert (ok == inside).all(), precision
+    np.testing.assert_allclose(results["half"][0][inside], ref[inside], atol=2e-3)
+    assert np.abs(results["half"][0][inside] - results["single"][0][inside]).max() <= 0.125
 
 
 def test_matching_cost_of_a_known_shift(device, rng):

@@ -140,6 +140,17 @@ def stitched_single(scene):
     return st, st.stitch_numpy(frames)
 
 
+def _assert_distances_close(a, b, cfg, coverage_share):
+    """Stitched distances b those of a: known on nearly the same pixels, equal within a small share of the
+    candidate spacing (in inverse distance) almost everywhere."""
+    both = (a["distance"] > 0) & (b["distance"] > 0)
+    assert both.mean() > coverage_share * (a["distance"] > 0).mean()
+    spacing = (1.0 / cfg.min_dist - 1.0 / cfg.max_dist) / (cfg.candidates - 1)
+    d_inv = np.abs(1.0 / a["distance"][both] - 1.0 / b["distance"][both])
+    assert np.median(d_inv) < 0.002 * spacing, np.median(d_inv) / spacing
+    assert np.mean(d_inv < 0.25 * spacing) > 0.99
+
+
 @pytest.mark.parametrize("precision,dtype", [("half", wp.float16), ("fixed16", wp.uint16)])
 def test_16_bit_cost_storage_keeps_the_distances(scene, stitched, stitched_single, precision, dtype):
     """cost_precision "half" (float16) or "fixed16" (1/256 fixed point, the default) stores the cost volume
@@ -151,12 +162,7 @@ def test_16_bit_cost_storage_keeps_the_distances(scene, stitched, stitched_singl
     half = Stitcher(rig, _config(cost_precision=precision), "cpu").build()
     assert half.refs[0]["cost"].dtype == dtype and st.refs[0]["cost"].dtype == wp.float32
     b = half.stitch_numpy(frames)
-    both = (a["distance"] > 0) & (b["distance"] > 0)
-    assert both.mean() > 0.95 * (a["distance"] > 0).mean()
-    spacing = (1.0 / st.config.min_dist - 1.0 / st.config.max_dist) / (st.config.candidates - 1)
-    d_inv = np.abs(1.0 / a["distance"][both] - 1.0 / b["distance"][both])
-    assert np.median(d_inv) < 0.002 * spacing, np.median(d_inv) / spacing
-    assert np.mean(d_inv < 0.25 * spacing) > 0.99
+    _assert_distances_close(a, b, st.config, 0.95)
     m_a = metrics.distance_metrics(a["distance"], np.full(a["distance"].shape, RADIUS_M))
     m_b = metrics.distance_metrics(b["distance"], np.full(b["distance"].shape, RADIUS_M))
     assert abs(m_b["inv_mae"] - m_a["inv_mae"]) < 0.05 * m_a["inv_mae"] + 1e-4, (m_a, m_b)
@@ -171,12 +177,7 @@ def test_half_precision_images_keep_the_panorama(scene, stitched):
     half = Stitcher(rig, _config(image_precision="half"), "cpu").build()
     assert half.images.dtype == wp.vec4h and st.images.dtype == wp.vec3
     b = half.stitch_numpy(frames)
-    both = (a["distance"] > 0) & (b["distance"] > 0)
-    assert both.mean() > 0.99 * (a["distance"] > 0).mean()
-    spacing = (1.0 / st.config.min_dist - 1.0 / st.config.max_dist) / (st.config.candidates - 1)
-    d_inv = np.abs(1.0 / a["distance"][both] - 1.0 / b["distance"][both])
-    assert np.median(d_inv) < 0.002 * spacing, np.median(d_inv) / spacing
-    assert np.mean(d_inv < 0.25 * spacing) > 0.99
+    _assert_distances_close(a, b, st.config, 0.99)
     diff = np.abs(a["rgb"].astype(int) - b["rgb"].astype(int))
     assert diff.max() <= 2 and np.mean(diff <= 1) > 0.999, (diff.max(), np.mean(diff <= 1))
 

@@ -8,7 +8,9 @@
 # profiling | tar -x -C OLD_TREE`) timed on the same card as the baseline; its uwa360 preset must build the
 # same rig as this tree's (trees before the end caps moved to 65 mm: set UWA360_TUBE_HALF_LENGTH_M = 0.065
 # in OLD_TREE/pipeline/presets.py), or the log says that the two stitch different rigs. PART=1, 2 or 3 runs one part
-# (see part1 to part3 below) for a call of a few minutes; without it all three run in turn.
+# (see part1 to part3 below) for a call of a few minutes; without it all three run in turn. A part writes
+# up to ten files: where a device call brings back only a few, write DIR outside its output folder and
+# bring back one archive (e.g. `... gpu_suite.sh /tmp/r ...; tar -czf $OUT/r.tgz -C /tmp r`).
 set -u
 case "${PART:-}" in
   ""|1|2|3) ;;

@@ -124,14 +124,24 @@ def make_from_water(shape: str, to_water):
         return wp.normalize(X)
 
     @wp.func
+    def _accepted(h: Any, X: Any, d: Any):
+        # The solved air direction d is returned valid only if its water ray passes through X (within the
+        # angular tolerance of the precision) and X lies ahead on it.
+        tol_accept = type(X[0])(3.0e-5)
+        if is_float64(X[0]):
+            tol_accept = type(X[0])(1.0e-12)
+        o, w, ok = to_water(h, d)
+        ahead = wp.dot(X - o, w)
+        err = wp.length(wp.normalize(X - o) - w)
+        return ok and ahead > type(X[0])(0.0) and err < tol_accept
+
+    @wp.func
     def from_water(h: Any, X: Any):
         step_fd = type(X[0])(1.0e-3)
         tol_step = type(X[0])(1.0e-6)
-        tol_accept = type(X[0])(3.0e-5)
         if is_float64(X[0]):
             step_fd = type(X[0])(1.0e-7)
             tol_step = type(X[0])(1.0e-14)
-            tol_accept = type(X[0])(1.0e-12)
         zero = type(X[0])(0.0)
         if not (wp.length(X) > zero):
             return wp.vector(zero, zero, type(X[0])(1.0)), False
@@ -177,10 +187,7 @@ def make_from_water(shape: str, to_water):
             d = nxt
             if wp.sqrt(sa * sa + sb * sb) < tol_step:
                 break
-        o, w, ok = to_water(h, d)
-        ahead = wp.dot(X - o, w)
-        err = wp.length(wp.normalize(X - o) - w)
-        return d, ok and ahead > zero and err < tol_accept
+        return d, _accepted(h, X, d)
 
     if shape != flat.NAME:
         return from_water
@@ -231,13 +238,7 @@ def make_from_water(shape: str, to_water):
         if rho > zero:
             d_h = wp.normalize(wp.vector(u * rel[0] / rho, u * rel[1] / rho, one))
         d = wp.transpose(R) * d_h
-        o, w, ok = to_water(h, d)
-        ahead = wp.dot(X - o, w)
-        err = wp.length(wp.normalize(X - o) - w)
-        tol_accept = type(X[0])(3.0e-5)
-        if is_float64(X[0]):
-            tol_accept = type(X[0])(1.0e-12)
-        return d, ok and ahead > zero and err < tol_accept
+        return d, _accepted(h, X, d)
 
     return from_water_flat
 

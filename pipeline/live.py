@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import Uw360Error
 from .argtypes import positive_int as _positive_int, non_negative_int as _non_negative_int, positive_float as _positive_float, non_negative_float as _non_negative_float, device as _device, size as _size_arg
-from .stitching.options import add_stitch_options, plan_cache, stitch_config
+from .stitching.options import PUBLISHED_SIZES, add_stitch_options, plan_cache, stitch_config
 
 log = logging.getLogger("uw360.live")
 
@@ -39,7 +39,7 @@ EXIT_INTERRUPTED = 130
 
 # Stitching settings when none are given: the published ones on CUDA; on the CPU (Warp's CPU backend is
 # single-threaded) a reduced set that keeps a frame under a second at the preset's full resolution.
-CUDA_STITCH = dict(matching_size=1024, candidates=32, pano=(2048, 1024), blend_nodes=16)
+CUDA_STITCH = dict(PUBLISHED_SIZES, blend_nodes=16)
 CPU_STITCH = dict(matching_size=128, candidates=16, pano=(512, 256), blend_nodes=8)
 # The synthetic source renders the rig at this scale of its calibrated size unless --size says otherwise.
 SYNTHETIC_SCALE = {"cpu": 0.125, "cuda": 1.0}
@@ -59,16 +59,6 @@ SAVE_KINDS = tuple(_SAVED_FILES)
 
 
 # ----------------------------------------------------------------------------------------- parsing
-
-
-
-
-
-
-
-
-
-
 
 
 def _save_kinds(text: str) -> tuple:

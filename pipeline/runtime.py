@@ -370,6 +370,7 @@ class StitchResult:
 
 
 UPLOADS = ("auto", "pinned", "direct")
+_UPLOAD_TRIALS = 3  # uploads timed per method when the stage chooses
 _COPY_POOL = None
 _COPY_POOL_LOCK = threading.Lock()
 
@@ -381,9 +382,9 @@ def _copy_pool():
         if _COPY_POOL is None:
             from concurrent.futures import ThreadPoolExecutor
 
-            _COPY_POOL = ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1), thread_name_prefix="uw360-copy")
+            _COPY_POOL = ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1),
+                                            thread_name_prefix="uw360-copy")
         return _COPY_POOL
-_UPLOAD_TRIALS = 3  # uploads timed per method when the stage chooses
 
 
 class StitchStage:

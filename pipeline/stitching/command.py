@@ -12,10 +12,10 @@ import numpy as np
 from ..errors import Uw360Error
 from ..argtypes import DefaultsHelpFormatter, size
 from ..sinks import measured_annotation, measured_png
-from .options import add_stitch_options, plan_cache, stitch_config
+from .options import PUBLISHED_SIZES, add_stitch_options, plan_cache, stitch_config
 
 # The sizes of ``uw360 stitch``: the published setting whatever the device (recorded frames, full quality).
-STITCH_DEFAULTS = dict(matching_size=1024, candidates=32, pano=(2048, 1024))
+STITCH_DEFAULTS = PUBLISHED_SIZES
 
 
 def add_parser(sub, fmt=None) -> None:

@@ -14,6 +14,8 @@ DEFAULT_MIN_DIST_M = 0.55
 DEFAULT_MAX_DIST_M = 100.0
 DEFAULT_REFERENCES = (0, 1)
 DEFAULT_INPAINT_BLEND_RATIO = 2.0  # StitchConfig's (a test checks that they agree)
+# The published sizes (StitchConfig's defaults): `uw360 stitch` on any device, `uw360 run` on CUDA.
+PUBLISHED_SIZES = dict(matching_size=1024, candidates=32, pano=(2048, 1024))
 
 
 def default_plan_cache() -> Path:

@@ -191,8 +191,8 @@ class Stitcher:
         self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)
         self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
         self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
-        self.images = wp.empty((ncam, self.height, self.width), dtype=sample.IMAGE_PRECISIONS[cfg.image_precision],
-                               device=dev)
+        image_dtype = sample.IMAGE_PRECISIONS[cfg.image_precision]
+        self.images = wp.empty((ncam, self.height, self.width), dtype=image_dtype, device=dev)
         # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
         self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
         self._graph = None

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 from pathlib import Path
 
@@ -13,9 +12,7 @@ import numpy as np
 from ..errors import FormatError, Uw360Error
 from . import render
 from .catalogue import DEFAULT_BEAM_ANGLE_DEG, SCENES
-from ..argtypes import positive_int as _positive_int, device as _device
-
-_SIZE = re.compile(r"^(\d+)[xX](\d+)$")
+from ..argtypes import SIZE_PATTERN as _SIZE, positive_int as _positive_int, device as _device
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -284,6 +284,8 @@ def test_stitch_option_defaults_match_the_config():
     cfg = StitchConfig()
     assert (options.DEFAULT_MIN_DIST_M, options.DEFAULT_MAX_DIST_M, options.DEFAULT_REFERENCES,
             options.DEFAULT_INPAINT_BLEND_RATIO) == (cfg.min_dist, cfg.max_dist, cfg.references, cfg.inpaint_blend_ratio)
+    assert options.PUBLISHED_SIZES == dict(matching_size=cfg.matching_size, candidates=cfg.candidates,
+                                           pano=(cfg.pano_width, cfg.pano_height))
 
 
 def test_command_line_builds_without_warp_or_scipy():

@@ -38,8 +38,7 @@ limited() {
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
 python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
 
-# pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
-# stitch_bench SETTING PRECISION LIMIT_S [IMAGE_PRECISION]
+# stitch_bench SETTING PRECISION LIMIT_S [IMAGE_PRECISION]; pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
 stitch_bench() {
   local images=${4:-}
   step "stitch $1 $2${images:+ images $images}"

@@ -1,19 +1,21 @@
 """Where the stitcher's inpainted distances go wrong, and what other fill rules would give.
 
 Stitches a case of `profiling/eval_stitch.py` with the uwa360 rig: `underwater_exact` (clear water) or, with
---in-air, `in_air`, on the tank scene or (--scene pcv) the flooded containment. Then marches every hole of the measured depth buffer along its parallax path in float64 (the test suite's
-NumPy reference march, both sides, first distance found within the stitcher's ``inpaint_steps``) and
-records each side's distance and step. Reports, over the inpainted pixels and over all known pixels, the
-metrics of eval_stitch for these fill rules:
+--in-air, `in_air`, on the tank scene or (--scene pcv) the flooded containment. Then marches every hole of
+the measured depth buffer along its parallax path in float64 (the test suite's NumPy reference march, both
+sides, first distance found within the stitcher's ``inpaint_steps``) and records each side's distance and
+step. Reports, over the inpainted pixels and over all known pixels, the metrics of eval_stitch for these
+fill rules:
   farther   the farther of the two sides' distances (background into occlusion holes; inpaint_blend_ratio 1)
   nearer    the nearer of the two
   interp    inverse distance interpolated by the two step counts where both sides found one, else the one
   blendR    interp where the farther side is less than R times the nearer, else farther (R in BLEND_RATIOS;
             the stitcher's rule, StitchConfig.inpaint_blend_ratio, is blend2 by default)
 and, for the stitcher's rule (at --blend-ratio), the share of holes filled from one side or both and the
-error per 15-degree latitude band. Where both sides found a distance, each rule's error by how far apart the two sides are (the
-ratio of the farther to the nearer): a wide ratio is an occlusion edge or a fill across two surfaces, where
-the farther rule is meant to win. An analysis, not a benchmark: nothing here is timed.
+error per 15-degree latitude band. Where both sides found a distance, each rule's error by how far apart
+the two sides are (the ratio of the farther to the nearer): a wide ratio is an occlusion edge or a fill
+across two surfaces, where the farther rule is meant to win. An analysis, not a benchmark: nothing here is
+timed.
 
     python -m profiling.inpaint_fill [--scene tank|pcv] [--in-air] [--scale 0.3 --matching 256 --pano 768x384]
                                      [--out DIR]

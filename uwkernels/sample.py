@@ -63,9 +63,10 @@ def bilinear(img: wp.array3d(dtype=Any), cam: int, uv: wp.vec2):
 def prepare_images(raw: wp.array4d(dtype=wp.uint8), gain: wp.array(dtype=wp.vec3),
                    vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int,
                    out: wp.array3d(dtype=Any)):
-    """uint8 (ncam, H, W, 3) BGR frames -> RGB on 0-255 (stored as ``out``'s dtype), divided by the per-camera colour gain and,
-    when use_vignetting, by the per-camera radial vignetting polynomial 1 + v1 r^2 + v2 r^4 + v3 r^6
-    (r normalised by the half-diagonal; coefficients in vignetting[cam, 0:3], centre in [3:5])."""
+    """uint8 (ncam, H, W, 3) BGR frames -> RGB on 0-255 (stored as ``out``'s dtype), divided by the
+    per-camera colour gain and, when use_vignetting, by the per-camera radial vignetting polynomial
+    1 + v1 r^2 + v2 r^4 + v3 r^6 (r normalised by the half-diagonal; coefficients in vignetting[cam, 0:3],
+    centre in [3:5])."""
     c, y, x = wp.tid()
     rgb = wp.vec3(float(raw[c, y, x, 2]), float(raw[c, y, x, 1]), float(raw[c, y, x, 0]))
     g = gain[c]

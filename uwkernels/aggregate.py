@@ -44,28 +44,6 @@ def _spatial(m: int, n: int):
     return 0.25
 
 
-@wp.kernel(enable_backward=False)
-def downsample_guide(fine: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float, coarse: wp.array2d(dtype=wp.vec3)):
-    y, x = wp.tid()
-    hf = fine.shape[0]
-    wf = fine.shape[1]
-    cy = wp.min(2 * y, hf - 1)
-    cx = wp.min(2 * x, wf - 1)
-    centre = fine[cy, cx]
-    acc = wp.vec3(0.0)
-    tau = float(0.0)
-    for n in range(-1, 2):
-        for m in range(-1, 2):
-            yy = cy + n
-            xx = cx + m
-            if yy >= 0 and yy < hf and xx >= 0 and xx < wf:
-                c = fine[yy, xx]
-                wgt = _spatial(m, n) * _colour_weight(centre, c, inv_two_sigma2)
-                acc = acc + wgt * c
-                tau = tau + wgt
-    coarse[y, x] = acc / tau
-
-
 @wp.func
 def _down_weights(guide: wp.array2d(dtype=wp.vec3), cy: int, cx: int, inv_two_sigma2: float):
     """eq. 19's nine weights around fine cell (cy, cx) (0 outside the grid) and 1 / their sum."""
@@ -94,31 +72,47 @@ def _down_slice(fine: wp.array3d(dtype=Any), i: int, cy: int, cx: int, wgt: wp.t
     return acc * inv_tau
 
 
+@wp.func
+def _down_guide(guide: wp.array2d(dtype=wp.vec3), cy: int, cx: int, wgt: wp.types.vector(length=9, dtype=wp.float32),
+                inv_tau: float):
+    """The guidance image downsampled by the filter of its own weights (eq. 19 applied to the colours)."""
+    acc = wp.vec3(0.0)
+    for n9 in range(9):
+        if wgt[n9] > 0.0:
+            acc = acc + wgt[n9] * guide[cy + n9 / 3 - 1, cx + n9 % 3 - 1]
+    return acc * inv_tau
+
+
 @wp.kernel(enable_backward=False)
 def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
-                    row0: int, coarse: wp.array3d(dtype=Any)):
-    """eq. 19 on every cost slice: (N, h, w) -> (N, ceil(h/2), ceil(w/2)). One thread per coarse cell
-    computes the nine weights once and applies them to all N slices. Cost arrays in any ``coststore``
-    storage (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``)."""
+                    row0: int, coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3)):
+    """eq. 19 on every cost slice: (N, h, w) -> (N, ceil(h/2), ceil(w/2)), and on the guidance image (the
+    next level's guide, with the same weights). One thread per coarse cell computes the nine weights once
+    and applies them to the guide and to all N slices. Cost arrays in any ``coststore`` storage
+    (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``)."""
     y, x = wp.tid()
     y = y + row0
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
     wgt, inv_tau = _down_weights(guide, cy, cx, inv_two_sigma2)
+    coarse_guide[y, x] = _down_guide(guide, cy, cx, wgt, inv_tau)
     for i in range(fine.shape[0]):
         store_cost(coarse, i, y, x, _down_slice(fine, i, cy, cx, wgt, inv_tau))
 
 
 @wp.kernel(enable_backward=False)
 def downsample_cost_slices(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
-                           coarse: wp.array3d(dtype=Any)):
+                           coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3)):
     """``downsample_cost`` with one thread per coarse cell and slice, for the small levels: there one thread
     per cell leaves the device mostly idle and each thread waits on N loads in turn; the nine weights are
-    computed once per slice instead (the same functions: the same values)."""
+    computed once per slice instead (the same functions: the same values), and slice 0's thread writes the
+    guide."""
     i, y, x = wp.tid()
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
     wgt, inv_tau = _down_weights(guide, cy, cx, inv_two_sigma2)
+    if i == 0:
+        coarse_guide[y, x] = _down_guide(guide, cy, cx, wgt, inv_tau)
     store_cost(coarse, i, y, x, _down_slice(fine, i, cy, cx, wgt, inv_tau))
 
 
@@ -238,14 +232,13 @@ class Pyramid:
         self.guides[0] = guide
         self.costs[0] = cost
         for l in range(1, len(self.shapes)):
-            wp.launch(downsample_guide, dim=self.shapes[l], inputs=[self.guides[l - 1], self.inv_i],
-                      outputs=[self.guides[l]], device=self.device)
             inputs = [self.costs[l - 1], self.guides[l - 1], self.inv_i]
+            outputs = [self.costs[l], self.guides[l]]
             if self._per_slice(l):
-                wp.launch(downsample_cost_slices, dim=(self.n, *self.shapes[l]), inputs=inputs,
-                          outputs=[self.costs[l]], device=self.device)
+                wp.launch(downsample_cost_slices, dim=(self.n, *self.shapes[l]), inputs=inputs, outputs=outputs,
+                          device=self.device)
             else:
-                launch_rows(downsample_cost, self.shapes[l], inputs, [self.costs[l]], self.device, self.row_bands)
+                launch_rows(downsample_cost, self.shapes[l], inputs, outputs, self.device, self.row_bands)
         upper = self.costs[-1]
         for l in range(len(self.shapes) - 2, 0, -1):
             inputs = [self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s]

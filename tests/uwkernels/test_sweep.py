@@ -172,18 +172,21 @@ def test_pyramid_downsample_matches_reference(device, rng, precision):
     stored = coststore.encode(rng.uniform(0, 120, size=(n, h, w)), precision)
     cost = coststore.decode(stored).astype(np.float64)  # what the kernel reads
     dtype = coststore.dtype_of(precision)
-    out = wp.zeros((n, (h + 1) // 2, (w + 1) // 2), dtype=dtype, device=device)
     inv = 1.0 / (2 * 10.0**2)
-    bands.launch_rows(aggregate.downsample_cost, out.shape[1:],
-                      [wp.array(stored, dtype=dtype, device=device),
-                       wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device), inv], [out], device, 2)
-    np.testing.assert_allclose(coststore.decode(out.numpy()), stitch_ref.downsample(cost, guide, 10.0),
-                               **_STORE_TOL[precision])
-    g = wp.zeros(((h + 1) // 2, (w + 1) // 2), dtype=wp.vec3, device=device)
-    wp.launch(aggregate.downsample_guide, dim=g.shape, device=device,
-              inputs=[wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device), inv], outputs=[g])
     ref = np.moveaxis(stitch_ref.downsample(np.moveaxis(guide, -1, 0), guide, 10.0), 0, -1)
-    np.testing.assert_allclose(g.numpy(), ref, rtol=1e-4, atol=1e-3)
+    inputs = [wp.array(stored, dtype=dtype, device=device), wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device),
+              inv]
+    for per_slice in (False, True):
+        out = wp.zeros((n, (h + 1) // 2, (w + 1) // 2), dtype=dtype, device=device)
+        g = wp.zeros(out.shape[1:], dtype=wp.vec3, device=device)
+        if per_slice:
+            wp.launch(aggregate.downsample_cost_slices, dim=out.shape, inputs=inputs, outputs=[out, g], device=device)
+        else:
+            bands.launch_rows(aggregate.downsample_cost, out.shape[1:], inputs, [out, g], device, 2)
+        np.testing.assert_allclose(coststore.decode(out.numpy()), stitch_ref.downsample(cost, guide, 10.0),
+                                   **_STORE_TOL[precision])
+        # The next level's guide, written by the same launch with the same weights.
+        np.testing.assert_allclose(g.numpy(), ref, rtol=1e-4, atol=1e-3)
 
 
 def test_pyramid_preserves_a_step_edge_and_smooths_flat_regions(device, rng):
@@ -368,4 +371,7 @@ def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, p
         else:  # another kernel: the compiler may contract the sums differently
             np.testing.assert_allclose(coststore.decode(out), coststore.decode(ref), rtol=1e-5, atol=1.5 / 256)
         for l in range(1, pyr.levels):
-            np.testing.assert_array_equal(pyr.guides[l].numpy(), per_cell.guides[l].numpy())
+            if device == "cpu":
+                np.testing.assert_array_equal(pyr.guides[l].numpy(), per_cell.guides[l].numpy())
+            else:
+                np.testing.assert_allclose(pyr.guides[l].numpy(), per_cell.guides[l].numpy(), rtol=1e-5, atol=1e-3)

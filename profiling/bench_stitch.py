@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from profiling.harness import StageTimer
-from uwkernels import coststore, sample
+from profiling.harness import StageTimer, add_kernel_options, kernel_overrides
+from uwkernels import coststore
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 SETTINGS = {
@@ -64,8 +64,8 @@ def textured_frames(rig, seed: int = 0) -> np.ndarray:
 
 
 def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3,
-        cost_precision: str = coststore.DEFAULT_PRECISION, row_bands: int | None = None,
-        image_precision: str | None = None):
+        cost_precision: str = coststore.DEFAULT_PRECISION, row_bands: int | None = None, **kernel_fields):
+    """kernel_fields: StitchConfig's fields of ``harness.KERNEL_FIELDS`` (None: StitchConfig's default)."""
     from pipeline.stitching import StitchConfig, Stitcher
 
     setting = SETTINGS[setting_name]
@@ -73,8 +73,7 @@ def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3,
     cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
                        pano_width=setting["pano"][0], pano_height=setting["pano"][1],
                        cost_precision=cost_precision)
-    if image_precision is not None:
-        cfg = dataclasses.replace(cfg, image_precision=image_precision)
+    cfg = dataclasses.replace(cfg, **{k: v for k, v in kernel_fields.items() if v is not None})
     timer = StageTimer(device, warmup=warmup, repeats=repeats)
     stitcher = Stitcher(rig, cfg, device, row_bands=row_bands)
     import time
@@ -101,7 +100,8 @@ def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3,
         timer.time(name, fn)
     info = dict(setting=setting_name, inputs=f"{len(rig.cameras)}x{rig.cameras[0].width}x{rig.cameras[0].height}",
                 matching=cfg.matching_size, candidates=cfg.candidates, pano=f"{cfg.pano_width}x{cfg.pano_height}",
-                cost_precision=cfg.cost_precision, image_precision=cfg.image_precision, row_bands=stitcher.row_bands,
+                cost_precision=cfg.cost_precision, image_precision=cfg.image_precision, sampler=cfg.sampler,
+                matching_order=cfg.matching_order, row_bands=stitcher.row_bands,
                 plan_build_s=round(plan_s, 3),
                 frame_total_ms=total.results()[0]["median_ms"],
                 frame_total_p90_ms=total.results()[0]["p90_ms"], frame_graph_ms=total.results()[1]["median_ms"],
@@ -116,15 +116,14 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=coststore.DEFAULT_PRECISION,
                     help="storage of the cost volume (StitchConfig.cost_precision)")
-    ap.add_argument("--image-precision", choices=tuple(sample.IMAGE_PRECISIONS), default=None,
-                    help="storage of the prepared images (StitchConfig.image_precision; default: StitchConfig's)")
+    add_kernel_options(ap)
     ap.add_argument("--row-bands", type=int, default=None,
                     help="CPU threads for the banded per-frame kernels (default: the CPU count)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     setting = args.setting or ("published" if wp.get_device(args.device).is_cuda else "cpu")
     timer, info = run(args.device, setting, args.repeats, cost_precision=args.cost_precision,
-                      row_bands=args.row_bands, image_precision=args.image_precision)
+                      row_bands=args.row_bands, **kernel_overrides(args))
     print(timer.table())
     print(json.dumps(info))
     kind = "cpu" if args.device == "cpu" else wp.get_device(args.device).name.replace(" ", "-").lower()

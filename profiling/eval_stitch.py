@@ -100,7 +100,8 @@ def evaluate(rig, frames, truth_rgb, truth_dist, cfg, device, label):
 def main(argv=None) -> int:
     import warp as wp
 
-    from uwkernels import coststore, sample
+    from profiling.harness import add_kernel_options, kernel_overrides
+    from uwkernels import coststore
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
@@ -111,8 +112,7 @@ def main(argv=None) -> int:
     ap.add_argument("--supersample", type=int, default=2)
     ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=coststore.DEFAULT_PRECISION,
                     help="storage of the cost volume (StitchConfig.cost_precision)")
-    ap.add_argument("--image-precision", choices=tuple(sample.IMAGE_PRECISIONS), default=None,
-                    help="storage of the prepared images (StitchConfig.image_precision; default: StitchConfig's)")
+    add_kernel_options(ap)
     ap.add_argument("--inpaint-blend-ratio", type=float, default=None,
                     help="StitchConfig.inpaint_blend_ratio (default: StitchConfig's; 1: the farther side everywhere)")
     ap.add_argument("--out", default=None)
@@ -139,8 +139,7 @@ def main(argv=None) -> int:
                        cost_precision=args.cost_precision)
     if args.inpaint_blend_ratio is not None:
         cfg = dataclasses.replace(cfg, inpaint_blend_ratio=args.inpaint_blend_ratio)
-    if args.image_precision is not None:
-        cfg = dataclasses.replace(cfg, image_precision=args.image_precision)
+    cfg = dataclasses.replace(cfg, **kernel_overrides(args))
     centre = rig.panorama_centre(cfg.references)
     results = []
 
@@ -177,7 +176,8 @@ def main(argv=None) -> int:
     setting = dict(device=args.device, scale=scale, cameras=f"4x{rig.cameras[0].width}x{rig.cameras[0].height}",
                    matching=matching, candidates=args.candidates, pano=f"{pw}x{ph}", supersample=args.supersample,
                    scene="tank", rig_pose="identity",
-                   cost_precision=args.cost_precision, image_precision=cfg.image_precision,
+                   cost_precision=args.cost_precision, image_precision=cfg.image_precision, sampler=cfg.sampler,
+                   matching_order=cfg.matching_order,
                    inpaint_blend_ratio=cfg.inpaint_blend_ratio)
     keys = ["label", "coverage", "inv_mae", "inv_rmse", "bad_0.1", "bad_0.4", "measured_coverage", "measured_inv_mae",
             "measured_bad_0.1", "psnr", "ssim", "frame_s"]

@@ -38,12 +38,14 @@ limited() {
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
 python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
 
-# stitch_bench SETTING PRECISION LIMIT_S [IMAGE_PRECISION]; pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
+# stitch_bench SETTING PRECISION LIMIT_S [LABEL ARGS...]: LABEL names the json, ARGS go to bench_stitch (e.g.
+# images-half --image-precision half); pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
 stitch_bench() {
-  local images=${4:-}
-  step "stitch $1 $2${images:+ images $images}"
-  limited "$3" python -m profiling.bench_stitch --device cuda:0 --setting "$1" --cost-precision "$2" --repeats 30 \
-    ${images:+--image-precision "$images"} --json "$OUT_DIR/stitch-$1-$2${images:+-images-$images}-cuda.json"
+  local setting=$1 precision=$2 lim=$3 label=${4:-}
+  shift 3; [ $# -gt 0 ] && shift
+  step "stitch $setting $precision${label:+ $label}"
+  limited "$lim" python -m profiling.bench_stitch --device cuda:0 --setting "$setting" --cost-precision "$precision" \
+    --repeats 30 "$@" --json "$OUT_DIR/stitch-$setting-$precision${label:+-$label}-cuda.json"
 }
 pipeline_bench() {
   step "live pipeline, four 2028x1520 streams, $1 frames"
@@ -56,12 +58,13 @@ cuda_tests() {
   limited "$1" python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
   limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
 }
-# accuracy PRECISION [IMAGE_PRECISION]
+# accuracy PRECISION [LABEL ARGS...]: as stitch_bench, ARGS to eval_stitch
 accuracy() {
-  local images=${2:-}
-  step "stitching accuracy on the GPU, $1${images:+ images $images}"
-  limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$1" ${images:+--image-precision "$images"} \
-    --out "$OUT_DIR/stitch-accuracy-$1${images:+-images-$images}-cuda.json"
+  local precision=$1 label=${2:-}
+  shift; [ $# -gt 0 ] && shift
+  step "stitching accuracy on the GPU, $precision${label:+ $label}"
+  limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$precision" "$@" \
+    --out "$OUT_DIR/stitch-accuracy-$precision${label:+-$label}-cuda.json"
 }
 old_bench() {
   [ -z "$OLD" ] && return 0
@@ -79,7 +82,10 @@ old_bench() {
 part1() {
   stitch_bench published fixed16 90
   old_bench published
-  stitch_bench published fixed16 60 half
+  stitch_bench published fixed16 60 images-half --image-precision half
+  step "matching alone, by thread layout and sampler (graph replays)"
+  limited 60 python -m profiling.bench_matching --device cuda:0 --json "$OUT_DIR/matching-cuda.json"
+  stitch_bench published fixed16 60 texture-cells --image-precision half --sampler texture --matching-order cells
   step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
   limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
   step "per-kernel profile, published"
@@ -91,7 +97,8 @@ part2() {
   # The accuracy of the default (fixed16) and of float32 storage: "metrics within 1 %" is judged on them.
   accuracy fixed16
   accuracy single
-  accuracy fixed16 half
+  accuracy fixed16 images-half --image-precision half
+  accuracy fixed16 texture --image-precision half --sampler texture --matching-order cells
   cuda_tests 240
 }
 part3() {

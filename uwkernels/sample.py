@@ -3,6 +3,10 @@
 The prepared images are stored as ``vec3`` (float32 RGB, 12 bytes a texel, three loads) or ``vec4h`` (RGB
 and a pad in float16, 8 bytes, one aligned load: a step of 1/8 of a colour level at 128-255);
 ``texel`` and ``store_texel`` are overloaded on the array's dtype, so that one generic kernel serves both.
+
+``CameraTextures`` holds up to four cameras' float16 images as textures; its ``bilinear`` overload samples them
+with the texture units' filter (on CUDA: bilinear weights in steps of 1/256 px, one instruction for the four
+texels; on the CPU Warp filters in software, in float32). Kernels that take ``images: Any`` accept either.
 """
 
 from typing import Any
@@ -11,6 +15,8 @@ import warp as wp
 
 IMAGE_PRECISIONS = {"single": wp.vec3, "half": wp.vec4h}
 DEFAULT_IMAGE_PRECISION = "single"
+SAMPLERS = ("kernel", "texture")  # bilinear on an image array, or CameraTextures
+DEFAULT_SAMPLER = "kernel"
 
 
 @wp.func
@@ -32,6 +38,68 @@ def store_texel(img: wp.array3d(dtype=wp.vec3), cam: int, y: int, x: int, v: wp.
 @wp.func
 def store_texel(img: wp.array3d(dtype=wp.vec4h), cam: int, y: int, x: int, v: wp.vec3):
     img[cam, y, x] = wp.vec4h(wp.float16(v[0]), wp.float16(v[1]), wp.float16(v[2]), wp.float16(0.0))
+
+
+MAX_TEXTURE_CAMERAS = 4
+
+
+@wp.struct
+class CameraTextures:
+    """Cameras 0-3 as float16 RGBA textures of width x height (linear filter, unnormalised coordinates,
+    clamped; the slots past the rig's cameras repeat camera 0)."""
+
+    t0: wp.Texture2D
+    t1: wp.Texture2D
+    t2: wp.Texture2D
+    t3: wp.Texture2D
+    width: int
+    height: int
+
+
+def camera_textures(ncam: int, width: int, height: int, device) -> tuple:
+    """(CameraTextures, [texture per camera]) for ``ncam`` <= MAX_TEXTURE_CAMERAS cameras of width x height,
+    to be filled by ``fill_textures``."""
+    if not 1 <= ncam <= MAX_TEXTURE_CAMERAS:
+        raise ValueError(f"texture sampling takes 1 to {MAX_TEXTURE_CAMERAS} cameras, not {ncam}")
+    textures = [wp.Texture2D(width=width, height=height, num_channels=4, dtype=wp.float16,
+                             filter_mode=wp.TextureFilterMode.LINEAR, address_mode=wp.TextureAddressMode.CLAMP,
+                             normalized_coords=False, device=device) for _ in range(ncam)]
+    s = CameraTextures()
+    slots = textures + [textures[0]] * (MAX_TEXTURE_CAMERAS - ncam)
+    s.t0, s.t1, s.t2, s.t3 = slots
+    s.width = width
+    s.height = height
+    return s, textures
+
+
+def fill_textures(textures: list, images: wp.array) -> None:
+    """Copy each camera of (ncam, H, W) vec4h ``images`` into its texture (asynchronous on CUDA, capturable
+    in a graph)."""
+    for c, tex in enumerate(textures):
+        view = images[c]
+        # Textures take (H, W, 4) scalars: the same memory seen as float16 channels.
+        tex.copy_from(wp.array(ptr=view.ptr, shape=(*view.shape, 4), dtype=wp.float16, device=images.device))
+
+
+@wp.func
+def bilinear(img: CameraTextures, cam: int, uv: wp.vec2):
+    """``bilinear`` through the texture units: the same footprint and validity (texel centres at integers,
+    invalid outside [0, W-1] x [0, H-1])."""
+    x = uv[0]
+    y = uv[1]
+    if not (x >= 0.0 and y >= 0.0 and x <= float(img.width - 1) and y <= float(img.height - 1)):
+        return wp.vec3(0.0), False
+    p = wp.vec2(x + 0.5, y + 0.5)
+    s = wp.vec4(0.0)
+    if cam == 0:
+        s = wp.texture_sample(img.t0, p, dtype=wp.vec4)
+    elif cam == 1:
+        s = wp.texture_sample(img.t1, p, dtype=wp.vec4)
+    elif cam == 2:
+        s = wp.texture_sample(img.t2, p, dtype=wp.vec4)
+    else:
+        s = wp.texture_sample(img.t3, p, dtype=wp.vec4)
+    return wp.vec3(s[0], s[1], s[2]), True
 
 
 @wp.func

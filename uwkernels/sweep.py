@@ -27,6 +27,7 @@ import numpy as np
 import warp as wp
 
 from . import camera as camera_mod
+from .bands import launch_rows
 from .coststore import store_cost
 from .sample import bilinear
 
@@ -208,25 +209,70 @@ def reference_colours(images: wp.array3d(dtype=Any), cam: int, grid_uv: wp.array
     guide[y, x] = c
 
 
+@wp.func
+def colour_cost(images: Any, cam: int, uv_packed: wp.uint32, inv_scale: float, g: wp.vec3):
+    """eq. 17 for one candidate: the mean absolute RGB difference between reference colour g and camera
+    cam's bilinear sample at the packed pixel; INVALID_COST where the camera does not see it."""
+    uv, seen = unpack_pixel(uv_packed, inv_scale)
+    if seen:
+        c, ok = bilinear(images, cam, uv)
+        if ok:
+            diff = c - g
+            return (wp.abs(diff[0]) + wp.abs(diff[1]) + wp.abs(diff[2])) / 3.0
+    return float(INVALID_COST)
+
+
 @wp.kernel(enable_backward=False)
-def matching_cost(images: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3),
-                  selected: wp.array2d(dtype=wp.int32), sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float,
-                  row0: int, cost: wp.array3d(dtype=Any)):
-    """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale).
-    sweep_uv: the packed sweep grid (pack_pixel with 1 / inv_scale); cost in any ``coststore`` storage; row0: the
-    first row of the launch (``bands.launch_rows``)."""
+def matching_cost(images: Any, guide: wp.array2d(dtype=wp.vec3), selected: wp.array2d(dtype=wp.int32),
+                  sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int, cost: wp.array3d(dtype=Any)):
+    """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale), one
+    thread per candidate and cell. images: the prepared images (``sample.IMAGE_PRECISIONS``) or
+    ``sample.CameraTextures``; sweep_uv: the packed sweep grid (pack_pixel with 1 / inv_scale); cost in any
+    ``coststore`` storage; row0: the first row of the launch (``bands.launch_rows``)."""
     i, y, x = wp.tid()
     y = y + row0
     cam = selected[y, x]
     value = float(INVALID_COST)
     if cam >= 0:
-        uv, seen = unpack_pixel(sweep_uv[i, y, x], inv_scale)
-        if seen:
-            c, ok = bilinear(images, cam, uv)
-            if ok:
-                diff = c - guide[y, x]
-                value = (wp.abs(diff[0]) + wp.abs(diff[1]) + wp.abs(diff[2])) / 3.0
+        value = colour_cost(images, cam, sweep_uv[i, y, x], inv_scale, guide[y, x])
     store_cost(cost, i, y, x, value)
+
+
+@wp.kernel(enable_backward=False)
+def matching_cost_cells(images: Any, guide: wp.array2d(dtype=wp.vec3), selected: wp.array2d(dtype=wp.int32),
+                        sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int,
+                        cost: wp.array3d(dtype=Any)):
+    """``matching_cost`` with one thread per cell for all its candidates: the cell's camera and reference
+    colour are read once, and its candidates, in turn, sample neighbouring texels along the epipolar curve
+    (cache hits), where one launch per candidate sweeps the whole image once per candidate. The same
+    values."""
+    y, x = wp.tid()
+    y = y + row0
+    cam = selected[y, x]
+    g = guide[y, x]
+    for i in range(cost.shape[0]):
+        value = float(INVALID_COST)
+        if cam >= 0:
+            value = colour_cost(images, cam, sweep_uv[i, y, x], inv_scale, g)
+        store_cost(cost, i, y, x, value)
+
+
+MATCHING_ORDERS = ("candidates", "cells")  # matching_cost, matching_cost_cells
+DEFAULT_MATCHING_ORDER = "candidates"
+
+
+def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.array, inv_scale: float,
+                    cost: wp.array, device, row_bands: int = 1, order: str = DEFAULT_MATCHING_ORDER) -> None:
+    """The matching cost of one reference into ``cost`` (N, M, M), by ``order`` (``MATCHING_ORDERS``): one
+    thread per candidate and cell, or per cell for all candidates; in ``row_bands`` CPU threads."""
+    inputs = [images, guide, selected, sweep_uv, inv_scale]
+    n, m_rows, m_cols = cost.shape
+    if order == "candidates":
+        launch_rows(matching_cost, (n, m_rows, m_cols), inputs, [cost], device, row_bands, row_axis=1)
+    elif order == "cells":
+        launch_rows(matching_cost_cells, (m_rows, m_cols), inputs, [cost], device, row_bands)
+    else:
+        raise ValueError(f"matching order must be one of {', '.join(MATCHING_ORDERS)}, got {order!r}")
 
 
 def half_fov_radians(fov_deg: float | None) -> float:

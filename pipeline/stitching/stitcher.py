@@ -39,6 +39,13 @@ class StitchConfig:
     # (float32 RGB, 12 bytes a texel) or "half" (float16 RGB and a pad, 8 bytes in one load; a step of 1/8
     # of a colour level at 128-255). Not a plan field.
     image_precision: str = sample.DEFAULT_IMAGE_PRECISION
+    # How the matching samples the other cameras (uwkernels.sample): "kernel" (bilinear in the kernel, float32
+    # weights) or "texture" (the texture units' filter on CUDA, weights in steps of 1/256 px; needs
+    # image_precision "half" and at most four cameras). Not a plan field.
+    sampler: str = sample.DEFAULT_SAMPLER
+    # Thread layout of the matching kernel (uwkernels.sweep.MATCHING_ORDERS): "candidates" (one thread per
+    # candidate and cell) or "cells" (one thread per cell for all candidates); the same costs. Not a plan field.
+    matching_order: str = sweep.DEFAULT_MATCHING_ORDER
     max_depth_ratio: float = 1.25      # quads whose corner distances differ more are disocclusions
     max_quad_span_px: float = 32.0
     inpaint_steps: int = 64            # how far (panorama pixels) the parallax inpainting searches
@@ -76,6 +83,18 @@ class StitchConfig:
         if self.image_precision not in sample.IMAGE_PRECISIONS:
             problems.append(f"image_precision must be one of {', '.join(map(repr, sample.IMAGE_PRECISIONS))}, "
                             f"got {self.image_precision!r}")
+        if self.sampler not in sample.SAMPLERS:
+            problems.append(f"sampler must be one of {', '.join(map(repr, sample.SAMPLERS))}, got {self.sampler!r}")
+        elif self.sampler == "texture":
+            if self.image_precision != "half":
+                problems.append("the texture sampler filters float16 images: it needs image_precision 'half', "
+                                f"got {self.image_precision!r}")
+            if ncam > sample.MAX_TEXTURE_CAMERAS:
+                problems.append(f"the texture sampler takes at most {sample.MAX_TEXTURE_CAMERAS} cameras, "
+                                f"the rig has {ncam}")
+        if self.matching_order not in sweep.MATCHING_ORDERS:
+            problems.append(f"matching_order must be one of {', '.join(map(repr, sweep.MATCHING_ORDERS))}, "
+                            f"got {self.matching_order!r}")
         if self.pano_width < 8 or self.pano_height < 4:
             problems.append(f"panorama size {self.pano_width}x{self.pano_height} is too small")
         if ncam < 2:
@@ -193,6 +212,11 @@ class Stitcher:
         self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
         image_dtype = sample.IMAGE_PRECISIONS[cfg.image_precision]
         self.images = wp.empty((ncam, self.height, self.width), dtype=image_dtype, device=dev)
+        # What the matching samples: the images, or textures filled from them every frame.
+        self.textures = []
+        self.match_images = self.images
+        if cfg.sampler == "texture":
+            self.match_images, self.textures = sample.camera_textures(ncam, self.width, self.height, dev)
         # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
         self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
         self._graph = None
@@ -345,7 +369,6 @@ class Stitcher:
         cfg = self.config
         dev = self.device
         M = cfg.matching_size
-        n = cfg.candidates
         H, W = cfg.pano_height, cfg.pano_width
         centre = _vec3(self.centre)
         nb = self.row_bands
@@ -354,14 +377,14 @@ class Stitcher:
             wp.launch(sample.prepare_images, dim=self.images.shape, device=dev,
                       inputs=[frames, self.gains, self.vignetting, 1 if cfg.vignetting is not None else 0],
                       outputs=[self.images])
+            sample.fill_textures(self.textures, self.images)
 
         def match():
             for ref in self.refs:
                 wp.launch(sweep.reference_colours, dim=(M, M), device=dev,
                           inputs=[self.images, ref["index"], ref["grid_uv"], ref["valid"]], outputs=[ref["guide"]])
-                bands.launch_rows(sweep.matching_cost, (n, M, M),
-                                  [self.images, ref["guide"], ref["selected"], ref["sweep_uv"], 1.0 / self.pack_scale],
-                                  [ref["cost"]], dev, nb, row_axis=1)
+                sweep.launch_matching(self.match_images, ref["guide"], ref["selected"], ref["sweep_uv"],
+                                      1.0 / self.pack_scale, ref["cost"], dev, nb, cfg.matching_order)
 
         def aggregate_and_select():
             for ref in self.refs:

@@ -182,6 +182,20 @@ def test_half_precision_images_keep_the_panorama(scene, stitched):
     assert diff.max() <= 2 and np.mean(diff <= 1) > 0.999, (diff.max(), np.mean(diff <= 1))
 
 
+def test_texture_sampler_and_cell_layout_keep_the_panorama(scene, stitched):
+    """The matching through textures (float16 images, the texture units' filter on CUDA, software on the CPU)
+    with one thread per cell: the distances of the float32 kernel sampler, the colours (blended from the
+    float16 images, not the textures) within a level."""
+    rig, frames, _ = scene
+    st, a = stitched
+    tex = Stitcher(rig, _config(image_precision="half", sampler="texture", matching_order="cells"), "cpu").build()
+    assert len(tex.textures) == len(rig.cameras) and tex.match_images is not tex.images
+    b = tex.stitch_numpy(frames)
+    _assert_distances_close(a, b, st.config, 0.99)
+    diff = np.abs(a["rgb"].astype(int) - b["rgb"].astype(int))
+    assert diff.max() <= 2 and np.mean(diff <= 1) > 0.999, (diff.max(), np.mean(diff <= 1))
+
+
 def test_repeatable(scene, stitched):
     _, frames, _ = scene
     st, a = stitched
@@ -210,6 +224,15 @@ def test_bad_input(scene, stitched, tmp_path):
             Stitcher(rig, _config(inpaint_blend_ratio=ratio), "cpu")
     with pytest.raises(Uw360Error, match=r"image_precision must be one of 'single', 'half', got 'fp8'"):
         Stitcher(rig, _config(image_precision="fp8"), "cpu")
+    with pytest.raises(Uw360Error, match=r"texture sampler filters float16 images: it needs image_precision 'half'"):
+        Stitcher(rig, _config(sampler="texture"), "cpu")
+    with pytest.raises(Uw360Error, match=r"sampler must be one of 'kernel', 'texture', got 'gpu'"):
+        Stitcher(rig, _config(sampler="gpu"), "cpu")
+    with pytest.raises(Uw360Error, match=r"matching_order must be one of 'candidates', 'cells', got 'rows'"):
+        Stitcher(rig, _config(matching_order="rows"), "cpu")
+    five = Rig(rig.cameras + [dataclasses.replace(rig.cameras[0], name="extra")])
+    with pytest.raises(Uw360Error, match=r"texture sampler takes at most 4 cameras, the rig has 5"):
+        Stitcher(five, _config(image_precision="half", sampler="texture"), "cpu")
 
 
 def test_cameras_that_do_not_overlap(scene):

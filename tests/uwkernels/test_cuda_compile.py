@@ -3,7 +3,8 @@
 Warp's codegen for CUDA and NVRTC run without a driver, so this catches a kernel that runs on the CPU but
 does not build for CUDA (a builtin or type the CUDA path lacks, a generic overload that does not resolve)
 before the GPU machine does. A subprocess exercises, at tiny sizes on the CPU, what the GPU benchmarks run
-(the stitcher with every cost storage and both image storages, launched stage by stage and as the
+(the stitcher with every cost storage, both image storages and the texture sampler; the matching
+kernels by layout and sampler; launched stage by stage and as the
 captured-graph entry; the pyramid's per-slice kernels; the renderer; the ray tables of the uwa360 rig, of
 every lens in air and of the fisheye in every housing shape, and its projection through each), which
 loads their modules and instantiates the generic kernels' overloads, then compiles for CUDA every Warp
@@ -35,13 +36,16 @@ def _nvrtc_archs():
 
 def _exercise():
     """Run the GPU session's paths on the CPU at tiny sizes (their modules load and overloads resolve)."""
-    from profiling import bench_raytables, bench_render, bench_stitch
+    from profiling import bench_matching, bench_raytables, bench_render, bench_stitch
     from uwkernels import camera, coststore
     from uwkernels.types import HOUSING_SLOTS
 
     for precision in coststore.PRECISIONS:  # each also replays the frame as the captured-graph entry
         bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, cost_precision=precision)
     bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half")  # the float16 images' overloads
+    bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
+                     matching_order="cells")  # the textures' overloads
+    bench_matching.run("cpu", "tiny", 1, "fixed16")  # every image storage and sampler, both thread layouts
     bench_render.run("cpu", (32, 24), supersample=1, repeats=1)
     bench_raytables.run("cpu", repeats=1, scale=0.02)
     # Every lens in air and every housing shape (with the fisheye lens): their camera kernels.

@@ -79,6 +79,54 @@ def test_half_images_sample_the_float16_texels(device, rng):
     assert np.abs(results["half"][0][inside] - results["single"][0][inside]).max() <= 0.125
 
 
+def test_texture_sampler_matches_the_float16_bilinear(device, rng):
+    """``CameraTextures`` through ``bilinear``: the same validity as the array sampler, over the whole image and
+    past its edges, for each of four cameras (each slot its own texture); the values are the bilinear sample
+    of the float16 texels, to float32 rounding on the CPU (software filter) and within the 1/256 px steps of
+    the texture units' weights on CUDA (at most 255/512 of a level on each side of a texel step)."""
+    ncam, h, w = 4, 29, 41
+    texels = rng.uniform(0, 255, size=(ncam, h, w, 4)).astype(np.float16)
+    texels[..., 3] = 0
+    images = wp.array(texels, dtype=wp.vec4h, device=device)
+    textures, per_camera = sample.camera_textures(ncam, w, h, device)
+    sample.fill_textures(per_camera, images)
+    uv = np.column_stack([rng.uniform(-2, w + 1, 4000), rng.uniform(-2, h + 1, 4000)]).astype(np.float32)
+    uv[:4] = [[0.0, 0.0], [w - 1, h - 1], [np.nan, 3.0], [w - 1 + 1e-3, 2.0]]
+    cams = rng.integers(0, ncam, len(uv)).astype(np.int32)
+
+    @wp.kernel
+    def k(images: Any, cams: wp.array(dtype=wp.int32), uv: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec3),
+          ok: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        c, v = sample.bilinear(images, cams[i], uv[i])
+        out[i] = c
+        ok[i] = wp.where(v, 1, 0)
+
+    results = {}
+    for name, src in (("array", images), ("texture", textures)):
+        out = wp.zeros(len(uv), dtype=wp.vec3, device=device)
+        ok = wp.zeros(len(uv), dtype=wp.int32, device=device)
+        wp.launch(k, dim=len(uv), device=device, inputs=[src, wp.array(cams, dtype=wp.int32, device=device),
+                                                        wp.array(uv, dtype=wp.vec2, device=device), out, ok])
+        results[name] = out.numpy(), ok.numpy().astype(bool)
+    ref = np.full((len(uv), 3), np.nan)
+    for c in range(ncam):
+        sel = cams == c
+        ref[sel] = stitch_ref.bilinear(texels[c, ..., :3].astype(np.float64), uv[sel, 0].astype(np.float64),
+                                       uv[sel, 1].astype(np.float64))
+    inside = ~np.isnan(ref[:, 0])
+    assert inside[:2].all() and not inside[2:4].any() and 0.7 < inside.mean() < 0.95
+    for name, (out, ok) in results.items():
+        assert (ok == inside).all(), name
+    tol = 2e-3 if device == "cpu" else 255.0 / 256.0 + 2e-3
+    np.testing.assert_allclose(results["texture"][0][inside], ref[inside], atol=tol)
+    np.testing.assert_allclose(results["array"][0][inside], ref[inside], atol=2e-3)
+    # Each camera samples its own texture: a wrong slot would miss by tens of levels.
+    assert np.abs(results["texture"][0][inside] - ref[inside]).mean() < (1e-4 if device == "cpu" else 0.2)
+    with pytest.raises(ValueError, match="1 to 4 cameras, not 5"):
+        sample.camera_textures(5, w, h, device)
+
+
 def test_matching_cost_of_a_known_shift(device, rng):
     """A second camera that sees the reference shifted by 3 px: the candidate whose sweep pixel carries that
     shift has zero cost, the others the reference's mean absolute difference (eq. 17)."""
@@ -105,6 +153,17 @@ def test_matching_cost_of_a_known_shift(device, rng):
                        wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale], [cost], device, 3,
                       row_axis=1)
     c = cost.numpy()
+    # One thread per cell for all candidates, in row bands: the same costs.
+    cells = wp.zeros((n, h, w), dtype=wp.float32, device=device)
+    sweep.launch_matching(images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
+                          wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale, cells, device, 3,
+                          order="cells")
+    if device == "cpu":
+        np.testing.assert_array_equal(cells.numpy(), c)
+    else:
+        np.testing.assert_allclose(cells.numpy(), c, rtol=1e-6, atol=1e-4)
+    with pytest.raises(ValueError, match="matching order must be one of candidates, cells"):
+        sweep.launch_matching(images.to(device), None, None, packed, 1.0, cells, device, order="rows")
     for precision in ("half", "fixed16"):  # the 16-bit storages hold the float32 cost as coststore encodes it
         stored = wp.zeros((n, h, w), dtype=coststore.dtype_of(precision), device=device)
         wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,

@@ -1,0 +1,88 @@
+"""The matching cost alone (``uwkernels.sweep.launch_matching``, both references), by thread layout and by
+how the other cameras are sampled: float32 or float16 images with the kernel's bilinear, or float16
+textures through the texture units.
+
+The published setting (or ``--setting``) with bench_stitch's textured frames; on CUDA each variant's two
+launches are captured as a graph and the replays timed. Every variant's costs are compared with the
+float32, one-thread-per-candidate costs (reported: the largest and the mean absolute difference, 0-255).
+Run: python -m profiling.bench_matching --device cuda:0 [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+import warp as wp
+
+
+def run(device: str, setting_name: str, repeats: int, precision: str):
+    from pipeline.stitching import StitchConfig, Stitcher
+    from profiling.bench_stitch import SETTINGS, rig_for, textured_frames
+    from profiling.harness import StageTimer
+    from uwkernels import coststore, sample, sweep
+
+    setting = SETTINGS[setting_name]
+    rig = rig_for(setting)
+    cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
+                       pano_width=setting["pano"][0], pano_height=setting["pano"][1], cost_precision=precision,
+                       image_precision="half", sampler="texture")
+    st = Stitcher(rig, cfg, device).build()
+    frames = wp.array(textured_frames(rig), dtype=wp.uint8, device=device)
+    st.stages(frames)[0][1]()  # prepare: float16 images and their textures
+    single = wp.empty(st.images.shape, dtype=wp.vec3, device=device)
+    wp.launch(sample.prepare_images, dim=single.shape, device=device,
+              inputs=[frames, st.gains, st.vignetting, 0], outputs=[single])
+    sources = {"single": single, "half": st.images, "texture": st.match_images}
+    dtype = coststore.dtype_of(precision)
+    out = [wp.empty(ref["cost"].shape, dtype=dtype, device=device) for ref in st.refs]
+    timer = StageTimer(device, warmup=3, repeats=repeats)
+    is_cuda = wp.get_device(device).is_cuda
+    baseline = None
+    for images in ("single", "half", "texture"):
+        for order in sweep.MATCHING_ORDERS:
+            def step(images=sources[images], order=order):
+                for ref, cost in zip(st.refs, out):
+                    sweep.launch_matching(images, ref["guide"], ref["selected"], ref["sweep_uv"], 1.0 / st.pack_scale,
+                                          cost, device, st.row_bands, order)
+
+            step()  # compiles
+            fn = step
+            if is_cuda:
+                with wp.ScopedCapture(device=device) as capture:
+                    step()
+                fn = lambda graph=capture.graph: wp.capture_launch(graph)  # noqa: E731
+            record = timer.time(f"{images} images, one thread per {order[:-1]}", fn)
+            costs = np.stack([coststore.decode(c.numpy()) for c in out])
+            if baseline is None:
+                baseline = costs
+            diff = np.abs(costs - baseline)
+            record["max_cost_difference"] = float(diff.max())
+            record["mean_cost_difference"] = float(diff.mean())
+    info = dict(setting=setting_name, matching=cfg.matching_size, candidates=cfg.candidates, cost_precision=precision,
+                inputs=f"{len(rig.cameras)}x{rig.cameras[0].width}x{rig.cameras[0].height}")
+    return timer, info
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cuda:0" if wp.get_cuda_device_count() else "cpu")
+    p.add_argument("--setting", default=None, help="a bench_stitch setting (default: published on CUDA, tiny on the CPU)")
+    p.add_argument("--precision", default="fixed16", help="cost storage")
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    wp.init()
+    setting = a.setting or ("published" if wp.get_device(a.device).is_cuda else "tiny")
+    timer, info = run(a.device, setting, a.repeats, a.precision)
+    print(timer.table())
+    for s in timer.results():
+        print(f"{s['stage']}: cost difference max {s['max_cost_difference']:.3g}, mean {s['mean_cost_difference']:.3g}")
+    if a.json:
+        timer.to_json(a.json, setting=info)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -128,6 +128,14 @@ class BoundedQueue:
             self._cond.notify_all()
             return item
 
+    def peek(self):
+        """The oldest droppable item (the next set, not a marker), without taking it; None when there is none."""
+        with self._cond:
+            for keep, item in self._items:
+                if not keep:
+                    return item
+            return None
+
     def drain(self) -> list:
         with self._cond:
             items = [item for _, item in self._items]
@@ -387,6 +395,62 @@ def _copy_pool():
         return _COPY_POOL
 
 
+def _settle(futures) -> None:
+    """Wait for copies whose result nobody will read (their errors belong to a set that is not stitched)."""
+    for f in futures:
+        f.exception()
+
+
+class HostStaging:
+    """Two host buffers of a set's images, so that the copies of the next set into one run while the other's
+    transfer and the stitching of its set go on.
+
+    ``take(images)`` returns (buffer index, futures) of this set's copies: those ``prefetch`` started, or new ones
+    into the buffer the last set did not use; ``prefetch(images)`` (after ``take``) starts the next set's
+    copies into the other buffer. A prefetched set that never comes (the queue dropped it) is waited for
+    and discarded. Each future is an ``np.copyto`` into buffer[c] in the copy pool: its result raises what
+    the copy raised (a camera of the wrong shape)."""
+
+    def __init__(self, buffers: list):
+        if len(buffers) != 2:
+            raise ValueError("HostStaging takes two buffers")
+        self.buffers = buffers
+        self._last = 1  # the buffer the last set used
+        self._pending = None  # (images, buffer index, futures) of the prefetched set
+        self.prefetched = 0  # sets whose copies a prefetch had started (for reports and tests)
+
+    def _start(self, images, index: int):
+        futures = [_copy_pool().submit(np.copyto, self.buffers[index][c], img) for c, img in enumerate(images)]
+        return futures
+
+    def take(self, images):
+        pending, self._pending = self._pending, None
+        if pending is not None and pending[0] is images:
+            self.prefetched += 1
+            index, futures = pending[1], pending[2]
+        else:
+            if pending is not None:
+                _settle(pending[2])
+            index = 1 - self._last
+            futures = self._start(images, index)
+        self._last = index
+        return index, futures
+
+    def prefetch(self, images) -> None:
+        if self._pending is not None:
+            if self._pending[0] is images:
+                return
+            _settle(self._pending[2])
+        index = 1 - self._last
+        self._pending = (images, index, self._start(images, index))
+
+    def close(self) -> None:
+        """Wait for a prefetch still running (its buffer may be freed after this)."""
+        if self._pending is not None:
+            _settle(self._pending[2])
+            self._pending = None
+
+
 class StitchStage:
     """The per-set device work around a built ``Stitcher``: upload the frames into its fixed frame
     buffer, run the kernel sequence (captured as a graph when ``graph``; default on CUDA), and copy the
@@ -420,13 +484,18 @@ class StitchStage:
         ncam = len(stitcher.rig.cameras)
         self.frame_shape = (stitcher.height, stitcher.width, 3)
         self.pano_shape = (stitcher.config.pano_height, stitcher.config.pano_width)
+        self._host = None
         if self.is_cuda:
-            self._staging = wp.empty((ncam, *self.frame_shape), dtype=wp.uint8, device="cpu", pinned=True)
-            self._staging_views = [self._staging[c] for c in range(ncam)]
+            # Two page-locked buffers: the next set's host copies (``process(..., upcoming=)``) fill one while
+            # the other's transfer runs.
+            self._pinned = [wp.empty((ncam, *self.frame_shape), dtype=wp.uint8, device="cpu", pinned=True)
+                            for _ in range(2)]
+            self._pinned_views = [[buf[c] for c in range(ncam)] for buf in self._pinned]
+            self._host = HostStaging([buf.numpy() for buf in self._pinned])
             self._targets = [stitcher.frame_buffer[c] for c in range(ncam)]
+            self._staging_np = self._host.buffers[0]  # "direct" uploads copy the odd camera here
         else:
-            self._staging = stitcher.frame_buffer  # the CPU frame buffer itself: no copy needed
-        self._staging_np = self._staging.numpy()
+            self._staging_np = stitcher.frame_buffer.numpy()  # the CPU frame buffer itself: no copy needed
         self.upload_trials_s = {}
         if not self.is_cuda:
             self.upload_method = "host"
@@ -463,18 +532,24 @@ class StitchStage:
                                "; ".join(f"{m}: {e}" for m, e in failures.items()))
         self.upload_method = min(self.upload_trials_s, key=self.upload_trials_s.get)
 
-    def _upload(self, images, method: str | None = None) -> None:
+    def _upload(self, images, method: str | None = None, upcoming=None) -> None:
         """The set's images into the frame buffer by ``method`` (default: the chosen one); returns when
         they are there. Host copies of the cameras run in parallel threads (NumPy releases the GIL while
         it copies; one thread alone reaches a fraction of the host's memory bandwidth), and on CUDA each
-        camera's transfer from pinned memory starts as soon as its copy is done; every Warp call stays on
-        this thread."""
+        camera's transfer starts as soon as its copy is done; every Warp call stays on this thread. With
+        the pinned method, ``upcoming`` (the next set's images) starts its host copies into the other
+        pinned buffer once this set's are done, to run during this set's transfer and stitching."""
         wp = self._wp
         method = "host" if not self.is_cuda else (method or self.upload_method)
-        direct = [method == "direct" and img.shape == self.frame_shape and img.dtype == np.uint8
-                  and img.flags.c_contiguous for img in images]
-        copies = [None if d else _copy_pool().submit(np.copyto, self._staging_np[c], img)
-                  for c, (img, d) in enumerate(zip(images, direct))]
+        if method == "pinned":
+            index, copies = self._host.take(images)
+            sources = self._pinned_views[index]
+        else:
+            direct = [method == "direct" and img.shape == self.frame_shape and img.dtype == np.uint8
+                      and img.flags.c_contiguous for img in images]
+            copies = [None if d else _copy_pool().submit(np.copyto, self._staging_np[c], img)
+                      for c, (img, d) in enumerate(zip(images, direct))]
+            sources = self._pinned_views[0] if self.is_cuda else None
         try:
             for c, (img, copy) in enumerate(zip(images, copies)):
                 if copy is not None:
@@ -484,13 +559,19 @@ class StitchStage:
                 if copy is None:
                     wp.copy(self._targets[c], wp.array(img, dtype=wp.uint8, device="cpu", copy=False))
                 else:
-                    wp.copy(self._targets[c], self._staging_views[c])  # from pinned memory: asynchronous
+                    wp.copy(self._targets[c], sources[c])  # from pinned memory: asynchronous
         finally:
-            for copy in copies:  # no copy of this set may still write into the buffers when the next begins
-                if copy is not None:
-                    copy.exception()
+            # No copy of this set may still write into the buffers when the next begins.
+            _settle([copy for copy in copies if copy is not None])
             if self.is_cuda:
                 wp.synchronize_device(self.device)
+        if method == "pinned" and upcoming is not None:
+            self._host.prefetch(upcoming)
+
+    def finish(self) -> None:
+        """Wait for the host copies of a set prefetched but never stitched (before the buffers go)."""
+        if self._host is not None:
+            self._host.close()
 
     def _stitch(self):
         """The kernel sequence on the frame buffer (a captured graph when ``graph``), device synchronised."""
@@ -507,12 +588,14 @@ class StitchStage:
         wp.synchronize_device(self.device)
         return out
 
-    def process(self, images, want_points: bool = False, want_measured: bool = False) -> tuple:
+    def process(self, images, want_points: bool = False, want_measured: bool = False, upcoming=None) -> tuple:
         """images: per camera (H, W, 3) uint8 BGR. Returns (rgb, distance, points or None, measured or None,
         timings); measured: (Hp, Wp) bool, True where stereo measured the distance (False: inpainted or
-        unknown)."""
+        unknown). ``upcoming``: the images of the set expected next, if known (on CUDA with pinned upload
+        their host copies run during this set's transfer and stitching; the next ``process`` of that very
+        list uses them, any other list is copied as usual)."""
         t0 = time.perf_counter()
-        self._upload(images)
+        self._upload(images, upcoming=upcoming)
         t1 = time.perf_counter()
         out = self._stitch()
         t2 = time.perf_counter()
@@ -538,7 +621,7 @@ class FunctionStage:
         self.frame_shape = tuple(frame_shape)
         self.pano_shape = tuple(pano_shape)
 
-    def process(self, images, want_points: bool = False, want_measured: bool = False):
+    def process(self, images, want_points: bool = False, want_measured: bool = False, upcoming=None):
         t0 = time.perf_counter()
         rgb, distance = self.fn(images)
         t1 = time.perf_counter()
@@ -965,9 +1048,11 @@ class Runtime:
                 t_dequeue = time.monotonic()
                 want_points = any(_wants(s, "wants_points", fs.index) for s in self._active_sinks)
                 want_measured = any(_wants(s, "wants_measured", fs.index) for s in self._active_sinks)
+                upcoming = self.set_queue.peek()  # its host copies may run while this set is stitched
                 try:
-                    rgb, distance, points, measured, timings = self.stage.process(fs.images, want_points,
-                                                                                  want_measured)
+                    rgb, distance, points, measured, timings = self.stage.process(
+                        fs.images, want_points, want_measured,
+                        upcoming=upcoming.images if isinstance(upcoming, FrameSet) else None)
                 except Exception as exc:
                     self._count(failed=1)
                     failures_in_row += 1
@@ -1006,6 +1091,9 @@ class Runtime:
     def _shutdown(self, readers, timer, sink_thread) -> None:
         self._stop.set()
         self.set_queue.close()
+        finish = getattr(self.stage, "finish", None)
+        if finish is not None:  # copies of a set prefetched but never stitched
+            finish()
         for t in readers:
             # A reader blocked in a network read returns within the stream's read timeout.
             t.join(timeout=10.0)

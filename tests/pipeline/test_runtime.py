@@ -21,7 +21,8 @@ from pipeline import live
 from pipeline.cli import main as cli_main
 from pipeline.errors import Uw360Error
 from pipeline.rig import load_rig
-from pipeline.runtime import (BoundedQueue, FunctionStage, Runtime, RuntimeConfig, StitchStage, host_rss_bytes)
+from pipeline.runtime import (BoundedQueue, FunctionStage, HostStaging, Runtime, RuntimeConfig, StitchStage,
+                              host_rss_bytes)
 from pipeline.sinks import LatestSink, RerunSink, StillsSink, VideoSink, write_exr
 from pipeline.sources import ArrayStream, Packet, Stream, StreamError, open_source
 from pipeline.stitching import StitchConfig, Stitcher
@@ -111,7 +112,78 @@ def test_bounded_queue_drops_the_oldest_or_waits():
     assert b.put("d") == -1  # a waiting put is released (refused) by close
 
 
+def test_bounded_queue_peek_shows_the_next_item_and_skips_markers():
+    q = BoundedQueue(3, drop_oldest=True)
+    assert q.peek() is None
+    q.put("status", keep=True)
+    assert q.peek() is None  # markers are not sets
+    q.put("a")
+    q.put("b")
+    assert q.peek() == "a" and len(q) == 2  # nothing taken
+    assert q.get(0) == "status" and q.get(0) == "a" and q.peek() == "b"
+
+
+def test_host_staging_prefetches_into_the_other_buffer(rng):
+    """A set's copies go to the buffer the last set did not use; the next set's prefetch into the other,
+    leaving this set's buffer as it was (its transfer may still be running); a prefetched set is taken
+    without a second copy, one that never comes is waited for and discarded, and a copy's error is the
+    error of the set it belongs to."""
+    shape = (4, 6, 5, 3)
+    buffers = [np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)]
+    staging = HostStaging(buffers)
+    sets = [[rng.integers(0, 255, shape[1:], dtype=np.uint8) for _ in range(4)] for _ in range(4)]
+    index, copies = staging.take(sets[0])
+    [f.result() for f in copies]
+    assert index == 0 and np.array_equal(buffers[0], np.stack(sets[0]))
+    staging.prefetch(sets[1])
+    staging.prefetch(sets[1])  # the same set again: nothing new
+    index, copies = staging.take(sets[1])
+    [f.result() for f in copies]
+    assert index == 1 and staging.prefetched == 1 and np.array_equal(buffers[1], np.stack(sets[1]))
+    assert np.array_equal(buffers[0], np.stack(sets[0]))
+    staging.prefetch(sets[2])  # never taken: the queue dropped it
+    index, copies = staging.take(sets[3])
+    [f.result() for f in copies]
+    assert index == 0 and staging.prefetched == 1 and np.array_equal(buffers[0], np.stack(sets[3]))
+    assert np.array_equal(buffers[1], np.stack(sets[1]))  # the set being transferred is untouched
+    bad = [img.copy() for img in sets[0]]
+    bad[2] = bad[2][:-1]
+    staging.prefetch(bad)
+    index, copies = staging.take(bad)
+    with pytest.raises(ValueError):
+        [f.result() for f in copies]
+    staging.prefetch(sets[0])
+    staging.close()
+    assert np.array_equal(buffers[1 - index], np.stack(sets[0]))
+    with pytest.raises(ValueError, match="two buffers"):
+        HostStaging(buffers[:1])
+
+
 # -------------------------------------------------------------------------------------------- runtime
+
+
+def test_the_runtime_hands_the_stage_the_next_queued_set(rng):
+    """While a set is stitched, the stage is told the images of the set queued after it (for their upload
+    to start early): every hint names a set that was received, and where the stage is slower than the source,
+    nearly every processed set was hinted by the one before."""
+    seen, hints = [], []
+
+    class Recording(FunctionStage):
+        def process(self, images, want_points=False, want_measured=False, upcoming=None):
+            seen.append(images)
+            hints.append(upcoming)
+            return super().process(images, want_points, want_measured)
+
+    inner = _mean_stage(delay_s=0.005)
+    stage = Recording(inner.fn, inner.frame_shape, inner.pano_shape)
+    sets = _textured_sets(rng, 3)
+    rt = Runtime([ArrayStream(sets, count=30)], stage, [ListSink()], RuntimeConfig(status_interval_s=1e9))
+    c = rt.run()["counters"]
+    assert c["stitched"] == len(seen) == 30
+    hinted = sum(h is not None and h is nxt for h, nxt in zip(hints, seen[1:]))
+    assert hinted >= 25, hinted
+
+
 
 
 def test_on_demand_source_stitches_every_set_and_counts_exactly(rng):
@@ -526,6 +598,17 @@ def test_stitch_stage_matches_the_stitcher_with_and_without_a_captured_graph(rng
             assert set(timings) == {"upload", "stitch", "download"}
         assert stages[0].process(images)[2:4] == (None, None)  # neither asked for
     assert graph.graph  # the captured path ran (it falls back to plain launches only on failure)
+    # the next set's images announced (its host copies start early with pinned upload): the same panoramas,
+    # also where the announced set is not the one that comes next
+    for stage in stages:
+        order = [0, 1, 2, 2, 0]
+        for k, i in enumerate(order):
+            upcoming = sets[(i + 1) % 3] if k < len(order) - 1 else None
+            distance = stage.process(sets[i], upcoming=upcoming)[1]
+            np.testing.assert_array_equal(distance, stitcher.stitch_numpy(sets[i])["distance"])
+        stage.finish()
+    if device != "cpu":
+        assert stages[-2]._host.prefetched >= 2  # the pinned stage took announced sets without a second copy
     # a camera of the wrong size: the caller hears of it, and the next set stitches as if it never came
     for stage in stages:
         bad = [img.copy() for img in sets[1]]
@@ -534,6 +617,12 @@ def test_stitch_stage_matches_the_stitcher_with_and_without_a_captured_graph(rng
             stage.process(bad)
         rgb, distance = stage.process(sets[2])[:2]
         np.testing.assert_array_equal(distance, stitcher.stitch_numpy(sets[2])["distance"])
+        # announced before it comes: the error is that set's, not the one stitched meanwhile
+        distance = stage.process(sets[0], upcoming=bad)[1]
+        np.testing.assert_array_equal(distance, stitcher.stitch_numpy(sets[0])["distance"])
+        with pytest.raises(ValueError):
+            stage.process(bad)
+        np.testing.assert_array_equal(stage.process(sets[2])[1], stitcher.stitch_numpy(sets[2])["distance"])
 
 
 def test_file_sinks_write_video_stills_and_point_clouds(tmp_path, rng, tiny_stitcher):

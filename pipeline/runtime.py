@@ -379,6 +379,7 @@ class StitchResult:
 
 UPLOADS = ("auto", "pinned", "direct")
 _UPLOAD_TRIALS = 3  # uploads timed per method when the stage chooses
+_DOWNLOAD_CHUNKS = 4  # row chunks per panorama array copied out of page-locked memory in parallel
 _COPY_POOL = None
 _COPY_POOL_LOCK = threading.Lock()
 
@@ -485,6 +486,7 @@ class StitchStage:
         self.frame_shape = (stitcher.height, stitcher.width, 3)
         self.pano_shape = (stitcher.config.pano_height, stitcher.config.pano_width)
         self._host = None
+        self._download_buffers = {}  # (device pointer, shape, dtype) -> page-locked host buffer
         if self.is_cuda:
             # Two page-locked buffers: the next set's host copies (``process(..., upcoming=)``) fill one while
             # the other's transfer runs.
@@ -568,6 +570,38 @@ class StitchStage:
         if method == "pinned" and upcoming is not None:
             self._host.prefetch(upcoming)
 
+    def _download(self, arrays) -> list:
+        """Device arrays (None: skipped) -> new host arrays: each copied into a page-locked buffer of its own
+        (the transfers run at the bus's speed, where pageable memory halves it or worse), then out of it in
+        row chunks by the copy threads."""
+        wp = self._wp
+        pinned = []
+        for a in arrays:
+            if a is None:
+                pinned.append(None)
+                continue
+            key = (a.ptr, a.shape, a.dtype)
+            buf = self._download_buffers.get(key)
+            if buf is None:
+                buf = self._download_buffers[key] = wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True)
+            wp.copy(buf, a)
+            pinned.append(buf)
+        wp.synchronize_device(self.device)
+        outs, copies = [], []
+        for buf in pinned:
+            if buf is None:
+                outs.append(None)
+                continue
+            src = buf.numpy()
+            dst = np.empty_like(src)
+            rows = max(1, -(-src.shape[0] // _DOWNLOAD_CHUNKS))
+            copies += [_copy_pool().submit(np.copyto, dst[r:r + rows], src[r:r + rows])
+                       for r in range(0, src.shape[0], rows)]
+            outs.append(dst)
+        for c in copies:
+            c.result()
+        return outs
+
     def finish(self) -> None:
         """Wait for the host copies of a set prefetched but never stitched (before the buffers go)."""
         if self._host is not None:
@@ -599,13 +633,12 @@ class StitchStage:
         t1 = time.perf_counter()
         out = self._stitch()
         t2 = time.perf_counter()
-        rgb = out.rgb.numpy()
-        distance = out.distance.numpy()
-        points = out.points.numpy() if want_points else None
+        if self.is_cuda:
+            rgb, distance, points = self._download([out.rgb, out.distance, out.points if want_points else None])
+        else:  # CPU arrays are views of buffers the next set overwrites
+            rgb, distance = out.rgb.numpy().copy(), out.distance.numpy().copy()
+            points = out.points.numpy().copy() if want_points else None
         measured = self.stitcher.measured_mask() if want_measured else None
-        if not self.is_cuda:  # CPU arrays are views of buffers the next set overwrites
-            rgb, distance = rgb.copy(), distance.copy()
-            points = None if points is None else points.copy()
         if points is not None:
             points = points.reshape(*self.pano_shape, 3)
         t3 = time.perf_counter()

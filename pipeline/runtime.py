@@ -602,6 +602,11 @@ class StitchStage:
             c.result()
         return outs
 
+    @property
+    def prefetched_sets(self) -> int:
+        """Sets whose host copies had started while the set before them was stitched (pinned upload)."""
+        return 0 if self._host is None else self._host.prefetched
+
     def finish(self) -> None:
         """Wait for the host copies of a set prefetched but never stitched (before the buffers go)."""
         if self._host is not None:

@@ -100,6 +100,8 @@ def _run(streams, stitcher, max_frames=None):
         "sets_per_s": c["stitched"] / snap["elapsed_s"] if snap["elapsed_s"] > 0 else 0.0,
         "stages_ms": {k: {q: round(v, 3) for q, v in s.items()} for k, s in snap["stages"].items()},
         "queue_high_water": snap["queue"]["sets_high_water"],
+        "upload_method": getattr(rt.stage, "upload_method", None),
+        "prefetched_sets": getattr(rt.stage, "prefetched_sets", 0),
     }
     if health.samples:
         last = health.samples[-1]

@@ -608,7 +608,7 @@ def test_stitch_stage_matches_the_stitcher_with_and_without_a_captured_graph(rng
             np.testing.assert_array_equal(distance, stitcher.stitch_numpy(sets[i])["distance"])
         stage.finish()
     if device != "cpu":
-        assert stages[-2]._host.prefetched >= 2  # the pinned stage took announced sets without a second copy
+        assert stages[-2].prefetched_sets >= 2  # the pinned stage took announced sets without a second copy
     # a camera of the wrong size: the caller hears of it, and the next set stitches as if it never came
     for stage in stages:
         bad = [img.copy() for img in sets[1]]

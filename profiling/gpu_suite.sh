@@ -91,7 +91,11 @@ part1() {
   step "per-kernel profile, published"
   limited 60 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
   stitch_bench full fixed16 90
+  stitch_bench full fixed16 60 texture-cells --image-precision half --sampler texture --matching-order cells
   pipeline_bench 100 120
+  step "CUDA tests of the paths new since the last GPU run (texture sampler, matching layouts, pyramid, stage)"
+  limited 120 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/pipeline/test_runtime.py \
+    -k "texture or known_shift or slice_parallel or downsample or stitch_stage"
 }
 part2() {
   # The accuracy of the default (fixed16) and of float32 storage: "metrics within 1 %" is judged on them.

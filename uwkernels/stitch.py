@@ -95,38 +95,51 @@ def _raster_triangle(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, 
 
 
 @wp.kernel(enable_backward=False)
-def rasterise_reference(distance: wp.array2d(dtype=wp.float32), origin: wp.array2d(dtype=wp.vec3),
-                        direction: wp.array2d(dtype=wp.vec3), R_rig_ref: wp.mat33, t_rig_ref: wp.vec3,
-                        centre: wp.vec3, max_ratio: float, max_span: float, depth: wp.array2d(dtype=wp.int32)):
-    """Draw the reference's grid quads into the depth buffer (viewed as int32, see ``depth_min``)."""
+def reference_vertices(distance: wp.array2d(dtype=wp.float32), origin: wp.array2d(dtype=wp.vec3),
+                       direction: wp.array2d(dtype=wp.vec3), R_rig_ref: wp.mat33, t_rig_ref: wp.vec3,
+                       centre: wp.vec3, width: int, height: int, vertex: wp.array2d(dtype=wp.vec3)):
+    """Each reference grid cell's point in the panorama: (col, row, distance from the panorama centre), or
+    (0, 0, 0) where the cell has no distance. Computed once per cell for the four quads that share it
+    (``rasterise_reference``)."""
     y, x = wp.tid()
-    m = distance.shape[0]
-    if x + 1 >= distance.shape[1] or y + 1 >= m:
+    d = distance[y, x]
+    if not (d > 0.0):
+        vertex[y, x] = wp.vec3(0.0)
         return
-    d00 = distance[y, x]
-    d01 = distance[y, x + 1]
-    d10 = distance[y + 1, x]
-    d11 = distance[y + 1, x + 1]
-    if d00 <= 0.0 or d01 <= 0.0 or d10 <= 0.0 or d11 <= 0.0:
+    p = _pano_point(origin[y, x], direction[y, x], d, R_rig_ref, t_rig_ref, centre)
+    uv = dir_to_pixel(p, width, height)
+    vertex[y, x] = wp.vec3(uv[0], uv[1], wp.length(p))
+
+
+@wp.kernel(enable_backward=False)
+def rasterise_reference(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float,
+                        depth: wp.array2d(dtype=wp.int32)):
+    """Draw the reference's grid quads (corners from ``reference_vertices``) into the depth buffer (viewed
+    as int32, see ``depth_min``)."""
+    y, x = wp.tid()
+    m = vertex.shape[0]
+    if x + 1 >= vertex.shape[1] or y + 1 >= m:
         return
-    p00 = _pano_point(origin[y, x], direction[y, x], d00, R_rig_ref, t_rig_ref, centre)
-    p01 = _pano_point(origin[y, x + 1], direction[y, x + 1], d01, R_rig_ref, t_rig_ref, centre)
-    p10 = _pano_point(origin[y + 1, x], direction[y + 1, x], d10, R_rig_ref, t_rig_ref, centre)
-    p11 = _pano_point(origin[y + 1, x + 1], direction[y + 1, x + 1], d11, R_rig_ref, t_rig_ref, centre)
-    r00 = wp.length(p00)
-    r01 = wp.length(p01)
-    r10 = wp.length(p10)
-    r11 = wp.length(p11)
+    v00 = vertex[y, x]
+    v01 = vertex[y, x + 1]
+    v10 = vertex[y + 1, x]
+    v11 = vertex[y + 1, x + 1]
+    r00 = v00[2]
+    r01 = v01[2]
+    r10 = v10[2]
+    r11 = v11[2]
+    if r00 <= 0.0 or r01 <= 0.0 or r10 <= 0.0 or r11 <= 0.0:
+        return
     rmax = wp.max(wp.max(r00, r01), wp.max(r10, r11))
     rmin = wp.min(wp.min(r00, r01), wp.min(r10, r11))
     if rmax > max_ratio * rmin:
         return  # a depth discontinuity: left as a hole for the parallax inpainting
     width = depth.shape[1]
     height = depth.shape[0]
-    a = dir_to_pixel(p00, width, height)
-    b = dir_to_pixel(p01, width, height)
-    c = dir_to_pixel(p10, width, height)
-    d = dir_to_pixel(p11, width, height)
+    a = wp.vec2(v00[0], v00[1])
+    b = wp.vec2(v01[0], v01[1])
+    c = wp.vec2(v10[0], v10[1])
+    d = wp.vec2(v11[0], v11[1])
     # Keep the quad on one side of the longitude seam.
     half = 0.5 * float(width)
     b = wp.vec2(b[0] + float(width) * wp.round((a[0] - b[0]) / float(width)), b[1])

@@ -205,6 +205,7 @@ class Stitcher:
         # Each frame marks the panorama tiles that hold a distance (the inpainting plan's boxes refer to them).
         self.occupied = wp.empty(((H + self.tile - 1) // self.tile, W // self.tile), dtype=wp.uint8, device=dev)
         self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
+        self.vertices = wp.empty((M, M), dtype=wp.vec3, device=dev)  # a reference's cells in the panorama
         self.depth_bits = self.depth_buffer.view(wp.int32)  # the rasteriser's depth test (stitch.depth_min)
         self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)
@@ -397,9 +398,11 @@ class Stitcher:
             wp.launch(stitch.clear_depth, dim=(H, W), device=dev, outputs=[self.depth_buffer])
             for ref in self.refs:
                 T = ref["T_rig_ref"]
-                wp.launch(stitch.rasterise_reference, dim=(M, M), device=dev,
+                wp.launch(stitch.reference_vertices, dim=(M, M), device=dev,
                           inputs=[ref["distance"], ref["origin"], ref["direction"], _mat33(T[:3, :3]), _vec3(T[:3, 3]),
-                                  centre, cfg.max_depth_ratio, cfg.max_quad_span_px], outputs=[self.depth_bits])
+                                  centre, W, H], outputs=[self.vertices])
+                wp.launch(stitch.rasterise_reference, dim=(M, M), device=dev,
+                          inputs=[self.vertices, cfg.max_depth_ratio, cfg.max_quad_span_px], outputs=[self.depth_bits])
             wp.launch(stitch.tile_occupancy, dim=self.occupied.shape, device=dev,
                       inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
             bands.launch_rows(stitch.inpaint_parallax_planned, (H, W),

@@ -86,6 +86,7 @@ part1() {
   step "matching alone, by thread layout and sampler (graph replays)"
   limited 60 python -m profiling.bench_matching --device cuda:0 --json "$OUT_DIR/matching-cuda.json"
   stitch_bench published fixed16 60 texture-cells --image-precision half --sampler texture --matching-order cells
+  stitch_bench published fixed16 60 cells --matching-order cells
   step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
   limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
   step "per-kernel profile, published"

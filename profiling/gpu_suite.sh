@@ -99,10 +99,9 @@ part1() {
     -k "texture or known_shift or slice_parallel or downsample or stitch_stage"
 }
 part2() {
-  # The accuracy of the default (fixed16) and of float32 storage: "metrics within 1 %" is judged on them.
+  # The accuracy of the default (fixed16) and of the texture sampler (float16 images, texture units'
+  # weights): "metrics within 1 %" is judged against float32 storage (part 3, and the earlier runs).
   accuracy fixed16
-  accuracy single
-  accuracy fixed16 images-half --image-precision half
   accuracy fixed16 texture --image-precision half --sampler texture --matching-order cells
   cuda_tests 240
 }
@@ -112,6 +111,8 @@ part3() {
   step "per-kernel profile, full"
   limited 60 python -m profiling.profile_kernels --setting full --frames tank --json "$OUT_DIR/kernels-full-cuda.json"
   accuracy half
+  accuracy single
+  accuracy fixed16 images-half --image-precision half
   stitch_bench published half 60
   stitch_bench full half 60
   old_bench full

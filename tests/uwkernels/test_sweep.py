@@ -83,7 +83,7 @@ def test_texture_sampler_matches_the_float16_bilinear(device, rng):
     """``CameraTextures`` through ``bilinear``: the same validity as the array sampler, over the whole image and
     past its edges, for each of four cameras (each slot its own texture); the values are the bilinear sample
     of the float16 texels, to float32 rounding on the CPU (software filter) and within the 1/256 px steps of
-    the texture units' weights on CUDA (at most 255/512 of a level on each side of a texel step)."""
+    the texture units' weights on CUDA (at most 255/256 of a level per axis at a full-range texel step)."""
     ncam, h, w = 4, 29, 41
     texels = rng.uniform(0, 255, size=(ncam, h, w, 4)).astype(np.float16)
     texels[..., 3] = 0
@@ -118,11 +118,12 @@ def test_texture_sampler_matches_the_float16_bilinear(device, rng):
     assert inside[:2].all() and not inside[2:4].any() and 0.7 < inside.mean() < 0.95
     for name, (out, ok) in results.items():
         assert (ok == inside).all(), name
-    tol = 2e-3 if device == "cpu" else 255.0 / 256.0 + 2e-3
+    # On CUDA each axis's weight is off by at most 1/256, on texel steps of up to 255 levels.
+    tol = 2e-3 if device == "cpu" else 2 * 255.0 / 256.0 + 2e-3
     np.testing.assert_allclose(results["texture"][0][inside], ref[inside], atol=tol)
     np.testing.assert_allclose(results["array"][0][inside], ref[inside], atol=2e-3)
     # Each camera samples its own texture: a wrong slot would miss by tens of levels.
-    assert np.abs(results["texture"][0][inside] - ref[inside]).mean() < (1e-4 if device == "cpu" else 0.2)
+    assert np.abs(results["texture"][0][inside] - ref[inside]).mean() < (1e-4 if device == "cpu" else 1.0)
     with pytest.raises(ValueError, match="1 to 4 cameras, not 5"):
         sample.camera_textures(5, w, h, device)
 

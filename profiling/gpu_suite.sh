@@ -91,6 +91,8 @@ part1() {
   limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
   step "per-kernel profile, published"
   limited 60 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
+  limited 60 python -m profiling.profile_kernels --setting published --frames tank --image-precision half \
+    --sampler texture --matching-order cells --json "$OUT_DIR/kernels-published-texture-cells-cuda.json"
   stitch_bench full fixed16 90
   stitch_bench full fixed16 60 texture-cells --image-precision half --sampler texture --matching-order cells
   pipeline_bench 100 120

@@ -18,6 +18,7 @@ from collections import defaultdict
 import numpy as np
 import warp as wp
 
+from profiling.harness import add_kernel_options, kernel_overrides
 from uwkernels import coststore
 
 
@@ -85,12 +86,15 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=None,
                     help="StitchConfig.cost_precision (default: the config's)")
+    add_kernel_options(ap)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if not wp.get_device(args.device).is_cuda:
         print("profile_kernels needs a CUDA device (Warp's activity timing is CUDA only)", file=sys.stderr)
         return 2
-    overrides = {} if args.cost_precision is None else {"cost_precision": args.cost_precision}
+    overrides = kernel_overrides(args)
+    if args.cost_precision is not None:
+        overrides["cost_precision"] = args.cost_precision
     rows, info = profile(args.device, args.setting, args.frames, args.repeats, overrides)
     print(table(rows, info))
     if args.json:

@@ -31,6 +31,7 @@ import numpy as np
 from .errors import Uw360Error
 from .argtypes import COST_PRECISIONS, DEFAULT_COST_PRECISION
 from .argtypes import positive_float as _positive_float, positive_int as _positive_int, device as _device
+from .stitching.options import add_kernel_options, kernel_overrides
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -485,12 +486,14 @@ def cmd_bench_stitch(args) -> int:
     if device == "cpu":
         print("CPU timings are for ratios only: Warp's CPU backend runs each kernel on one thread.", file=sys.stderr)
     print(f"building the stitching plan ({setting} setting on {device}) ...", file=sys.stderr)
-    timer, info = bench_stitch.run(device, setting, args.repeats, cost_precision=args.cost_precision)
+    timer, info = bench_stitch.run(device, setting, args.repeats, cost_precision=args.cost_precision,
+                                   **kernel_overrides(args))
     print(timer.table())
     print(f"per frame: {info['frame_total_ms']:.3f} ms launched one by one, {info['frame_graph_ms']:.3f} ms "
           f"replayed as one graph; plan built in {info['plan_build_s']:.1f} s "
           f"({info['inputs']} inputs, {info['matching']}^2 matching, {info['candidates']} candidates, "
-          f"{info['pano']} panorama)")
+          f"{info['pano']} panorama; {info['image_precision']} images, {info['sampler']} sampler, matching by "
+          f"{info['matching_order']})")
     _bench_outputs(args, timer, info)
     return EXIT_OK
 
@@ -677,6 +680,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="benchmark setting (default: published on CUDA, cpu on the CPU)")
     b.add_argument("--cost-precision", choices=COST_PRECISIONS, default=DEFAULT_COST_PRECISION,
                    help=f"storage of the cost volume and its pyramid (default: {DEFAULT_COST_PRECISION})")
+    add_kernel_options(b)
     b.add_argument("--repeats", type=_positive_int, default=20, metavar="N", help="timed runs per stage (default: 20)")
     b.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON to FILE")
     b.add_argument("--rerun", default=None, metavar="FILE.rrd",

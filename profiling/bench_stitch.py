@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from profiling.harness import StageTimer, add_kernel_options, kernel_overrides
+from pipeline.stitching.options import add_kernel_options, kernel_overrides
+from profiling.harness import StageTimer
 from uwkernels import coststore
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
@@ -65,7 +66,7 @@ def textured_frames(rig, seed: int = 0) -> np.ndarray:
 
 def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3,
         cost_precision: str = coststore.DEFAULT_PRECISION, row_bands: int | None = None, **kernel_fields):
-    """kernel_fields: StitchConfig's fields of ``harness.KERNEL_FIELDS`` (None: StitchConfig's default)."""
+    """kernel_fields: StitchConfig's fields of ``stitching.options.KERNEL_FIELDS`` (None: StitchConfig's default)."""
     from pipeline.stitching import StitchConfig, Stitcher
 
     setting = SETTINGS[setting_name]

@@ -100,7 +100,7 @@ def evaluate(rig, frames, truth_rgb, truth_dist, cfg, device, label):
 def main(argv=None) -> int:
     import warp as wp
 
-    from profiling.harness import add_kernel_options, kernel_overrides
+    from pipeline.stitching.options import add_kernel_options, kernel_overrides
     from uwkernels import coststore
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

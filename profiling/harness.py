@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-__all__ = ["StageTimer", "add_kernel_options", "device_name", "kernel_overrides", "summarize"]
+__all__ = ["StageTimer", "device_name", "summarize"]
 
 # Entity path under which log_to_rerun writes one scalar time series per stage.
 RERUN_TIMINGS_PATH = "timings"
@@ -40,28 +40,6 @@ RERUN_TIMINGS_PATH = "timings"
 # 1 GB/s = 1e9 bytes per second (decimal, as bandwidth datasheets quote it).
 BYTES_PER_GB = 1.0e9
 FLOPS_PER_GFLOP = 1.0e9
-
-
-# StitchConfig fields that change only how the per-frame kernels run (the benchmarks' --image-precision,
-# --sampler and --matching-order).
-KERNEL_FIELDS = ("image_precision", "sampler", "matching_order")
-
-
-def add_kernel_options(parser) -> None:
-    """The benchmarks' options for StitchConfig's kernel fields (each None, StitchConfig's default, when not given)."""
-    from uwkernels import sample, sweep
-
-    parser.add_argument("--image-precision", choices=tuple(sample.IMAGE_PRECISIONS), default=None,
-                        help="storage of the prepared images (StitchConfig.image_precision; default: StitchConfig's)")
-    parser.add_argument("--sampler", choices=sample.SAMPLERS, default=None,
-                        help="how matching samples the images (StitchConfig.sampler; texture needs half images)")
-    parser.add_argument("--matching-order", choices=sweep.MATCHING_ORDERS, default=None,
-                        help="thread layout of the matching kernel (StitchConfig.matching_order)")
-
-
-def kernel_overrides(args) -> dict:
-    """The kernel fields given on the command line, for ``dataclasses.replace(config, **overrides)``."""
-    return {f: getattr(args, f) for f in KERNEL_FIELDS if getattr(args, f, None) is not None}
 
 
 def device_name(device: Any) -> str:

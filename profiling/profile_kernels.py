@@ -18,7 +18,7 @@ from collections import defaultdict
 import numpy as np
 import warp as wp
 
-from profiling.harness import add_kernel_options, kernel_overrides
+from pipeline.stitching.options import add_kernel_options, kernel_overrides
 from uwkernels import coststore
 
 

@@ -6,7 +6,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..argtypes import COST_PRECISIONS, DEFAULT_COST_PRECISION, positive_float, positive_int, size
+from ..argtypes import (COST_PRECISIONS, DEFAULT_COST_PRECISION, DEFAULT_IMAGE_PRECISION, DEFAULT_MATCHING_ORDER,
+                        DEFAULT_SAMPLER, IMAGE_PRECISIONS, MATCHING_ORDERS, SAMPLERS, positive_float, positive_int,
+                        size)
 
 # What the options fall back to; the sizes (matching grid, candidates, panorama, colour nodes) come from the
 # command, which may choose them by device (pipeline.live.CUDA_STITCH and CPU_STITCH).
@@ -56,6 +58,30 @@ def add_stitch_options(group, defaults: dict) -> None:
                             "~/.cache/uw360/plans, or $XDG_CACHE_HOME/uw360/plans); the plan takes seconds on a GPU, "
                             "minutes on a CPU at full size")
     group.add_argument("--no-plan-cache", action="store_true", help="always compute the plan, cache nothing")
+
+
+# StitchConfig's fields that change only how the per-frame kernels run, not what they compute beyond
+# rounding (the benchmarks' options; ``uw360 run`` and ``uw360 stitch`` keep StitchConfig's defaults).
+KERNEL_FIELDS = ("image_precision", "sampler", "matching_order")
+
+
+def add_kernel_options(group) -> None:
+    """--image-precision, --sampler and --matching-order (each None, StitchConfig's default, when not given)."""
+    group.add_argument("--image-precision", choices=IMAGE_PRECISIONS, default=None,
+                       help="storage of the prepared images: float32 RGB, or float16 RGBA in one 8-byte load "
+                            f"(StitchConfig.image_precision; default: {DEFAULT_IMAGE_PRECISION})")
+    group.add_argument("--sampler", choices=SAMPLERS, default=None,
+                       help="how the matching samples the other cameras: bilinear in the kernel, or the texture "
+                            "units' filter (needs --image-precision half; StitchConfig.sampler; default: "
+                            f"{DEFAULT_SAMPLER})")
+    group.add_argument("--matching-order", choices=MATCHING_ORDERS, default=None,
+                       help="thread layout of the matching kernel: one thread per candidate and cell, or per cell "
+                            f"for all candidates (StitchConfig.matching_order; default: {DEFAULT_MATCHING_ORDER})")
+
+
+def kernel_overrides(args) -> dict:
+    """The kernel fields given in ``args``, for ``dataclasses.replace(config, **overrides)``."""
+    return {f: getattr(args, f) for f in KERNEL_FIELDS if getattr(args, f, None) is not None}
 
 
 def stitch_config(base: dict, args=None):

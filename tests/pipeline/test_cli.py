@@ -189,6 +189,18 @@ def test_bench_stitch_prints_the_stage_table(tmp_path, capsys):
     assert set(stages) == {"prepare", "match", "aggregate_wta", "rasterise_inpaint", "blend"}
     assert all(s["median_ms"] > 0 for s in stages.values())
     assert doc["setting"]["setting"] == "tiny" and doc["setting"]["frame_graph_ms"] > 0
+    assert (doc["setting"]["sampler"], doc["setting"]["matching_order"]) == ("kernel", "candidates")
+
+
+def test_bench_stitch_takes_the_kernel_variants(tmp_path, capsys):
+    """The benchmark runs the texture sampler on float16 images with the cell layout when asked, says so,
+    and refuses the texture sampler on float32 images with the configuration's message."""
+    captured, doc, _ = _run_bench(tmp_path, capsys, ["stitch", "--setting", "tiny", "--image-precision", "half",
+                                                     "--sampler", "texture", "--matching-order", "cells"])
+    assert "half images, texture sampler, matching by cells" in captured.out
+    assert (doc["setting"]["image_precision"], doc["setting"]["sampler"]) == ("half", "texture")
+    assert cli.main(["bench", "stitch", "--device", "cpu", "--setting", "tiny", "--sampler", "texture"]) != 0
+    assert "needs image_precision 'half'" in capsys.readouterr().err
 
 
 def test_bench_stitch_settings_are_the_benchmarks_own():
@@ -225,7 +237,8 @@ def test_usage_errors_and_help(capsys):
     capsys.readouterr()
     for argv, options in ((["demo", "--geometry"], ("--rig", "--device", "--out", "--scale", "--overwrite")),
                           (["bench", "raytables"], ("--device", "--repeats", "--scale", "--json", "--rerun")),
-                          (["bench", "stitch"], ("--device", "--setting", "--cost-precision", "--repeats", "--json", "--rerun")),
+                          (["bench", "stitch"], ("--device", "--setting", "--cost-precision", "--image-precision", "--sampler",
+                                                 "--matching-order", "--repeats", "--json", "--rerun")),
                           (["rig", "convert"], ("--format", "--overwrite", "IN", "OUT")),
                           (["rig", "show"], ("FILE|PRESET",))):
         assert cli.main([*argv, "--help"]) == 0

@@ -56,8 +56,16 @@ def test_unknown_precision_is_named():
 
 
 def test_command_line_names_agree_with_the_storages():
-    """The command line names the storages without importing Warp: the same names and default."""
+    """The command line names the storages, samplers and matching layouts without importing Warp: the same
+    names and defaults."""
     from pipeline import argtypes
 
     assert argtypes.COST_PRECISIONS == tuple(coststore.PRECISIONS)
     assert argtypes.DEFAULT_COST_PRECISION == coststore.DEFAULT_PRECISION
+    from uwkernels import sample, sweep
+
+    assert argtypes.IMAGE_PRECISIONS == tuple(sample.IMAGE_PRECISIONS)
+    assert argtypes.DEFAULT_IMAGE_PRECISION == sample.DEFAULT_IMAGE_PRECISION
+    assert argtypes.SAMPLERS == sample.SAMPLERS and argtypes.DEFAULT_SAMPLER == sample.DEFAULT_SAMPLER
+    assert argtypes.MATCHING_ORDERS == sweep.MATCHING_ORDERS
+    assert argtypes.DEFAULT_MATCHING_ORDER == sweep.DEFAULT_MATCHING_ORDER

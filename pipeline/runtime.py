@@ -420,9 +420,8 @@ class HostStaging:
         self._pending = None  # (images, buffer index, futures) of the prefetched set
         self.prefetched = 0  # sets whose copies a prefetch had started (for reports and tests)
 
-    def _start(self, images, index: int):
-        futures = [_copy_pool().submit(np.copyto, self.buffers[index][c], img) for c, img in enumerate(images)]
-        return futures
+    def _start(self, images, index: int) -> list:
+        return [_copy_pool().submit(np.copyto, self.buffers[index][c], img) for c, img in enumerate(images)]
 
     def take(self, images):
         pending, self._pending = self._pending, None
@@ -540,7 +539,7 @@ class StitchStage:
         it copies; one thread alone reaches a fraction of the host's memory bandwidth), and on CUDA each
         camera's transfer starts as soon as its copy is done; every Warp call stays on this thread. With
         the pinned method, ``upcoming`` (the next set's images) starts its host copies into the other
-        pinned buffer once this set's are done, to run during this set's transfer and stitching."""
+        pinned buffer once this set's are done, to run during this set's transfer, stitching and download."""
         wp = self._wp
         method = "host" if not self.is_cuda else (method or self.upload_method)
         if method == "pinned":
@@ -562,13 +561,13 @@ class StitchStage:
                     wp.copy(self._targets[c], wp.array(img, dtype=wp.uint8, device="cpu", copy=False))
                 else:
                     wp.copy(self._targets[c], sources[c])  # from pinned memory: asynchronous
+            if method == "pinned" and upcoming is not None:
+                self._host.prefetch(upcoming)  # into the other buffer, whose transfer ended with the last set
         finally:
             # No copy of this set may still write into the buffers when the next begins.
             _settle([copy for copy in copies if copy is not None])
             if self.is_cuda:
                 wp.synchronize_device(self.device)
-        if method == "pinned" and upcoming is not None:
-            self._host.prefetch(upcoming)
 
     def _download(self, arrays) -> list:
         """Device arrays (None: skipped) -> new host arrays: each copied into a page-locked buffer of its own

@@ -73,8 +73,8 @@ def camera_textures(ncam: int, width: int, height: int, device) -> tuple:
 
 
 def fill_textures(textures: list, images: wp.array) -> None:
-    """Copy each camera of (ncam, H, W) vec4h ``images`` into its texture (asynchronous on CUDA, capturable
-    in a graph)."""
+    """Copy each camera of (ncam, H, W) vec4h ``images`` into its texture (on CUDA: device-to-array copies
+    queued on the device's current stream, so that a captured frame holds them)."""
     for c, tex in enumerate(textures):
         view = images[c]
         # Textures take (H, W, 4) scalars: the same memory seen as float16 channels.

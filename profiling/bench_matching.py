@@ -11,6 +11,7 @@ Run: python -m profiling.bench_matching --device cuda:0 [--json out.json]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 import numpy as np
@@ -28,19 +29,29 @@ def run(device: str, setting_name: str, repeats: int, precision: str):
     cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
                        pano_width=setting["pano"][0], pano_height=setting["pano"][1], cost_precision=precision,
                        image_precision="half", sampler="texture")
-    st = Stitcher(rig, cfg, device).build()
     frames = wp.array(textured_frames(rig), dtype=wp.uint8, device=device)
-    st.stages(frames)[0][1]()  # prepare: float16 images and their textures
+    texture_error = None
+    try:
+        st = Stitcher(rig, cfg, device).build()
+        st.stages(frames)[0][1]()  # prepare: float16 images and their textures
+        wp.synchronize_device(device)
+    except Exception as exc:  # the other variants are still worth timing
+        texture_error = f"{type(exc).__name__}: {exc}"
+        print(f"texture sampler unavailable ({texture_error}); timing the others", file=sys.stderr)
+        st = Stitcher(rig, dataclasses.replace(cfg, sampler="kernel"), device).build()
+        st.stages(frames)[0][1]()
     single = wp.empty(st.images.shape, dtype=wp.vec3, device=device)
     wp.launch(sample.prepare_images, dim=single.shape, device=device,
               inputs=[frames, st.gains, st.vignetting, 0], outputs=[single])
-    sources = {"single": single, "half": st.images, "texture": st.match_images}
+    sources = {"single": single, "half": st.images}
+    if texture_error is None:
+        sources["texture"] = st.match_images
     dtype = coststore.dtype_of(precision)
     out = [wp.empty(ref["cost"].shape, dtype=dtype, device=device) for ref in st.refs]
     timer = StageTimer(device, warmup=3, repeats=repeats)
     is_cuda = wp.get_device(device).is_cuda
     baseline = None
-    for images in ("single", "half", "texture"):
+    for images in sources:
         for order in sweep.MATCHING_ORDERS:
             def step(images=sources[images], order=order):
                 for ref, cost in zip(st.refs, out):
@@ -61,7 +72,7 @@ def run(device: str, setting_name: str, repeats: int, precision: str):
             record["max_cost_difference"] = float(diff.max())
             record["mean_cost_difference"] = float(diff.mean())
     info = dict(setting=setting_name, matching=cfg.matching_size, candidates=cfg.candidates, cost_precision=precision,
-                inputs=f"{len(rig.cameras)}x{rig.cameras[0].width}x{rig.cameras[0].height}")
+                inputs=f"{len(rig.cameras)}x{rig.cameras[0].width}x{rig.cameras[0].height}", texture_error=texture_error)
     return timer, info
 
 

@@ -75,24 +75,25 @@ old_bench() {
     --setting "$1" --repeats 30 --json "$OUT_DIR/old-stitch-$1-cuda.json")
 }
 # The three parts, in priority order. PART=N runs only part N, so that a device machine that may be taken
-# back mid-call loses at most one part: 1 the headline figures (fixed16 at the published setting and the
-# same-card baseline first, so that a short call still gives a before and after; then the matching and
-# pyramid variants, the per-kernel profile, the live pipeline, the CUDA tests of the newest paths, the full
-# setting and the other variants), 2 the accuracy on the GPU and the CUDA tests, 3 the rest.
+# back mid-call loses at most one part: 1 the headline figures (fixed16 at the published setting, the
+# matching variants and the CUDA tests of the newest paths first, so that a short call still decides the
+# matching and checks the new CUDA code; then the texture frame, the same-card baseline, the pyramid by
+# threshold, the live pipeline, the per-kernel profile, the full setting and the other variants), 2 the
+# accuracy on the GPU and the CUDA tests, 3 the rest.
 part1() {
   stitch_bench published fixed16 90
-  old_bench published
   step "matching alone, by thread layout and sampler (graph replays)"
   limited 60 python -m profiling.bench_matching --device cuda:0 --json "$OUT_DIR/matching-cuda.json"
-  stitch_bench published fixed16 60 texture-cells --image-precision half --sampler texture --matching-order cells
-  step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
-  limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
-  step "per-kernel profile, published"
-  limited 60 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
-  pipeline_bench 100 120
   step "CUDA tests of the paths new since the last GPU run (texture sampler, matching layouts, pyramid, stage)"
   limited 120 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/pipeline/test_runtime.py \
     -k "texture or known_shift or slice_parallel or downsample or stitch_stage"
+  stitch_bench published fixed16 60 texture-cells --image-precision half --sampler texture --matching-order cells
+  old_bench published
+  step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
+  limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
+  pipeline_bench 100 120
+  step "per-kernel profile, published"
+  limited 60 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
   stitch_bench full fixed16 90
   stitch_bench full fixed16 60 texture-cells --image-precision half --sampler texture --matching-order cells
   stitch_bench published fixed16 60 cells --matching-order cells

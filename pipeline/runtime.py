@@ -406,10 +406,10 @@ class HostStaging:
     """Two host buffers of a set's images, so that the copies of the next set into one run while the other's
     transfer and the stitching of its set go on.
 
-    ``take(images)`` returns (buffer index, futures) of this set's copies: those ``prefetch`` started, or new ones
-    into the buffer the last set did not use; ``prefetch(images)`` (after ``take``) starts the next set's
-    copies into the other buffer. A prefetched set that never comes (the queue dropped it) is waited for
-    and discarded. Each future is an ``np.copyto`` into buffer[c] in the copy pool: its result raises what
+    ``take(images)`` returns (buffer index, futures) of this set's copies: those ``prefetch`` started (for
+    the very same arrays, which must not change in between), or new ones into the buffer the last set did
+    not use; ``prefetch(images)`` (after ``take``) starts the next set's copies into the other buffer. A
+    prefetched set that never comes (the queue dropped it) is waited for and discarded. Each future is an ``np.copyto`` into buffer[c] in the copy pool: its result raises what
     the copy raised (a camera of the wrong shape)."""
 
     def __init__(self, buffers: list):
@@ -423,9 +423,14 @@ class HostStaging:
     def _start(self, images, index: int) -> list:
         return [_copy_pool().submit(np.copyto, self.buffers[index][c], img) for c, img in enumerate(images)]
 
+    @staticmethod
+    def _same(prefetched: tuple, images) -> bool:
+        """Whether ``images`` holds the very arrays that were prefetched (a list rebuilt around them counts)."""
+        return len(prefetched) == len(images) and all(a is b for a, b in zip(prefetched, images))
+
     def take(self, images):
         pending, self._pending = self._pending, None
-        if pending is not None and pending[0] is images:
+        if pending is not None and self._same(pending[0], images):
             self.prefetched += 1
             index, futures = pending[1], pending[2]
         else:
@@ -438,11 +443,11 @@ class HostStaging:
 
     def prefetch(self, images) -> None:
         if self._pending is not None:
-            if self._pending[0] is images:
+            if self._same(self._pending[0], images):
                 return
             _settle(self._pending[2])
         index = 1 - self._last
-        self._pending = (images, index, self._start(images, index))
+        self._pending = (tuple(images), index, self._start(images, index))
 
     def close(self) -> None:
         """Wait for a prefetch still running (its buffer may be freed after this)."""
@@ -630,8 +635,8 @@ class StitchStage:
         """images: per camera (H, W, 3) uint8 BGR. Returns (rgb, distance, points or None, measured or None,
         timings); measured: (Hp, Wp) bool, True where stereo measured the distance (False: inpainted or
         unknown). ``upcoming``: the images of the set expected next, if known (on CUDA with pinned upload
-        their host copies run during this set's transfer and stitching; the next ``process`` of that very
-        list uses them, any other list is copied as usual)."""
+        their host copies run during this set's transfer, stitching and download; the next ``process`` of
+        those very arrays, unchanged, uses them, any other images are copied as usual)."""
         t0 = time.perf_counter()
         self._upload(images, upcoming=upcoming)
         t1 = time.perf_counter()

@@ -141,11 +141,21 @@ def test_host_staging_prefetches_into_the_other_buffer(rng):
     [f.result() for f in copies]
     assert index == 1 and staging.prefetched == 1 and np.array_equal(buffers[1], np.stack(sets[1]))
     assert np.array_equal(buffers[0], np.stack(sets[0]))
+    staging.prefetch(sets[2])
+    index, copies = staging.take(list(sets[2]))  # a new list of the very same arrays: the prefetched copies
+    assert index == 0 and staging.prefetched == 2
+    [f.result() for f in copies]
+    replaced = list(sets[1])
+    staging.prefetch(replaced)
+    replaced[0] = sets[3][0]  # an array swapped after the prefetch: copied again, not taken stale
+    index, copies = staging.take(replaced)
+    [f.result() for f in copies]
+    assert index == 1 and staging.prefetched == 2 and np.array_equal(buffers[1], np.stack(replaced))
     staging.prefetch(sets[2])  # never taken: the queue dropped it
     index, copies = staging.take(sets[3])
     [f.result() for f in copies]
-    assert index == 0 and staging.prefetched == 1 and np.array_equal(buffers[0], np.stack(sets[3]))
-    assert np.array_equal(buffers[1], np.stack(sets[1]))  # the set being transferred is untouched
+    assert index == 0 and staging.prefetched == 2 and np.array_equal(buffers[0], np.stack(sets[3]))
+    assert np.array_equal(buffers[1], np.stack(replaced))  # the set being transferred is untouched
     bad = [img.copy() for img in sets[0]]
     bad[2] = bad[2][:-1]
     staging.prefetch(bad)

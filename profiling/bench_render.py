@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import sys
 from pathlib import Path
 
 import numpy as np
 import warp as wp
 
+from pipeline import argtypes
 from profiling.harness import StageTimer
 
 PRESET = "uwa360"
@@ -101,19 +101,12 @@ def run(device, size, supersample: int = DEFAULT_SUPERSAMPLE, repeats: int = DEF
     return timer, setting
 
 
-def _size(text):
-    m = re.match(r"^(\d+)[xX](\d+)$", text)
-    if not m:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}")
-    return int(m.group(1)), int(m.group(2))
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m profiling.bench_render",
         description="Seconds per rig frame of the synthetic renderer: the uwa360 preset in the tank scene.")
     parser.add_argument("--device", default=None, help='Warp device (default: "cuda:0" when available, else "cpu")')
-    parser.add_argument("--size", type=_size, default=None,
+    parser.add_argument("--size", type=argtypes.size, default=None,
                         help=f"camera size WxH (default: {CUDA_DEFAULT_SIZE[0]}x{CUDA_DEFAULT_SIZE[1]} on CUDA, "
                              f"{CPU_DEFAULT_SIZE[0]}x{CPU_DEFAULT_SIZE[1]} on the CPU)")
     parser.add_argument("--supersample", type=int, default=DEFAULT_SUPERSAMPLE,

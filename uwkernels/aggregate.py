@@ -154,15 +154,21 @@ def upsample_stencil(fine_guide: wp.array2d(dtype=wp.vec3), coarse_guide: wp.arr
 
 
 @wp.func
-def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), i: int, y: int, x: int, cells: wp.vec4i,
-               w: wp.vec4, lam: float, use_up: bool):
-    """C'(p) = (1 - lambda) C(p) + lambda U(p) for candidate slice i (see the module docstring)."""
-    f = load_cost(fine, i, y, x)
+def mix_with_coarse(f: float, coarse: wp.array3d(dtype=Any), i: int, cells: wp.vec4i, w: wp.vec4, lam: float,
+                    use_up: bool):
+    """C'(p) = (1 - lambda) C(p) + lambda U(p) for candidate slice i, C(p) = f (see the module docstring)."""
     up = f
     if use_up:
         up = (w[0] * load_cost(coarse, i, cells[0], cells[1]) + w[1] * load_cost(coarse, i, cells[0], cells[3])
               + w[2] * load_cost(coarse, i, cells[2], cells[1]) + w[3] * load_cost(coarse, i, cells[2], cells[3]))
     return (1.0 - lam) * f + lam * up
+
+
+@wp.func
+def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), i: int, y: int, x: int, cells: wp.vec4i,
+               w: wp.vec4, lam: float, use_up: bool):
+    """``mix_with_coarse`` of the fine cost at (i, y, x)."""
+    return mix_with_coarse(load_cost(fine, i, y, x), coarse, i, cells, w, lam, use_up)
 
 
 @wp.kernel(enable_backward=False)

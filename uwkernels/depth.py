@@ -14,7 +14,7 @@ from typing import Any
 
 import warp as wp
 
-from .aggregate import Pyramid, mixed_cost, upsample_stencil
+from .aggregate import Pyramid, mix_with_coarse, upsample_stencil
 from .bands import launch_rows
 from .coststore import load_cost
 from .sweep import INVALID_COST
@@ -106,9 +106,10 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2
     want_plus = bool(False)
     seen = bool(False)
     for i in range(n):
-        v = mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up)
-        if not seen:
-            seen = seen_at(fine, i, y, x)
+        f = load_cost(fine, i, y, x)  # read once: the mix and whether a camera saw the candidate
+        v = mix_with_coarse(f, coarse, i, cells, w, lam, use_up)
+        if f != INVALID_COST:
+            seen = True
         if want_plus:
             c_plus = v
             want_plus = False

@@ -244,8 +244,8 @@ def matching_cost_cells(images: Any, guide: wp.array2d(dtype=wp.vec3), selected:
                         cost: wp.array3d(dtype=Any)):
     """``matching_cost`` with one thread per cell for all its candidates: the cell's camera and reference
     colour are read once, and its candidates, in turn, sample neighbouring texels along the epipolar curve
-    (cache hits), where one launch per candidate sweeps the whole image once per candidate. The same
-    values."""
+    (cache hits), where ``matching_cost``, whose candidate index varies slowest, sweeps the whole image once
+    per candidate. The same values."""
     y, x = wp.tid()
     y = y + row0
     cam = selected[y, x]

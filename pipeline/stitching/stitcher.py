@@ -77,24 +77,24 @@ class StitchConfig:
                             f"got {self.inpaint_blend_ratio}")
         if self.blend_nodes != 0 and self.blend_nodes < 4:
             problems.append(f"blend_nodes must be 0 (exact per-frame solve) or >= 4, got {self.blend_nodes}")
-        if self.cost_precision not in coststore.PRECISIONS:
-            problems.append(f"cost_precision must be one of {', '.join(map(repr, coststore.PRECISIONS))}, "
-                            f"got {self.cost_precision!r}")
-        if self.image_precision not in sample.IMAGE_PRECISIONS:
-            problems.append(f"image_precision must be one of {', '.join(map(repr, sample.IMAGE_PRECISIONS))}, "
-                            f"got {self.image_precision!r}")
-        if self.sampler not in sample.SAMPLERS:
-            problems.append(f"sampler must be one of {', '.join(map(repr, sample.SAMPLERS))}, got {self.sampler!r}")
-        elif self.sampler == "texture":
+
+        def one_of(name: str, options) -> bool:
+            value = getattr(self, name)
+            if value in options:
+                return True
+            problems.append(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
+            return False
+
+        one_of("cost_precision", coststore.PRECISIONS)
+        one_of("image_precision", sample.IMAGE_PRECISIONS)
+        if one_of("sampler", sample.SAMPLERS) and self.sampler == "texture":
             if self.image_precision != "half":
                 problems.append("the texture sampler filters float16 images: it needs image_precision 'half', "
                                 f"got {self.image_precision!r}")
             if ncam > sample.MAX_TEXTURE_CAMERAS:
                 problems.append(f"the texture sampler takes at most {sample.MAX_TEXTURE_CAMERAS} cameras, "
                                 f"the rig has {ncam}")
-        if self.matching_order not in sweep.MATCHING_ORDERS:
-            problems.append(f"matching_order must be one of {', '.join(map(repr, sweep.MATCHING_ORDERS))}, "
-                            f"got {self.matching_order!r}")
+        one_of("matching_order", sweep.MATCHING_ORDERS)
         if self.pano_width < 8 or self.pano_height < 4:
             problems.append(f"panorama size {self.pano_width}x{self.pano_height} is too small")
         if ncam < 2:

@@ -30,10 +30,16 @@ def parabola_offset(c_minus: float, c0: float, c_plus: float):
 
 
 @wp.func
+def seen_cost(raw_cost: float):
+    """Whether a camera saw the candidate of this raw (unaggregated) cost: it is not INVALID_COST (which every
+    storage holds exactly)."""
+    return raw_cost != INVALID_COST
+
+
+@wp.func
 def seen_at(raw: wp.array3d(dtype=Any), i: int, y: int, x: int):
-    """Whether a camera saw candidate i of cell (y, x): its raw cost is not INVALID_COST (which every storage
-    holds exactly)."""
-    return load_cost(raw, i, y, x) != INVALID_COST
+    """``seen_cost`` of candidate i of cell (y, x)."""
+    return seen_cost(load_cost(raw, i, y, x))
 
 
 @wp.func
@@ -108,7 +114,7 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2
     for i in range(n):
         f = load_cost(fine, i, y, x)  # read once: the mix and whether a camera saw the candidate
         v = mix_with_coarse(f, coarse, i, cells, w, lam, use_up)
-        if f != INVALID_COST:
+        if seen_cost(f):
             seen = True
         if want_plus:
             c_plus = v

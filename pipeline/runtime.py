@@ -409,8 +409,9 @@ class HostStaging:
     ``take(images)`` returns (buffer index, futures) of this set's copies: those ``prefetch`` started (for
     the very same arrays, which must not change in between), or new ones into the buffer the last set did
     not use; ``prefetch(images)`` (after ``take``) starts the next set's copies into the other buffer. A
-    prefetched set that never comes (the queue dropped it) is waited for and discarded. Each future is an ``np.copyto`` into buffer[c] in the copy pool: its result raises what
-    the copy raised (a camera of the wrong shape)."""
+    prefetched set that never comes (the queue dropped it) is waited for and discarded. Each future is an
+    ``np.copyto`` into buffer[c] in the copy pool: its result raises what the copy raised (a camera of the
+    wrong shape)."""
 
     def __init__(self, buffers: list):
         if len(buffers) != 2:

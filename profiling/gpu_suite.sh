@@ -38,6 +38,8 @@ limited() {
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
 python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
 
+# The matching variant under trial: float16 images sampled through textures, one thread per cell.
+TEXTURE_CELLS="--image-precision half --sampler texture --matching-order cells"
 # stitch_bench SETTING PRECISION LIMIT_S [LABEL ARGS...]: LABEL names the json, ARGS go to bench_stitch (e.g.
 # images-half --image-precision half); pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
 stitch_bench() {
@@ -87,7 +89,7 @@ part1() {
   step "CUDA tests of the paths new since the last GPU run (texture sampler, matching layouts, pyramid, stage)"
   limited 120 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/pipeline/test_runtime.py \
     -k "texture or known_shift or slice_parallel or downsample or stitch_stage"
-  stitch_bench published fixed16 60 texture-cells --image-precision half --sampler texture --matching-order cells
+  stitch_bench published fixed16 60 texture-cells $TEXTURE_CELLS
   old_bench published
   step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
   limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
@@ -95,17 +97,17 @@ part1() {
   step "per-kernel profile, published"
   limited 60 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
   stitch_bench full fixed16 90
-  stitch_bench full fixed16 60 texture-cells --image-precision half --sampler texture --matching-order cells
+  stitch_bench full fixed16 60 texture-cells $TEXTURE_CELLS
   stitch_bench published fixed16 60 cells --matching-order cells
   stitch_bench published fixed16 60 images-half --image-precision half
-  limited 60 python -m profiling.profile_kernels --setting published --frames tank --image-precision half \
-    --sampler texture --matching-order cells --json "$OUT_DIR/kernels-published-texture-cells-cuda.json"
+  limited 60 python -m profiling.profile_kernels --setting published --frames tank $TEXTURE_CELLS \
+    --json "$OUT_DIR/kernels-published-texture-cells-cuda.json"
 }
 part2() {
   # The accuracy of the default (fixed16) and of the texture sampler (float16 images, texture units'
   # weights): "metrics within 1 %" is judged against float32 storage (part 3, and the earlier runs).
   accuracy fixed16
-  accuracy fixed16 texture --image-precision half --sampler texture --matching-order cells
+  accuracy fixed16 texture $TEXTURE_CELLS
   cuda_tests 240
 }
 part3() {

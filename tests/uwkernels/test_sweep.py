@@ -14,26 +14,35 @@ def _stack(images):
     return wp.array(np.ascontiguousarray(np.stack(images)).astype(np.float32), dtype=wp.vec3)
 
 
+@wp.kernel
+def _sample_kernel(images: Any, cams: wp.array(dtype=wp.int32), uv: wp.array(dtype=wp.vec2),
+                   out: wp.array(dtype=wp.vec3), ok: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    c, v = sample.bilinear(images, cams[i], uv[i])
+    out[i] = c
+    ok[i] = wp.where(v, 1, 0)
+
+
+def _sample(images, uv, device, cams=None):
+    """``sample.bilinear`` of ``images`` (an image array or ``CameraTextures``) at pixels uv, of camera
+    cams[i] (default 0): (colours, valid)."""
+    cams = np.zeros(len(uv), np.int32) if cams is None else cams
+    out = wp.zeros(len(uv), dtype=wp.vec3, device=device)
+    ok = wp.zeros(len(uv), dtype=wp.int32, device=device)
+    wp.launch(_sample_kernel, dim=len(uv), device=device,
+              inputs=[images, wp.array(cams, dtype=wp.int32, device=device),
+                      wp.array(np.asarray(uv, np.float32), dtype=wp.vec2, device=device), out, ok])
+    return out.numpy(), ok.numpy().astype(bool)
+
+
 def test_bilinear_matches_reference(device, rng):
     img = rng.uniform(0, 255, size=(37, 53, 3))
     uv = np.column_stack([rng.uniform(-2, 55, 3000), rng.uniform(-2, 39, 3000)])
-
-    @wp.kernel
-    def k(images: wp.array3d(dtype=wp.vec3), uv: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec3),
-          ok: wp.array(dtype=wp.int32)):
-        i = wp.tid()
-        c, v = sample.bilinear(images, 0, uv[i])
-        out[i] = c
-        ok[i] = wp.where(v, 1, 0)
-
-    out = wp.zeros(len(uv), dtype=wp.vec3, device=device)
-    ok = wp.zeros(len(uv), dtype=wp.int32, device=device)
-    wp.launch(k, dim=len(uv), inputs=[_stack([img]).to(device), wp.array(uv.astype(np.float32), dtype=wp.vec2, device=device), out, ok],
-              device=device)
+    out, ok = _sample(_stack([img]).to(device), uv, device)
     ref = stitch_ref.bilinear(img, uv[:, 0], uv[:, 1])
     inside = ~np.isnan(ref[:, 0])
-    assert (ok.numpy().astype(bool) == inside).all()
-    np.testing.assert_allclose(out.numpy()[inside], ref[inside], atol=2e-3)
+    assert (ok == inside).all()
+    np.testing.assert_allclose(out[inside], ref[inside], atol=2e-3)
 
 
 def test_half_images_sample_the_float16_texels(device, rng):
@@ -56,21 +65,7 @@ def test_half_images_sample_the_float16_texels(device, rng):
     np.testing.assert_array_equal(half[..., :3], single.astype(np.float16))
     uv = np.column_stack([rng.uniform(-2, 55, 3000), rng.uniform(-2, 39, 3000)]).astype(np.float32)
     uv[:3] = [[0.0, 0.0], [52.0, 36.0], [np.nan, 3.0]]
-
-    @wp.kernel
-    def k(images: wp.array3d(dtype=Any), uv: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec3),
-          ok: wp.array(dtype=wp.int32)):
-        i = wp.tid()
-        c, v = sample.bilinear(images, 0, uv[i])
-        out[i] = c
-        ok[i] = wp.where(v, 1, 0)
-
-    results = {}
-    for precision, images in prepared.items():
-        out = wp.zeros(len(uv), dtype=wp.vec3, device=device)
-        ok = wp.zeros(len(uv), dtype=wp.int32, device=device)
-        wp.launch(k, dim=len(uv), inputs=[images, wp.array(uv, dtype=wp.vec2, device=device), out, ok], device=device)
-        results[precision] = out.numpy(), ok.numpy().astype(bool)
+    results = {precision: _sample(images, uv, device) for precision, images in prepared.items()}
     ref = stitch_ref.bilinear(half[0, ..., :3].astype(np.float64), uv[:, 0].astype(np.float64), uv[:, 1].astype(np.float64))
     inside = ~np.isnan(ref[:, 0])
     for precision, (out, ok) in results.items():
@@ -93,22 +88,7 @@ def test_texture_sampler_matches_the_float16_bilinear(device, rng):
     uv = np.column_stack([rng.uniform(-2, w + 1, 4000), rng.uniform(-2, h + 1, 4000)]).astype(np.float32)
     uv[:4] = [[0.0, 0.0], [w - 1, h - 1], [np.nan, 3.0], [w - 1 + 1e-3, 2.0]]
     cams = rng.integers(0, ncam, len(uv)).astype(np.int32)
-
-    @wp.kernel
-    def k(images: Any, cams: wp.array(dtype=wp.int32), uv: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec3),
-          ok: wp.array(dtype=wp.int32)):
-        i = wp.tid()
-        c, v = sample.bilinear(images, cams[i], uv[i])
-        out[i] = c
-        ok[i] = wp.where(v, 1, 0)
-
-    results = {}
-    for name, src in (("array", images), ("texture", textures)):
-        out = wp.zeros(len(uv), dtype=wp.vec3, device=device)
-        ok = wp.zeros(len(uv), dtype=wp.int32, device=device)
-        wp.launch(k, dim=len(uv), device=device, inputs=[src, wp.array(cams, dtype=wp.int32, device=device),
-                                                        wp.array(uv, dtype=wp.vec2, device=device), out, ok])
-        results[name] = out.numpy(), ok.numpy().astype(bool)
+    results = {name: _sample(src, uv, device, cams) for name, src in (("array", images), ("texture", textures))}
     ref = np.full((len(uv), 3), np.nan)
     for c in range(ncam):
         sel = cams == c

@@ -644,11 +644,15 @@ class StitchStage:
         out = self._stitch()
         t2 = time.perf_counter()
         if self.is_cuda:
-            rgb, distance, points = self._download([out.rgb, out.distance, out.points if want_points else None])
+            mask = self.stitcher.measured_mask_device() if want_measured else None
+            rgb, distance, points, measured = self._download(
+                [out.rgb, out.distance, out.points if want_points else None, mask])
+            if measured is not None:
+                measured = measured.view(np.bool_)
         else:  # CPU arrays are views of buffers the next set overwrites
             rgb, distance = out.rgb.numpy().copy(), out.distance.numpy().copy()
             points = out.points.numpy().copy() if want_points else None
-        measured = self.stitcher.measured_mask() if want_measured else None
+            measured = self.stitcher.measured_mask() if want_measured else None
         if points is not None:
             points = points.reshape(*self.pano_shape, 3)
         t3 = time.perf_counter()

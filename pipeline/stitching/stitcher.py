@@ -469,11 +469,19 @@ class Stitcher:
             raise Uw360Error("Stitcher.build() must run before the first frame")
         if not self.depth_buffer.device.is_cuda:
             return self.depth_buffer.numpy() < UNMEASURED
+        return self.measured_mask_device().numpy().view(np.bool_)
+
+    def measured_mask_device(self):
+        """CUDA: the last frame's measured mask as a (H, W) uint8 device array (1: measured), made by
+        ``stitch.measured_mask`` into a buffer of the stitcher's that the next call overwrites; for callers
+        that copy it back themselves (``measured_mask`` does, through pageable memory)."""
+        if not self.built:
+            raise Uw360Error("Stitcher.build() must run before the first frame")
         if self._measured_mask is None:
             self._measured_mask = wp.empty(self.depth_buffer.shape, dtype=wp.uint8, device=self.device)
         wp.launch(stitch.measured_mask, dim=self.depth_buffer.shape, inputs=[self.depth_buffer],
                   outputs=[self._measured_mask], device=self.device)
-        return self._measured_mask.numpy().view(np.bool_)
+        return self._measured_mask
 
     def _output(self) -> StitchOutput:
         return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs],

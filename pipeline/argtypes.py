@@ -11,14 +11,11 @@ DEVICE_PATTERN = re.compile(r"^(cpu|cuda(:\d+)?)$")
 # checks that they agree).
 COST_PRECISIONS = ("single", "half", "fixed16")
 DEFAULT_COST_PRECISION = "fixed16"
-# uwkernels.sample.IMAGE_PRECISIONS, sample.SAMPLERS and sweep.MATCHING_ORDERS, and their defaults (checked
-# by the same test).
+# uwkernels.sample.IMAGE_PRECISIONS, sample.SAMPLERS and sweep.MATCHING_ORDERS (checked by the same test;
+# their defaults depend on the device: pipeline.stitching.stitcher.DEVICE_KERNEL_DEFAULTS).
 IMAGE_PRECISIONS = ("single", "half")
-DEFAULT_IMAGE_PRECISION = "single"
 SAMPLERS = ("kernel", "texture")
-DEFAULT_SAMPLER = "kernel"
 MATCHING_ORDERS = ("candidates", "cells")
-DEFAULT_MATCHING_ORDER = "candidates"
 SIZE_PATTERN = re.compile(r"^(\d+)[xX](\d+)$")
 
 

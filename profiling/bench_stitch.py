@@ -77,6 +77,7 @@ def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3,
     cfg = dataclasses.replace(cfg, **{k: v for k, v in kernel_fields.items() if v is not None})
     timer = StageTimer(device, warmup=warmup, repeats=repeats)
     stitcher = Stitcher(rig, cfg, device, row_bands=row_bands)
+    cfg = stitcher.config  # with the device's kernel choices
     import time
 
     t0 = time.perf_counter()

@@ -173,11 +173,12 @@ def main(argv=None) -> int:
     m_c["estimated_vignetting"] = np.round(vig[0], 3).tolist()
     results.append(m_c)
 
+    chosen = cfg.for_device(args.device, len(rig.cameras))  # the device's kernel choices, as the stitcher took them
     setting = dict(device=args.device, scale=scale, cameras=f"4x{rig.cameras[0].width}x{rig.cameras[0].height}",
                    matching=matching, candidates=args.candidates, pano=f"{pw}x{ph}", supersample=args.supersample,
                    scene="tank", rig_pose="identity",
-                   cost_precision=args.cost_precision, image_precision=cfg.image_precision, sampler=cfg.sampler,
-                   matching_order=cfg.matching_order,
+                   cost_precision=args.cost_precision, image_precision=chosen.image_precision, sampler=chosen.sampler,
+                   matching_order=chosen.matching_order,
                    inpaint_blend_ratio=cfg.inpaint_blend_ratio)
     keys = ["label", "coverage", "inv_mae", "inv_rmse", "bad_0.1", "bad_0.4", "measured_coverage", "measured_inv_mae",
             "measured_bad_0.1", "psnr", "ssim", "frame_s"]

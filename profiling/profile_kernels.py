@@ -18,7 +18,7 @@ from collections import defaultdict
 import numpy as np
 import warp as wp
 
-from pipeline.stitching.options import add_kernel_options, kernel_overrides
+from pipeline.stitching.options import KERNEL_FIELDS, add_kernel_options, kernel_overrides
 from uwkernels import coststore
 
 
@@ -65,7 +65,8 @@ def profile(device: str, setting_name: str, frames_kind: str, repeats: int, conf
     dist = stitcher.pano_distance.numpy()
     info = dict(setting=setting_name, frames=frames_kind, device=wp.get_device(device).name,
                 kernel_total_ms=total, pano_valid_fraction=float((dist > 0).mean()),
-                config={k: v for k, v in (config_overrides or {}).items()})
+                config={k: v for k, v in (config_overrides or {}).items()},
+                **{f: getattr(stitcher.config, f) for f in KERNEL_FIELDS})
     return rows, info
 
 

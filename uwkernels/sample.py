@@ -14,9 +14,7 @@ from typing import Any
 import warp as wp
 
 IMAGE_PRECISIONS = {"single": wp.vec3, "half": wp.vec4h}
-DEFAULT_IMAGE_PRECISION = "single"
 SAMPLERS = ("kernel", "texture")  # bilinear on an image array, or CameraTextures
-DEFAULT_SAMPLER = "kernel"
 
 
 @wp.func

@@ -6,9 +6,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..argtypes import (COST_PRECISIONS, DEFAULT_COST_PRECISION, DEFAULT_IMAGE_PRECISION, DEFAULT_MATCHING_ORDER,
-                        DEFAULT_SAMPLER, IMAGE_PRECISIONS, MATCHING_ORDERS, SAMPLERS, positive_float, positive_int,
-                        size)
+from ..argtypes import (COST_PRECISIONS, DEFAULT_COST_PRECISION, IMAGE_PRECISIONS, MATCHING_ORDERS, SAMPLERS,
+                        positive_float, positive_int, size)
 
 # What the options fall back to; the sizes (matching grid, candidates, panorama, colour nodes) come from the
 # command, which may choose them by device (pipeline.live.CUDA_STITCH and CPU_STITCH).
@@ -61,22 +60,23 @@ def add_stitch_options(group, defaults: dict) -> None:
 
 
 # StitchConfig's fields that change only how the per-frame kernels run, not what they compute beyond
-# rounding (the benchmarks' options; ``uw360 run`` and ``uw360 stitch`` keep StitchConfig's defaults).
+# rounding; None leaves each to the device (StitchConfig.for_device). The benchmarks take them as options;
+# ``uw360 run`` and ``uw360 stitch`` keep the device's choices.
 KERNEL_FIELDS = ("image_precision", "sampler", "matching_order")
 
 
 def add_kernel_options(group) -> None:
-    """--image-precision, --sampler and --matching-order (each None, StitchConfig's default, when not given)."""
+    """--image-precision, --sampler and --matching-order (each None when not given: the device's choice,
+    ``StitchConfig.for_device``)."""
     group.add_argument("--image-precision", choices=IMAGE_PRECISIONS, default=None,
                        help="storage of the prepared images: float32 RGB, or float16 RGBA in one 8-byte load "
-                            f"(StitchConfig.image_precision; default: {DEFAULT_IMAGE_PRECISION})")
+                            "(StitchConfig.image_precision; default: the device's choice)")
     group.add_argument("--sampler", choices=SAMPLERS, default=None,
                        help="how the matching samples the other cameras: bilinear in the kernel, or the texture "
-                            "units' filter (needs --image-precision half; StitchConfig.sampler; default: "
-                            f"{DEFAULT_SAMPLER})")
+                            "units' filter (needs half images; StitchConfig.sampler; default: the device's choice)")
     group.add_argument("--matching-order", choices=MATCHING_ORDERS, default=None,
                        help="thread layout of the matching kernel: one thread per candidate and cell, or per cell "
-                            f"for all candidates (StitchConfig.matching_order; default: {DEFAULT_MATCHING_ORDER})")
+                            "for all candidates (StitchConfig.matching_order; default: the device's choice)")
 
 
 def kernel_overrides(args) -> dict:

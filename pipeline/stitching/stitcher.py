@@ -12,6 +12,7 @@ import warp as wp
 
 from ..errors import CalibrationError, Uw360Error
 from ..geometry import kernel_camera, load_mask
+from .options import KERNEL_FIELDS
 from uwkernels import aggregate, bands, coststore, depth, sample, stitch, sweep
 from uwkernels.camera import device_params
 
@@ -35,17 +36,19 @@ class StitchConfig:
     # aggregation passes. fixed16 keeps every stitching metric within 0.6 % of float32, float16 moves some
     # by up to 1.8 % (profiling/PERFORMANCE.md).
     cost_precision: str = coststore.DEFAULT_PRECISION
+    # The three fields below change only how the matching runs, not what it computes beyond rounding; each
+    # None (default) takes the device's choice, DEVICE_KERNEL_DEFAULTS (``for_device``).
     # Storage of the prepared camera images that matching and blending sample (uwkernels.sample): "single"
     # (float32 RGB, 12 bytes a texel) or "half" (float16 RGB and a pad, 8 bytes in one load; a step of 1/8
     # of a colour level at 128-255). Not a plan field.
-    image_precision: str = sample.DEFAULT_IMAGE_PRECISION
+    image_precision: str | None = None
     # How the matching samples the other cameras (uwkernels.sample): "kernel" (bilinear in the kernel, float32
     # weights) or "texture" (the texture units' filter on CUDA, weights in steps of 1/256 px; needs
     # image_precision "half" and at most four cameras). Not a plan field.
-    sampler: str = sample.DEFAULT_SAMPLER
+    sampler: str | None = None
     # Thread layout of the matching kernel (uwkernels.sweep.MATCHING_ORDERS): "candidates" (one thread per
     # candidate and cell) or "cells" (one thread per cell for all candidates); the same costs. Not a plan field.
-    matching_order: str = sweep.DEFAULT_MATCHING_ORDER
+    matching_order: str | None = None
     max_depth_ratio: float = 1.25      # quads whose corner distances differ more are disocclusions
     max_quad_span_px: float = 32.0
     inpaint_steps: int = 64            # how far (panorama pixels) the parallax inpainting searches
@@ -59,6 +62,23 @@ class StitchConfig:
     blend_nodes: int = 16              # per-pixel projection table for the colours (0: exact solve per frame)
     gains: tuple | None = None         # per-camera RGB gains (divided out), or None
     vignetting: tuple | None = None    # per-camera (v1, v2, v3) radial vignetting, or None
+
+    def for_device(self, device, ncam: int) -> "StitchConfig":
+        """This configuration with every kernel field left None (image_precision, sampler, matching_order)
+        set to the choice of ``device`` ("cpu", "cuda:0", a Warp device): DEVICE_KERNEL_DEFAULTS of its
+        kind, except that the texture sampler is taken only where it applies (float16 images, at most
+        four cameras), the kernel sampler otherwise. Fields already set are kept as they are."""
+        table = DEVICE_KERNEL_DEFAULTS["cuda" if wp.get_device(device).is_cuda else "cpu"]
+        fields = {}
+        image_precision = self.image_precision or table["image_precision"]
+        if self.image_precision is None:
+            fields["image_precision"] = image_precision
+        if self.sampler is None:
+            texture = image_precision == "half" and ncam <= sample.MAX_TEXTURE_CAMERAS
+            fields["sampler"] = table["sampler"] if texture else "kernel"
+        if self.matching_order is None:
+            fields["matching_order"] = table["matching_order"]
+        return dataclasses.replace(self, **fields) if fields else self
 
     def validate(self, ncam: int):
         problems = []
@@ -80,7 +100,7 @@ class StitchConfig:
 
         def one_of(name: str, options) -> bool:
             value = getattr(self, name)
-            if value in options:
+            if value in options or (value is None and name in KERNEL_FIELDS):  # None: the device's choice
                 return True
             problems.append(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
             return False
@@ -102,6 +122,14 @@ class StitchConfig:
         if problems:
             raise Uw360Error("stitch configuration: " + "; ".join(problems))
 
+
+# StitchConfig's kernel fields that None leaves to the device, by the kind of device: the CPU keeps float32
+# images and bilinear sampling in the kernel (the texture path is Warp's software filter there);
+# on CUDA the choices come from profiling/PERFORMANCE.md.
+DEVICE_KERNEL_DEFAULTS = {
+    "cpu": dict(image_precision="single", sampler="kernel", matching_order="candidates"),
+    "cuda": dict(image_precision="single", sampler="kernel", matching_order="candidates"),
+}
 
 # The configuration fields the plan depends on (the others only change the per-frame kernels).
 _PLAN_FIELDS = ("references", "candidates", "min_dist", "max_dist", "matching_size", "pano_width", "pano_height",
@@ -143,7 +171,7 @@ class Stitcher:
         """row_bands: CPU threads for the per-frame kernels that run in row bands (default: the CPU count;
         ignored on CUDA)."""
         self.rig = rig
-        self.config = config or StitchConfig()
+        self.config = (config or StitchConfig()).for_device(device, len(rig.cameras))
         self.device = device
         self.row_bands = bands.default_bands(device) if row_bands is None else max(1, int(row_bands))
         self.config.validate(len(rig.cameras))

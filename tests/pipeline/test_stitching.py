@@ -235,6 +235,33 @@ def test_bad_input(scene, stitched, tmp_path):
         Stitcher(five, _config(image_precision="half", sampler="texture"), "cpu")
 
 
+def test_kernel_fields_left_to_the_device(scene, monkeypatch):
+    """image_precision, sampler and matching_order left None take the device's choices
+    (DEVICE_KERNEL_DEFAULTS), the texture sampler only where it applies; fields the caller set stay, and the
+    caller's configuration is not changed."""
+    from pipeline.stitching import stitcher as stitcher_module
+
+    rig, _, _ = scene
+    cfg = _config()
+    assert (cfg.image_precision, cfg.sampler, cfg.matching_order) == (None, None, None)
+    cpu = stitcher_module.DEVICE_KERNEL_DEFAULTS["cpu"]
+    st = Stitcher(rig, cfg, "cpu")
+    assert {f: getattr(st.config, f) for f in cpu} == cpu
+    assert cfg.sampler is None  # the caller's object is left as it was
+    texture = dict(image_precision="half", sampler="texture", matching_order="cells")
+    monkeypatch.setitem(stitcher_module.DEVICE_KERNEL_DEFAULTS, "cpu", texture)
+    got = cfg.for_device("cpu", 4)
+    assert (got.image_precision, got.sampler, got.matching_order) == ("half", "texture", "cells")
+    got = dataclasses.replace(cfg, image_precision="single").for_device("cpu", 4)
+    assert (got.image_precision, got.sampler, got.matching_order) == ("single", "kernel", "cells")
+    got = cfg.for_device("cpu", 5)  # textures hold at most four cameras
+    assert (got.image_precision, got.sampler) == ("half", "kernel")
+    mine = dataclasses.replace(cfg, image_precision="single", sampler="kernel", matching_order="candidates")
+    assert mine.for_device("cpu", 4) is mine
+    five = Rig(rig.cameras + [dataclasses.replace(rig.cameras[0], name="extra")])
+    assert Stitcher(five, cfg, "cpu").config.sampler == "kernel"  # and it validates
+
+
 def test_cameras_that_do_not_overlap(scene):
     rig, _, _ = scene
     # Two cameras 50 m apart facing away from each other see nothing in common.

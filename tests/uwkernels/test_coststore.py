@@ -57,15 +57,18 @@ def test_unknown_precision_is_named():
 
 def test_command_line_names_agree_with_the_storages():
     """The command line names the storages, samplers and matching layouts without importing Warp: the same
-    names and defaults."""
+    names and default storage, and every device's kernel choices among those names."""
     from pipeline import argtypes
+    from pipeline.stitching.stitcher import DEVICE_KERNEL_DEFAULTS
 
     assert argtypes.COST_PRECISIONS == tuple(coststore.PRECISIONS)
     assert argtypes.DEFAULT_COST_PRECISION == coststore.DEFAULT_PRECISION
     from uwkernels import sample, sweep
 
     assert argtypes.IMAGE_PRECISIONS == tuple(sample.IMAGE_PRECISIONS)
-    assert argtypes.DEFAULT_IMAGE_PRECISION == sample.DEFAULT_IMAGE_PRECISION
-    assert argtypes.SAMPLERS == sample.SAMPLERS and argtypes.DEFAULT_SAMPLER == sample.DEFAULT_SAMPLER
+    assert argtypes.SAMPLERS == sample.SAMPLERS
     assert argtypes.MATCHING_ORDERS == sweep.MATCHING_ORDERS
-    assert argtypes.DEFAULT_MATCHING_ORDER == sweep.DEFAULT_MATCHING_ORDER
+    assert set(DEVICE_KERNEL_DEFAULTS) == {"cpu", "cuda"}
+    for choice in DEVICE_KERNEL_DEFAULTS.values():
+        assert choice["image_precision"] in argtypes.IMAGE_PRECISIONS
+        assert choice["sampler"] in argtypes.SAMPLERS and choice["matching_order"] in argtypes.MATCHING_ORDERS

@@ -457,6 +457,50 @@ class HostStaging:
             self._pending = None
 
 
+class HostDownload:
+    """Device arrays -> new host arrays: ``download(arrays)`` (None: skipped) copies each into a host buffer
+    of its own (page-locked when ``pinned``: transfers run at the bus's speed, where pageable memory halves
+    it or worse; kept for the next call of the same device array), then out of it into a new array in row
+    chunks by the copy threads. Every Warp call stays on the calling thread."""
+
+    def __init__(self, device, pinned: bool = True):
+        import warp as wp
+
+        self._wp = wp
+        self.device = device
+        self.pinned = pinned
+        self.buffers = {}  # (device pointer, shape, dtype) -> host buffer
+
+    def __call__(self, arrays) -> list:
+        wp = self._wp
+        staged = []
+        for a in arrays:
+            if a is None:
+                staged.append(None)
+                continue
+            key = (a.ptr, a.shape, a.dtype)
+            buf = self.buffers.get(key)
+            if buf is None:
+                buf = self.buffers[key] = wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=self.pinned)
+            wp.copy(buf, a)
+            staged.append(buf)
+        wp.synchronize_device(self.device)
+        outs, copies = [], []
+        for buf in staged:
+            if buf is None:
+                outs.append(None)
+                continue
+            src = buf.numpy()
+            dst = np.empty_like(src)
+            rows = max(1, -(-src.shape[0] // _DOWNLOAD_CHUNKS))
+            copies += [_copy_pool().submit(np.copyto, dst[r:r + rows], src[r:r + rows])
+                       for r in range(0, src.shape[0], rows)]
+            outs.append(dst)
+        for c in copies:
+            c.result()
+        return outs
+
+
 class StitchStage:
     """The per-set device work around a built ``Stitcher``: upload the frames into its fixed frame
     buffer, run the kernel sequence (captured as a graph when ``graph``; default on CUDA), and copy the
@@ -491,7 +535,7 @@ class StitchStage:
         self.frame_shape = (stitcher.height, stitcher.width, 3)
         self.pano_shape = (stitcher.config.pano_height, stitcher.config.pano_width)
         self._host = None
-        self._download_buffers = {}  # (device pointer, shape, dtype) -> page-locked host buffer
+        self._downloads = HostDownload(self.device, pinned=self.is_cuda)
         if self.is_cuda:
             # Two page-locked buffers: the next set's host copies (``process(..., upcoming=)``) fill one while
             # the other's transfer runs.
@@ -575,38 +619,6 @@ class StitchStage:
             if self.is_cuda:
                 wp.synchronize_device(self.device)
 
-    def _download(self, arrays) -> list:
-        """Device arrays (None: skipped) -> new host arrays: each copied into a page-locked buffer of its own
-        (the transfers run at the bus's speed, where pageable memory halves it or worse), then out of it in
-        row chunks by the copy threads."""
-        wp = self._wp
-        pinned = []
-        for a in arrays:
-            if a is None:
-                pinned.append(None)
-                continue
-            key = (a.ptr, a.shape, a.dtype)
-            buf = self._download_buffers.get(key)
-            if buf is None:
-                buf = self._download_buffers[key] = wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True)
-            wp.copy(buf, a)
-            pinned.append(buf)
-        wp.synchronize_device(self.device)
-        outs, copies = [], []
-        for buf in pinned:
-            if buf is None:
-                outs.append(None)
-                continue
-            src = buf.numpy()
-            dst = np.empty_like(src)
-            rows = max(1, -(-src.shape[0] // _DOWNLOAD_CHUNKS))
-            copies += [_copy_pool().submit(np.copyto, dst[r:r + rows], src[r:r + rows])
-                       for r in range(0, src.shape[0], rows)]
-            outs.append(dst)
-        for c in copies:
-            c.result()
-        return outs
-
     @property
     def prefetched_sets(self) -> int:
         """Sets whose host copies had started while the set before them was stitched (pinned upload)."""
@@ -645,7 +657,7 @@ class StitchStage:
         t2 = time.perf_counter()
         if self.is_cuda:
             mask = self.stitcher.measured_mask_device() if want_measured else None
-            rgb, distance, points, measured = self._download(
+            rgb, distance, points, measured = self._downloads(
                 [out.rgb, out.distance, out.points if want_points else None, mask])
             if measured is not None:
                 measured = measured.view(np.bool_)

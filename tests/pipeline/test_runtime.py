@@ -16,12 +16,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import warp as wp
 
 from pipeline import live
 from pipeline.cli import main as cli_main
 from pipeline.errors import Uw360Error
 from pipeline.rig import load_rig
-from pipeline.runtime import (BoundedQueue, FunctionStage, HostStaging, Runtime, RuntimeConfig, StitchStage,
+from pipeline.runtime import (BoundedQueue, FunctionStage, HostDownload, HostStaging, Runtime, RuntimeConfig, StitchStage,
                               host_rss_bytes)
 from pipeline.sinks import LatestSink, RerunSink, StillsSink, VideoSink, write_exr
 from pipeline.sources import ArrayStream, Packet, Stream, StreamError, open_source
@@ -167,6 +168,29 @@ def test_host_staging_prefetches_into_the_other_buffer(rng):
     assert np.array_equal(buffers[1 - index], np.stack(sets[0]))
     with pytest.raises(ValueError, match="two buffers"):
         HostStaging(buffers[:1])
+
+
+def test_host_download_returns_new_arrays_of_the_device_arrays(rng, device):
+    """Each device array comes back whole (row chunks of every height, also fewer rows than chunks), as a
+    new host array that the next download does not overwrite; None stays None; the host buffers are kept
+    for the next call of the same arrays (page-locked on CUDA)."""
+    download = HostDownload(device, pinned=wp.get_device(device).is_cuda)
+    hosts = [rng.integers(0, 256, (7, 5, 3), dtype=np.uint8), rng.uniform(-1, 1, (3, 4)).astype(np.float32),
+             rng.uniform(-1, 1, (9, 2, 3)).astype(np.float32), rng.integers(0, 2, (1, 6), dtype=np.uint8)]
+    dtypes = [wp.uint8, wp.float32, wp.vec3, wp.uint8]
+    arrays = [wp.array(h, dtype=d, device=device) for h, d in zip(hosts, dtypes)]
+    first = download([arrays[0], None, arrays[1], arrays[2], arrays[3]])
+    assert first[1] is None
+    for got, want in zip([first[0]] + first[2:], hosts):
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+    arrays[1].fill_(2.5)
+    second = download(arrays)
+    assert len(download.buffers) == 4  # the same buffers again
+    np.testing.assert_array_equal(first[2], hosts[1])  # the earlier result is the caller's
+    assert (second[1] == 2.5).all()
+    second[0][:] = 0  # and so is this one: the next download is whole again
+    np.testing.assert_array_equal(download(arrays[:1])[0], hosts[0])
 
 
 # -------------------------------------------------------------------------------------------- runtime

@@ -23,9 +23,10 @@ from .coststore import load_cost, store_cost
 
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
 SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
-# On CUDA, levels of fewer cells than this run one thread per cell and slice (``*_slices`` kernels); a level
-# of 512 x 512 cells fills an H100 or H200 with one thread per cell already.
-SLICE_PARALLEL_CELLS = 1 << 18
+# On CUDA, levels of fewer cells than this run one thread per cell and slice (``*_slices`` kernels). On the
+# H200 (profiling/bench_pyramid, 1024^2 x 32): pyramid and selection 0.56 ms with none, 0.46 ms from 64^2
+# cells down (this), 0.47 ms from 128^2 down, 0.55 ms from 256^2 down, 0.90 ms at every level.
+SLICE_PARALLEL_CELLS = 1 << 14
 
 
 @wp.func

@@ -128,7 +128,9 @@ class StitchConfig:
 # on CUDA the choices come from profiling/PERFORMANCE.md.
 DEVICE_KERNEL_DEFAULTS = {
     "cpu": dict(image_precision="single", sampler="kernel", matching_order="candidates"),
-    "cuda": dict(image_precision="single", sampler="kernel", matching_order="candidates"),
+    # H200, published setting (results/2026-12-20-h200): matching 0.65 -> 0.22 ms, frame 2.54 -> 2.23 ms,
+    # inverse-distance MAE within 0.15 % of the float32 kernel sampler.
+    "cuda": dict(image_precision="half", sampler="texture", matching_order="cells"),
 }
 
 # The configuration fields the plan depends on (the others only change the per-frame kernels).

@@ -50,7 +50,9 @@ def test_cpu_and_cuda_agree(underwater):
     if not wp.is_cuda_available():
         pytest.skip("needs a CUDA device")
     rig, frames, truth = underwater
-    cfg = StitchConfig(candidates=24, matching_size=96, pano_width=256, pano_height=128)
+    # The same kernels on both devices (left unset, CUDA would sample float16 images through its textures).
+    cfg = StitchConfig(candidates=24, matching_size=96, pano_width=256, pano_height=128, image_precision="single",
+                       sampler="kernel", matching_order="candidates")
     _, cpu, _ = eval_stitch.evaluate(rig, frames, *truth, cfg, "cpu", "cpu")
     _, gpu, _ = eval_stitch.evaluate(rig, frames, *truth, cfg, "cuda:0", "cuda")
     both = (cpu["distance"] > 0) & (gpu["distance"] > 0)

@@ -38,10 +38,12 @@ limited() {
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
 python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
 
-# The matching variant under trial: float16 images sampled through textures, one thread per cell.
-TEXTURE_CELLS="--image-precision half --sampler texture --matching-order cells"
+# Every variant names all three kernel fields: one left out is the device's choice (on CUDA float16 images,
+# textures, one thread per cell: the default frames already time that). KERNEL_SINGLE is the path before it:
+# float32 images, bilinear in the kernel, one thread per candidate.
+KERNEL_SINGLE="--image-precision single --sampler kernel --matching-order candidates"
 # stitch_bench SETTING PRECISION LIMIT_S [LABEL ARGS...]: LABEL names the json, ARGS go to bench_stitch (e.g.
-# images-half --image-precision half); pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
+# images-half --image-precision half --sampler kernel --matching-order candidates); pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
 stitch_bench() {
   local setting=$1 precision=$2 lim=$3 label=${4:-}
   shift 3; [ $# -gt 0 ] && shift
@@ -79,7 +81,7 @@ old_bench() {
 # The three parts, in priority order. PART=N runs only part N, so that a device machine that may be taken
 # back mid-call loses at most one part: 1 the headline figures (fixed16 at the published setting, the
 # matching variants and the CUDA tests of the newest paths first, so that a short call still decides the
-# matching and checks the new CUDA code; then the texture frame, the same-card baseline, the pyramid by
+# matching and checks the new CUDA code; then the float32 kernel frame, the same-card baseline, the pyramid by
 # threshold, the live pipeline, the per-kernel profile, the full setting and the other variants), 2 the
 # accuracy on the GPU and the CUDA tests, 3 the rest.
 part1() {
@@ -89,7 +91,7 @@ part1() {
   step "CUDA tests of the paths new since the last GPU run (texture sampler, matching layouts, pyramid, stage)"
   limited 120 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/pipeline/test_runtime.py \
     -k "texture or known_shift or slice_parallel or downsample or stitch_stage"
-  stitch_bench published fixed16 60 texture-cells $TEXTURE_CELLS
+  stitch_bench published fixed16 60 kernel $KERNEL_SINGLE
   old_bench published
   step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
   limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
@@ -97,17 +99,18 @@ part1() {
   step "per-kernel profile, published"
   limited 60 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
   stitch_bench full fixed16 90
-  stitch_bench full fixed16 60 texture-cells $TEXTURE_CELLS
-  stitch_bench published fixed16 60 cells --matching-order cells
-  stitch_bench published fixed16 60 images-half --image-precision half
-  limited 60 python -m profiling.profile_kernels --setting published --frames tank $TEXTURE_CELLS \
-    --json "$OUT_DIR/kernels-published-texture-cells-cuda.json"
+  stitch_bench full fixed16 60 kernel $KERNEL_SINGLE
+  stitch_bench published fixed16 60 cells --image-precision single --sampler kernel --matching-order cells
+  stitch_bench published fixed16 60 images-half --image-precision half --sampler kernel --matching-order candidates
+  limited 60 python -m profiling.profile_kernels --setting published --frames tank $KERNEL_SINGLE \
+    --json "$OUT_DIR/kernels-published-kernel-cuda.json"
 }
 part2() {
-  # The accuracy of the default (fixed16) and of the texture sampler (float16 images, texture units'
-  # weights): "metrics within 1 %" is judged against float32 storage (part 3, and the earlier runs).
+  # The accuracy of the default (fixed16; on CUDA float16 images through the texture units) and of the
+  # float32 kernel path beside it: "metrics within 1 %" is judged against float32 storage (part 3, and the
+  # earlier runs).
   accuracy fixed16
-  accuracy fixed16 texture $TEXTURE_CELLS
+  accuracy fixed16 kernel $KERNEL_SINGLE
   cuda_tests 240
 }
 part3() {
@@ -117,7 +120,7 @@ part3() {
   limited 60 python -m profiling.profile_kernels --setting full --frames tank --json "$OUT_DIR/kernels-full-cuda.json"
   accuracy half
   accuracy single
-  accuracy fixed16 images-half --image-precision half
+  accuracy fixed16 images-half --image-precision half --sampler kernel --matching-order candidates
   stitch_bench published half 60
   stitch_bench full half 60
   old_bench full

@@ -535,8 +535,8 @@ class StitchStage:
         self.frame_shape = (stitcher.height, stitcher.width, 3)
         self.pano_shape = (stitcher.config.pano_height, stitcher.config.pano_width)
         self._host = None
-        self._downloads = HostDownload(self.device, pinned=self.is_cuda)
         if self.is_cuda:
+            self._downloads = HostDownload(self.device)
             # Two page-locked buffers: the next set's host copies (``process(..., upcoming=)``) fill one while
             # the other's transfer runs.
             self._pinned = [wp.empty((ncam, *self.frame_shape), dtype=wp.uint8, device="cpu", pinned=True)

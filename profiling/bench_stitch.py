@@ -66,7 +66,7 @@ def textured_frames(rig, seed: int = 0) -> np.ndarray:
 
 def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3,
         cost_precision: str = coststore.DEFAULT_PRECISION, row_bands: int | None = None, **kernel_fields):
-    """kernel_fields: StitchConfig's fields of ``stitching.options.KERNEL_FIELDS`` (None: StitchConfig's default)."""
+    """kernel_fields: StitchConfig's fields of ``stitching.options.KERNEL_FIELDS`` (None: the device's choice)."""
     from pipeline.stitching import StitchConfig, Stitcher
 
     setting = SETTINGS[setting_name]
@@ -74,7 +74,7 @@ def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3,
     cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
                        pano_width=setting["pano"][0], pano_height=setting["pano"][1],
                        cost_precision=cost_precision)
-    cfg = dataclasses.replace(cfg, **{k: v for k, v in kernel_fields.items() if v is not None})
+    cfg = dataclasses.replace(cfg, **kernel_fields)
     timer = StageTimer(device, warmup=warmup, repeats=repeats)
     stitcher = Stitcher(rig, cfg, device, row_bands=row_bands)
     cfg = stitcher.config  # with the device's kernel choices

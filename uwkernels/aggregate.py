@@ -19,7 +19,7 @@ from typing import Any
 import warp as wp
 
 from .bands import launch_rows
-from .coststore import load_cost, store_cost
+from .coststore import SLICE_GROUP, load_cost, store_cost
 
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
 SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
@@ -89,7 +89,7 @@ def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3
                     row0: int, coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3)):
     """eq. 19 on every cost slice: (N, h, w) -> (N, ceil(h/2), ceil(w/2)), and on the guidance image (the
     next level's guide, with the same weights). One thread per coarse cell computes the nine weights once
-    and applies them to the guide and to all N slices. Cost arrays in any ``coststore`` storage
+    and applies them to the guide and to all N slices (SLICE_GROUP at a time). Cost arrays in any ``coststore`` storage
     (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``)."""
     y, x = wp.tid()
     y = y + row0
@@ -97,8 +97,14 @@ def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3
     cx = wp.min(2 * x, fine.shape[2] - 1)
     wgt, inv_tau = _down_weights(guide, cy, cx, inv_two_sigma2)
     coarse_guide[y, x] = _down_guide(guide, cy, cx, wgt, inv_tau)
-    for i in range(fine.shape[0]):
-        store_cost(coarse, i, y, x, _down_slice(fine, i, cy, cx, wgt, inv_tau))
+    n = fine.shape[0]
+    for i0 in range(0, n, SLICE_GROUP):
+        values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
+        for j in range(SLICE_GROUP):
+            values[j] = _down_slice(fine, wp.min(i0 + j, n - 1), cy, cx, wgt, inv_tau)
+        for j in range(SLICE_GROUP):
+            if i0 + j < n:
+                store_cost(coarse, i0 + j, y, x, values[j])
 
 
 @wp.kernel(enable_backward=False)
@@ -177,13 +183,20 @@ def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.ve
                  coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3),
                  inv_two_sigma_i2: float, inv_two_sigma_s2: float, row0: int, out: wp.array3d(dtype=Any)):
     """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
-    One thread per fine cell: the four guidance weights and the scale weight once, then all N slices.
+    One thread per fine cell: the four guidance weights and the scale weight once, then all N slices
+    (SLICE_GROUP at a time).
     row0: the first row of the launch."""
     y, x = wp.tid()
     y = y + row0
     cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
-    for i in range(fine.shape[0]):
-        store_cost(out, i, y, x, mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up))
+    n = fine.shape[0]
+    for i0 in range(0, n, SLICE_GROUP):
+        values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
+        for j in range(SLICE_GROUP):
+            values[j] = mixed_cost(fine, coarse, wp.min(i0 + j, n - 1), y, x, cells, w, lam, use_up)
+        for j in range(SLICE_GROUP):
+            if i0 + j < n:
+                store_cost(out, i0 + j, y, x, values[j])
 
 
 @wp.kernel(enable_backward=False)

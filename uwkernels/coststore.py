@@ -21,6 +21,12 @@ _FIXED_MAX = wp.constant(65535.0)
 
 PRECISIONS = {"single": wp.float32, "half": wp.float16, "fixed16": wp.uint16}
 DEFAULT_PRECISION = "fixed16"  # every stitching metric within 0.6 % of float32 (profiling/PERFORMANCE.md)
+# Kernels with one thread per cell that loop over the cell's N slices (the matching by cell, the pyramid's
+# per-cell levels, the selection) take them this many at a time: a group's loads are all issued before the
+# first of its values is used, so that a thread keeps a group's loads in flight instead of waiting on each
+# slice's in turn (memory-level parallelism). Each slice's value is computed as it would be alone: the
+# volumes do not change. A module-level int, so that the group's loops are unrolled.
+SLICE_GROUP = 8
 
 
 def dtype_of(precision: str):

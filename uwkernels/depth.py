@@ -16,7 +16,7 @@ import warp as wp
 
 from .aggregate import Pyramid, mix_with_coarse, upsample_stencil
 from .bands import launch_rows
-from .coststore import load_cost
+from .coststore import SLICE_GROUP, load_cost
 from .sweep import INVALID_COST
 
 
@@ -111,20 +111,27 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2
     prev = float(0.0)
     want_plus = bool(False)
     seen = bool(False)
-    for i in range(n):
-        f = load_cost(fine, i, y, x)  # read once: the mix and whether a camera saw the candidate
-        v = mix_with_coarse(f, coarse, i, cells, w, lam, use_up)
-        if seen_cost(f):
-            seen = True
-        if want_plus:
-            c_plus = v
-            want_plus = False
-        if best < 0 or v < cbest:
-            best = i
-            cbest = v
-            c_minus = prev
-            want_plus = True
-        prev = v
+    for i0 in range(0, n, SLICE_GROUP):
+        # A group's loads first (coststore.SLICE_GROUP), then its candidates in turn.
+        values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
+        for j in range(SLICE_GROUP):
+            i = wp.min(i0 + j, n - 1)
+            f = load_cost(fine, i, y, x)  # read once: the mix and whether a camera saw the candidate
+            values[j] = mix_with_coarse(f, coarse, i, cells, w, lam, use_up)
+            if seen_cost(f):
+                seen = True
+        for j in range(SLICE_GROUP):
+            if i0 + j < n:
+                v = values[j]
+                if want_plus:
+                    c_plus = v
+                    want_plus = False
+                if best < 0 or v < cbest:
+                    best = i0 + j
+                    cbest = v
+                    c_minus = prev
+                    want_plus = True
+                prev = v
     distance[y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
 
 

@@ -28,7 +28,7 @@ import warp as wp
 
 from . import camera as camera_mod
 from .bands import launch_rows
-from .coststore import store_cost
+from .coststore import SLICE_GROUP, store_cost
 from .sample import bilinear
 
 # Cost of a candidate the selected camera cannot see: a poor but bounded match on the 0-255 scale, so that
@@ -249,12 +249,20 @@ def matching_cost_cells(images: Any, guide: wp.array2d(dtype=wp.vec3), selected:
     y, x = wp.tid()
     y = y + row0
     cam = selected[y, x]
+    n = cost.shape[0]
+    if cam < 0:
+        for i in range(n):
+            store_cost(cost, i, y, x, float(INVALID_COST))
+        return
     g = guide[y, x]
-    for i in range(cost.shape[0]):
-        value = float(INVALID_COST)
-        if cam >= 0:
-            value = colour_cost(images, cam, sweep_uv[i, y, x], inv_scale, g)
-        store_cost(cost, i, y, x, value)
+    for i0 in range(0, n, SLICE_GROUP):
+        # A group's samples first (coststore.SLICE_GROUP: their loads in flight together), then its stores.
+        values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
+        for j in range(SLICE_GROUP):
+            values[j] = colour_cost(images, cam, sweep_uv[wp.min(i0 + j, n - 1), y, x], inv_scale, g)
+        for j in range(SLICE_GROUP):
+            if i0 + j < n:
+                store_cost(cost, i0 + j, y, x, values[j])
 
 
 MATCHING_ORDERS = ("candidates", "cells")  # matching_cost, matching_cost_cells

@@ -3,7 +3,9 @@ threshold below which a level runs one thread per cell and slice (``aggregate.Py
 
 Random costs and guide at the published matching size; on CUDA the sequence is captured once as a graph
 and the replays are timed (as the stitcher runs it), so that launch overhead does not hide what the small
-levels cost. Every threshold must give the distances of the per-cell kernels (checked, reported).
+levels cost. Every threshold must give the distances of the per-cell kernels (checked, reported). On CUDA,
+the launches of the default threshold are also timed one by one (Warp's CUDA activity timing, outside a
+graph), each with the bytes its level must move and the bandwidth that gives.
 Run: python -m profiling.bench_pyramid --device cuda:0 [--json out.json]
 """
 
@@ -58,7 +60,70 @@ def run(device: str, matching: int, candidates: int, precision: str, repeats: in
         if ref is None:
             ref = d
         record["max_distance_difference_m"] = float(np.abs(d - ref).max())
-    return timer
+    if is_cuda:
+        pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype)
+        out = wp.zeros((m, m), dtype=wp.float32, device=device)
+        launches = profile_launches(pyr, lambda: depth.aggregate_and_select(pyr, c, g, sel, val, 1 / 0.55,
+                                                                            1 / 100.0, out), repeats)
+    else:
+        launches = []
+    return timer, launches
+
+
+def launch_plan(pyr) -> list[tuple[str, int]]:
+    """What ``depth.aggregate_and_select`` launches, in order: (label, bytes the launch must move: the
+    volumes it reads once and writes once, guides and distances included)."""
+    size = {wp.float32: 4, wp.float16: 2, wp.uint16: 2}[pyr.costs[1].dtype]
+    n = pyr.n
+
+    def volume(level):
+        h, w = pyr.shapes[level]
+        return n * h * w * size
+
+    def guide(level):
+        h, w = pyr.shapes[level]
+        return h * w * 12
+
+    def name(level):
+        h, w = pyr.shapes[level]
+        kind = "slices" if pyr._per_slice(level) else "cells"
+        return f"{h}x{w} ({kind})"
+
+    plan = [(f"down to {name(l)}", volume(l - 1) + guide(l - 1) + volume(l) + guide(l)) for l in range(1, pyr.levels)]
+    plan += [(f"up to {name(l)}", volume(l + 1) + guide(l + 1) + 2 * volume(l) + guide(l))
+             for l in range(pyr.levels - 2, 0, -1)]
+    h, w = pyr.shapes[0]
+    # the raw volume, level 1's, both guides; the selection, validity and distance of every cell
+    plan.append((f"up and select {h}x{w}", volume(0) + volume(1) + guide(0) + guide(1) + h * w * 9))
+    return plan
+
+
+def profile_launches(pyr, step, repeats: int) -> list[dict]:
+    """Median device time of each launch of ``step`` (CUDA activity timing over ``repeats`` runs), by
+    ``launch_plan``."""
+    plan = launch_plan(pyr)
+    step()
+    per_run = []
+    for _ in range(repeats):
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL, synchronize=True)
+        step()
+        per_run.append(wp.timing_end(synchronize=True))
+    if any(len(r) != len(plan) for r in per_run):
+        raise RuntimeError(f"expected {len(plan)} launches a run, timed {[len(r) for r in per_run]}")
+    rows = []
+    for k, (label, nbytes) in enumerate(plan):
+        ms = float(np.median([r[k].elapsed for r in per_run]))
+        rows.append({"launch": label, "kernel": per_run[0][k].name, "median_ms": ms, "bytes": nbytes,
+                     "gb_per_s": nbytes / (ms * 1e-3) / 1e9 if ms > 0 else None})
+    return rows
+
+
+def launch_table(rows: list[dict]) -> str:
+    lines = [f"{'launch':<34} {'ms':>8} {'MB':>8} {'GB/s':>7}"]
+    for r in rows:
+        lines.append(f"{r['launch']:<34} {r['median_ms']:8.4f} {r['bytes'] / 1e6:8.2f} {r['gb_per_s']:7.0f}")
+    lines.append(f"{'total':<34} {sum(r['median_ms'] for r in rows):8.4f}")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -72,12 +137,18 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     wp.init()
     matching = a.matching or (1024 if wp.get_device(a.device).is_cuda else 128)
-    timer = run(a.device, matching, a.candidates, a.precision, a.repeats)
+    timer, launches = run(a.device, matching, a.candidates, a.precision, a.repeats)
     print(timer.table())
     for s in timer.results():
         print(f"{s['stage']}: max distance difference {s['max_distance_difference_m']:.3g} m")
+    if launches:
+        from uwkernels import aggregate
+
+        print(f"launches at the default threshold ({aggregate.SLICE_PARALLEL_CELLS} cells), one by one:")
+        print(launch_table(launches))
     if a.json:
-        timer.to_json(a.json, setting={"matching": matching, "candidates": a.candidates, "precision": a.precision})
+        timer.to_json(a.json, setting={"matching": matching, "candidates": a.candidates, "precision": a.precision},
+                      extra={"launches": launches})
     return 0
 
 

@@ -257,14 +257,16 @@ class StageTimer:
         lines = [title, fmt(header), rule, *(fmt(r) for r in rows[:-1]), rule, fmt(rows[-1])]
         return "\n".join(lines)
 
-    def to_json(self, path: str | os.PathLike, setting: dict[str, Any]) -> Path:
+    def to_json(self, path: str | os.PathLike, setting: dict[str, Any], extra: dict[str, Any] | None = None) -> Path:
         """Write the results as JSON and return the path.
 
         The file holds ``device`` (:func:`device_name`), ``warp`` (version), ``host`` (platform, CPU
         model and count, Python and NumPy versions), ``setting`` (the caller's description of what was
         run: sizes, options; must be JSON-serialisable), ``stages`` (:meth:`results`) and ``timestamp``
-        (ISO 8601, UTC). Parent folders are created.
+        (ISO 8601, UTC), and the keys of ``extra`` (further results of the caller; JSON-serialisable).
+        Parent folders are created.
         """
+        extra = dict(extra or {})
         doc = {
             "device": device_name(self.device),
             "warp": wp.__version__,
@@ -273,6 +275,10 @@ class StageTimer:
             "stages": self.results(),
             "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         }
+        clash = sorted(set(doc) & set(extra))
+        if clash:
+            raise ValueError(f"extra keys {clash} would replace the report's own")
+        doc.update(extra)
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         text = json.dumps(doc, indent=2)  # serialise before opening: a bad setting leaves no file

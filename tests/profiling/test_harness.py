@@ -222,6 +222,17 @@ def test_to_json_has_the_fields(tmp_path):
     assert abs((datetime.datetime.now(datetime.timezone.utc) - stamp).total_seconds()) < 600
 
 
+def test_to_json_adds_extra_results_and_keeps_its_own_keys(tmp_path):
+    timer = _three_stage_timer()
+    path = timer.to_json(tmp_path / "bench.json", setting={}, extra={"launches": [{"launch": "a", "ms": 1.5}]})
+    doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    assert doc["launches"] == [{"launch": "a", "ms": 1.5}]
+    assert [s["stage"] for s in doc["stages"]] == ["alpha", "beta stage", "gamma/sub"]
+    with pytest.raises(ValueError, match="stages"):
+        timer.to_json(tmp_path / "other.json", setting={}, extra={"stages": []})
+    assert not (tmp_path / "other.json").exists()
+
+
 def test_device_name_of_cpu():
     assert device_name("cpu") == "cpu"
 

@@ -1,0 +1,71 @@
+"""profiling.bench_pyramid's launch plan: one entry per launch of ``depth.aggregate_and_select``, in order,
+with the kernel each level runs and the bytes it must move (the per-launch timing itself needs CUDA)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from profiling import bench_pyramid
+from uwkernels import aggregate, coststore, depth
+
+
+def _launched(pyr, n, m):
+    """The kernels ``aggregate_and_select`` launches, in order (``wp.launch`` watched)."""
+    dev = pyr.device
+    c = wp.zeros((n, m, m), dtype=pyr.costs[1].dtype, device=dev)
+    g = wp.zeros((m, m), dtype=wp.vec3, device=dev)
+    sel = wp.zeros((m, m), dtype=wp.int32, device=dev)
+    val = wp.ones((m, m), dtype=wp.uint8, device=dev)
+    out = wp.zeros((m, m), dtype=wp.float32, device=dev)
+    names = []
+    launch = wp.launch
+
+    def watch(kernel, *args, **kwargs):
+        names.append(kernel.key)
+        return launch(kernel, *args, **kwargs)
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(wp, "launch", watch)
+    try:
+        depth.aggregate_and_select(pyr, c, g, sel, val, 1 / 0.55, 0.01, out)
+    finally:
+        mp.undo()
+    return names
+
+
+@pytest.mark.parametrize("slice_cells", [0, 65])
+def test_launch_plan_follows_the_launches(slice_cells):
+    n, m = 4, 16
+    pyr = aggregate.Pyramid(n, m, m, "cpu", dtype=wp.uint16, slice_cells=slice_cells)  # levels 16, 8, 4
+    plan = bench_pyramid.launch_plan(pyr)
+    launched = _launched(pyr, n, m)
+    assert len(plan) == len(launched) == 2 * (pyr.levels - 1)
+    expected = {"down": "downsample_cost", "up to": "upsample_mix", "up and": "upsample_winner_takes_all"}
+    for (label, _), kernel in zip(plan, launched):
+        base = next(v for k, v in expected.items() if label.startswith(k))
+        if "(slices)" in label:
+            base += "_slices"
+        assert kernel == base, (label, kernel)
+    # 8x8 has 64 cells: below 65 it runs by slice, and 4x4 too
+    assert ("(slices)" in plan[0][0]) == (slice_cells == 65)
+    # bytes, counted by hand for fixed16 (2 bytes a cost, 12 a guide texel, 9 per cell for the selection)
+    assert plan[0][1] == n * 16 * 16 * 2 + 16 * 16 * 12 + n * 8 * 8 * 2 + 8 * 8 * 12
+    assert plan[2][1] == n * 4 * 4 * 2 + 4 * 4 * 12 + 2 * n * 8 * 8 * 2 + 8 * 8 * 12
+    assert plan[-1][1] == n * 16 * 16 * 2 + n * 8 * 8 * 2 + 16 * 16 * 12 + 8 * 8 * 12 + 16 * 16 * 9
+
+
+def test_main_runs_on_the_cpu(tmp_path, capsys):
+    out = tmp_path / "pyr.json"
+    assert bench_pyramid.main(["--device", "cpu", "--matching", "16", "--candidates", "4", "--repeats", "1",
+                               "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "max distance difference 0 m" in text
+    import json
+
+    doc = json.loads(out.read_text())
+    assert doc["launches"] == []  # timed one by one on CUDA only
+    assert len(doc["stages"]) == len(bench_pyramid.THRESHOLDS)
+    assert np.isfinite([s["median_ms"] for s in doc["stages"]]).all()
+    assert coststore.dtype_of(doc["setting"]["precision"]) == wp.uint16

@@ -1,7 +1,8 @@
-"""The cost pyramid with the winner-takes-all alone (``uwkernels.depth.aggregate_and_select``), at each
-threshold below which a level runs one thread per cell and slice (``aggregate.Pyramid(slice_cells=...)``).
+"""The cost pyramid with the winner-takes-all alone (``uwkernels.depth.aggregate_and_select``) for the
+stitcher's two references at once (``--references``), at each threshold below which a level runs one
+thread per cell and slice (``aggregate.Pyramid(slice_cells=...)``).
 
-Random costs and guide at the published matching size; on CUDA the sequence is captured once as a graph
+Random costs and guides at the published matching size; on CUDA the sequence is captured once as a graph
 and the replays are timed (as the stitcher runs it), so that launch overhead does not hide what the small
 levels cost. Every threshold must give the distances of the per-cell kernels (checked, reported). On CUDA,
 the launches of the default threshold are also timed one by one (Warp's CUDA activity timing, outside a
@@ -20,29 +21,34 @@ import warp as wp
 THRESHOLDS = (0, 1 << 12, 1 << 14, 1 << 16, 1 << 18, 1 << 20)
 
 
-def run(device: str, matching: int, candidates: int, precision: str, repeats: int, thresholds=THRESHOLDS):
+def run(device: str, matching: int, candidates: int, precision: str, repeats: int, thresholds=THRESHOLDS,
+        references: int = 2):
+    """Time ``aggregate_and_select`` for ``references`` references at once (the stitcher's two by default)
+    at each threshold; returns the StageTimer and, on CUDA, the launches one by one (``profile_launches``)."""
     from profiling.harness import StageTimer
     from uwkernels import aggregate, coststore, depth
 
     rng = np.random.default_rng(0)
     dtype = coststore.dtype_of(precision)
-    m, n = matching, candidates
-    # a smooth guide with edges, costs with a minimum per cell: the selection has work to do
+    m, n, R = matching, candidates, references
+    # smooth guides with edges (each reference its own), costs with a minimum per cell: the selection has
+    # work to do
     yy, xx = np.mgrid[0:m, 0:m] / m
     guide = np.stack([255 * (xx > 0.5), 128 + 100 * np.sin(9 * yy), 60 + 50 * np.cos(7 * xx)], -1)
-    guide = (guide + rng.normal(0, 4, guide.shape)).astype(np.float32)
-    vertex = rng.uniform(0, n - 1, size=(m, m))
-    cost = np.minimum(2.0 * (np.arange(n)[:, None, None] - vertex[None]) ** 2 + rng.uniform(0, 8, (n, m, m)), 99.0)
-    c = wp.array(coststore.encode(cost, precision), dtype=dtype, device=device)
-    g = wp.array(guide, dtype=wp.vec3, device=device)
-    sel = wp.zeros((m, m), dtype=wp.int32, device=device)
-    val = wp.ones((m, m), dtype=wp.uint8, device=device)
+    guides = np.stack([np.roll(guide, 37 * r, axis=1) for r in range(R)])
+    guides = (guides + rng.normal(0, 4, guides.shape)).astype(np.float32)
+    vertex = rng.uniform(0, n - 1, size=(R, 1, m, m))
+    cost = np.minimum(2.0 * (np.arange(n)[None, :, None, None] - vertex) ** 2 + rng.uniform(0, 8, (R, n, m, m)), 99.0)
+    c = wp.array(coststore.encode(cost.reshape(R * n, m, m), precision), dtype=dtype, device=device)
+    g = wp.array(guides, dtype=wp.vec3, device=device)
+    sel = wp.zeros((R, m, m), dtype=wp.int32, device=device)
+    val = wp.ones((R, m, m), dtype=wp.uint8, device=device)
     timer = StageTimer(device, warmup=3, repeats=repeats)
     is_cuda = wp.get_device(device).is_cuda
     ref = None
     for cells in thresholds:
-        pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=cells)
-        out = wp.zeros((m, m), dtype=wp.float32, device=device)
+        pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=cells, references=R)
+        out = wp.zeros((R, m, m), dtype=wp.float32, device=device)
 
         def step(pyr=pyr, out=out):
             depth.aggregate_and_select(pyr, c, g, sel, val, 1 / 0.55, 1 / 100.0, out)
@@ -61,8 +67,8 @@ def run(device: str, matching: int, candidates: int, precision: str, repeats: in
             ref = d
         record["max_distance_difference_m"] = float(np.abs(d - ref).max())
     if is_cuda:
-        pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype)
-        out = wp.zeros((m, m), dtype=wp.float32, device=device)
+        pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype, references=R)
+        out = wp.zeros((R, m, m), dtype=wp.float32, device=device)
         launches = profile_launches(pyr, lambda: depth.aggregate_and_select(pyr, c, g, sel, val, 1 / 0.55,
                                                                             1 / 100.0, out), repeats)
     else:
@@ -74,15 +80,15 @@ def launch_plan(pyr) -> list[tuple[str, int]]:
     """What ``depth.aggregate_and_select`` launches, in order: (label, bytes the launch must move: the
     volumes it reads once and writes once, guides and distances included)."""
     size = {wp.float32: 4, wp.float16: 2, wp.uint16: 2}[pyr.costs[1].dtype]
-    n = pyr.n
+    n, R = pyr.n, pyr.references
 
     def volume(level):
         h, w = pyr.shapes[level]
-        return n * h * w * size
+        return R * n * h * w * size
 
     def guide(level):
         h, w = pyr.shapes[level]
-        return h * w * 12
+        return R * h * w * 12
 
     def name(level):
         h, w = pyr.shapes[level]
@@ -94,7 +100,7 @@ def launch_plan(pyr) -> list[tuple[str, int]]:
              for l in range(pyr.levels - 2, 0, -1)]
     h, w = pyr.shapes[0]
     # the raw volume, level 1's, both guides; the selection, validity and distance of every cell
-    plan.append((f"up and select {h}x{w}", volume(0) + volume(1) + guide(0) + guide(1) + h * w * 9))
+    plan.append((f"up and select {h}x{w}", volume(0) + volume(1) + guide(0) + guide(1) + R * h * w * 9))
     return plan
 
 
@@ -132,12 +138,13 @@ def main(argv=None) -> int:
     p.add_argument("--matching", type=int, default=None, help="grid size (default 1024 CUDA, 128 CPU)")
     p.add_argument("--candidates", type=int, default=32)
     p.add_argument("--precision", default="fixed16")
+    p.add_argument("--references", type=int, default=2, help="references aggregated at once (the stitcher's 2)")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     wp.init()
     matching = a.matching or (1024 if wp.get_device(a.device).is_cuda else 128)
-    timer, launches = run(a.device, matching, a.candidates, a.precision, a.repeats)
+    timer, launches = run(a.device, matching, a.candidates, a.precision, a.repeats, references=a.references)
     print(timer.table())
     for s in timer.results():
         print(f"{s['stage']}: max distance difference {s['max_distance_difference_m']:.3g} m")
@@ -147,7 +154,8 @@ def main(argv=None) -> int:
         print(f"launches at the default threshold ({aggregate.SLICE_PARALLEL_CELLS} cells), one by one:")
         print(launch_table(launches))
     if a.json:
-        timer.to_json(a.json, setting={"matching": matching, "candidates": a.candidates, "precision": a.precision},
+        timer.to_json(a.json, setting={"matching": matching, "candidates": a.candidates, "precision": a.precision,
+                                       "references": a.references},
                       extra={"launches": launches})
     return 0
 

@@ -12,6 +12,11 @@ own cost by the scale weight lambda = exp(-|I_fine(p) - I_up(p)|^2 / (2 sigma_s^
 C'(p) = (1 - lambda) * C(p) + lambda * U(p), so flat regions (where the pixel looks like its coarse
 neighbourhood) take the coarse scales' aggregated cost and edges and fine texture keep their own evidence. The UWA360CAM text names the scale weight (sigma_s = 25) without its formula;
 this is uw360's reading, documented here and in the README.
+
+The kernels aggregate R references' volumes in one launch: the costs of reference r are slices
+[r * N, (r + 1) * N) of an (R * N, h, w) array, its guide is plane r of an (R, h, w) array (N = the
+slices / the guide planes), so that the small levels, whose launches leave the device mostly idle, run once
+for all references.
 """
 
 from typing import Any
@@ -46,18 +51,19 @@ def _spatial(m: int, n: int):
 
 
 @wp.func
-def _down_weights(guide: wp.array2d(dtype=wp.vec3), cy: int, cx: int, inv_two_sigma2: float):
-    """eq. 19's nine weights around fine cell (cy, cx) (0 outside the grid) and 1 / their sum."""
-    hf = guide.shape[0]
-    wf = guide.shape[1]
-    centre = guide[cy, cx]
+def _down_weights(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int, inv_two_sigma2: float):
+    """eq. 19's nine weights around fine cell (cy, cx) of reference r (0 outside the grid) and 1 / their
+    sum."""
+    hf = guide.shape[1]
+    wf = guide.shape[2]
+    centre = guide[r, cy, cx]
     wgt = wp.vector(dtype=wp.float32, length=9)
     tau = float(0.0)
     for n9 in range(9):
         yy = cy + n9 / 3 - 1
         xx = cx + n9 % 3 - 1
         if yy >= 0 and yy < hf and xx >= 0 and xx < wf:
-            wv = _spatial(n9 % 3 - 1, n9 / 3 - 1) * _colour_weight(centre, guide[yy, xx], inv_two_sigma2)
+            wv = _spatial(n9 % 3 - 1, n9 / 3 - 1) * _colour_weight(centre, guide[r, yy, xx], inv_two_sigma2)
             wgt[n9] = wv
             tau = tau + wv
     return wgt, 1.0 / tau
@@ -74,62 +80,68 @@ def _down_slice(fine: wp.array3d(dtype=Any), i: int, cy: int, cx: int, wgt: wp.t
 
 
 @wp.func
-def _down_guide(guide: wp.array2d(dtype=wp.vec3), cy: int, cx: int, wgt: wp.types.vector(length=9, dtype=wp.float32),
-                inv_tau: float):
+def _down_guide(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int,
+                wgt: wp.types.vector(length=9, dtype=wp.float32), inv_tau: float):
     """The guidance image downsampled by the filter of its own weights (eq. 19 applied to the colours)."""
     acc = wp.vec3(0.0)
     for n9 in range(9):
         if wgt[n9] > 0.0:
-            acc = acc + wgt[n9] * guide[cy + n9 / 3 - 1, cx + n9 % 3 - 1]
+            acc = acc + wgt[n9] * guide[r, cy + n9 / 3 - 1, cx + n9 % 3 - 1]
     return acc * inv_tau
 
 
 @wp.kernel(enable_backward=False)
-def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
-                    row0: int, coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3)):
-    """eq. 19 on every cost slice: (N, h, w) -> (N, ceil(h/2), ceil(w/2)), and on the guidance image (the
-    next level's guide, with the same weights). One thread per coarse cell computes the nine weights once
-    and applies them to the guide and to all N slices (SLICE_GROUP at a time). Cost arrays in any ``coststore`` storage
-    (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``)."""
-    y, x = wp.tid()
+def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
+                    row0: int, coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3)):
+    """eq. 19 on every cost slice: (R * N, h, w) -> (R * N, ceil(h/2), ceil(w/2)), and on the guidance
+    images (R, h, w) (the next level's guides, with the same weights). One thread per reference and coarse
+    cell, launched (R, ceil(h/2), ceil(w/2)), computes the nine weights once and applies them to the guide
+    and to the reference's N slices (SLICE_GROUP at a time). Cost arrays in any ``coststore`` storage
+    (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``, rows
+    on axis 1)."""
+    r, y, x = wp.tid()
     y = y + row0
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
-    wgt, inv_tau = _down_weights(guide, cy, cx, inv_two_sigma2)
-    coarse_guide[y, x] = _down_guide(guide, cy, cx, wgt, inv_tau)
-    n = fine.shape[0]
+    wgt, inv_tau = _down_weights(guide, r, cy, cx, inv_two_sigma2)
+    coarse_guide[r, y, x] = _down_guide(guide, r, cy, cx, wgt, inv_tau)
+    n = fine.shape[0] / guide.shape[0]
+    base = r * n
     for i0 in range(0, n, SLICE_GROUP):
         values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
         for j in range(SLICE_GROUP):
-            values[j] = _down_slice(fine, wp.min(i0 + j, n - 1), cy, cx, wgt, inv_tau)
+            values[j] = _down_slice(fine, base + wp.min(i0 + j, n - 1), cy, cx, wgt, inv_tau)
         for j in range(SLICE_GROUP):
             if i0 + j < n:
-                store_cost(coarse, i0 + j, y, x, values[j])
+                store_cost(coarse, base + i0 + j, y, x, values[j])
 
 
 @wp.kernel(enable_backward=False)
-def downsample_cost_slices(fine: wp.array3d(dtype=Any), guide: wp.array2d(dtype=wp.vec3), inv_two_sigma2: float,
-                           coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3)):
-    """``downsample_cost`` with one thread per coarse cell and slice, for the small levels: there one thread
-    per cell leaves the device mostly idle and each thread waits on N loads in turn; the nine weights are
-    computed once per slice instead (the same functions: the same values), and slice 0's thread writes the
-    guide."""
+def downsample_cost_slices(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
+                           coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3)):
+    """``downsample_cost`` with one thread per coarse cell and slice (launched (R * N, ...)), for the small
+    levels: there one thread per cell leaves the device mostly idle and each thread waits on N loads in
+    turn; the nine weights are computed once per slice instead (the same functions: the same values), and
+    each reference's slice 0 thread writes its guide."""
     i, y, x = wp.tid()
+    n = fine.shape[0] / guide.shape[0]
+    r = i / n
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
-    wgt, inv_tau = _down_weights(guide, cy, cx, inv_two_sigma2)
-    if i == 0:
-        coarse_guide[y, x] = _down_guide(guide, cy, cx, wgt, inv_tau)
+    wgt, inv_tau = _down_weights(guide, r, cy, cx, inv_two_sigma2)
+    if i == r * n:
+        coarse_guide[r, y, x] = _down_guide(guide, r, cy, cx, wgt, inv_tau)
     store_cost(coarse, i, y, x, _down_slice(fine, i, cy, cx, wgt, inv_tau))
 
 
 @wp.func
-def upsample_stencil(fine_guide: wp.array2d(dtype=wp.vec3), coarse_guide: wp.array2d(dtype=wp.vec3), y: int, x: int,
-                     inv_two_sigma_i2: float, inv_two_sigma_s2: float):
-    """The guided upsampling of fine cell (x, y): the 2x2 coarse cells (y0, x0, y1, x1), their normalised
-    weights (bilinear x guidance; all zero when no coarse cell resembles the pixel) and the scale weight."""
-    hc = coarse_guide.shape[0]
-    wc = coarse_guide.shape[1]
+def upsample_stencil(fine_guide: wp.array3d(dtype=wp.vec3), coarse_guide: wp.array3d(dtype=wp.vec3), r: int, y: int,
+                     x: int, inv_two_sigma_i2: float, inv_two_sigma_s2: float):
+    """The guided upsampling of fine cell (x, y) of reference r: the 2x2 coarse cells (y0, x0, y1, x1),
+    their normalised weights (bilinear x guidance; all zero when no coarse cell resembles the pixel) and
+    the scale weight."""
+    hc = coarse_guide.shape[1]
+    wc = coarse_guide.shape[2]
     # Fine cell centre in coarse coordinates (coarse cell j covers fine 2j).
     fy = float(y) * 0.5
     fx = float(x) * 0.5
@@ -139,11 +151,11 @@ def upsample_stencil(fine_guide: wp.array2d(dtype=wp.vec3), coarse_guide: wp.arr
     x1 = wp.min(x0 + 1, wc - 1)
     ay = fy - float(y0)
     ax = fx - float(x0)
-    g = fine_guide[y, x]
-    c00 = coarse_guide[y0, x0]
-    c01 = coarse_guide[y0, x1]
-    c10 = coarse_guide[y1, x0]
-    c11 = coarse_guide[y1, x1]
+    g = fine_guide[r, y, x]
+    c00 = coarse_guide[r, y0, x0]
+    c01 = coarse_guide[r, y0, x1]
+    c10 = coarse_guide[r, y1, x0]
+    c11 = coarse_guide[r, y1, x1]
     b00 = (1.0 - ay) * (1.0 - ax)
     b01 = (1.0 - ay) * ax
     b10 = ay * (1.0 - ax)
@@ -179,52 +191,65 @@ def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), i: in
 
 
 @wp.kernel(enable_backward=False)
-def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.vec3),
-                 coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3),
+def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
+                 coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
                  inv_two_sigma_i2: float, inv_two_sigma_s2: float, row0: int, out: wp.array3d(dtype=Any)):
     """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
-    One thread per fine cell: the four guidance weights and the scale weight once, then all N slices
-    (SLICE_GROUP at a time).
-    row0: the first row of the launch."""
-    y, x = wp.tid()
+    One thread per reference and fine cell (launched (R, h, w)): the four guidance weights and the scale
+    weight once, then the reference's N slices (SLICE_GROUP at a time). row0: the first row of the launch
+    (rows on axis 1)."""
+    r, y, x = wp.tid()
     y = y + row0
-    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
-    n = fine.shape[0]
+    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
+    n = fine.shape[0] / fine_guide.shape[0]
+    base = r * n
     for i0 in range(0, n, SLICE_GROUP):
         values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
         for j in range(SLICE_GROUP):
-            values[j] = mixed_cost(fine, coarse, wp.min(i0 + j, n - 1), y, x, cells, w, lam, use_up)
+            values[j] = mixed_cost(fine, coarse, base + wp.min(i0 + j, n - 1), y, x, cells, w, lam, use_up)
         for j in range(SLICE_GROUP):
             if i0 + j < n:
-                store_cost(out, i0 + j, y, x, values[j])
+                store_cost(out, base + i0 + j, y, x, values[j])
 
 
 @wp.kernel(enable_backward=False)
-def upsample_mix_slices(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.vec3),
-                        coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3),
+def upsample_mix_slices(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
+                        coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
                         inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=Any)):
-    """``upsample_mix`` with one thread per fine cell and slice, for the small levels (see
-    ``downsample_cost_slices``)."""
+    """``upsample_mix`` with one thread per fine cell and slice (launched (R * N, h, w)), for the small
+    levels (see ``downsample_cost_slices``)."""
     i, y, x = wp.tid()
-    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
+    r = i / (fine.shape[0] / fine_guide.shape[0])
+    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
     store_cost(out, i, y, x, mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up))
 
 
-class Pyramid:
-    """Preallocated levels for an (N, M, M) cost volume; ``run`` launches the fixed kernel sequence.
+def as_planes(a: wp.array) -> wp.array:
+    """A 2-D array as the one plane of a 3-D view (1, h, w); 3-D arrays as they are."""
+    return a.reshape((1,) + tuple(a.shape)) if a.ndim == 2 else a
 
-    Levels halve down to ``min_size`` (a few pixels, as published). Constructor allocates only; no
-    compute. ``run(cost, guide)`` returns the aggregated (N, M, M) volume (an internal buffer);
-    ``run_to_level1`` stops before the last (full-resolution) upsampling, for callers that fuse it with
-    what consumes the volume (``uwkernels.depth.aggregate_and_select``: no full-resolution aggregated
-    volume is ever written). ``dtype`` is the storage of the coarse levels (a ``coststore`` dtype);
-    ``row_bands`` CPU threads run the cost kernels (``bands.launch_rows``; one launch on CUDA). Levels of
-    fewer than ``slice_cells`` cells launch one thread per cell and slice (default: SLICE_PARALLEL_CELLS on
-    CUDA, none on the CPU, whose one thread per band gains nothing from it); the volumes are the same.
+
+class Pyramid:
+    """Preallocated levels for the (N, M, M) cost volumes of ``references`` references; ``run`` launches the
+    fixed kernel sequence for all of them at once.
+
+    The volumes are stacked as one (references * N, M, M) array, their guides as (references, M, M) (one
+    reference: its (N, M, M) volume and (M, M) guide as they are). Levels halve down to ``min_size`` (a few
+    pixels, as published). Constructor allocates only; no compute. ``run(cost, guide)`` returns the
+    aggregated volumes, stacked (an internal buffer); ``run_to_level1`` stops before the last
+    (full-resolution) upsampling, for callers that fuse it with what consumes the volume
+    (``uwkernels.depth.aggregate_and_select``: no full-resolution aggregated volume is ever written).
+    ``dtype`` is the storage of the coarse levels (a ``coststore`` dtype); ``row_bands`` CPU threads run the
+    cost kernels (``bands.launch_rows``; one launch on CUDA). Levels of fewer than ``slice_cells`` cells
+    launch one thread per cell and slice (default: SLICE_PARALLEL_CELLS on CUDA, none on the CPU, whose one
+    thread per band gains nothing from it); the volumes are the same.
     """
 
     def __init__(self, n: int, height: int, width: int, device, sigma_i: float = SIGMA_I, sigma_s: float = SIGMA_S,
-                 min_size: int = 4, dtype=wp.float32, row_bands: int = 1, slice_cells: int | None = None):
+                 min_size: int = 4, dtype=wp.float32, row_bands: int = 1, slice_cells: int | None = None,
+                 references: int = 1):
+        if references < 1:
+            raise ValueError(f"a pyramid aggregates at least one reference, got {references}")
         self.device = device
         self.row_bands = row_bands
         if slice_cells is None:
@@ -236,37 +261,53 @@ class Pyramid:
         while min(self.shapes[-1]) > min_size:
             h, w = self.shapes[-1]
             self.shapes.append(((h + 1) // 2, (w + 1) // 2))
-        self.guides = [None] + [wp.empty(s, dtype=wp.vec3, device=device) for s in self.shapes[1:]]
-        self.costs = [None] + [wp.empty((n,) + s, dtype=dtype, device=device) for s in self.shapes[1:]]
-        # Level 0's mixed volume only exists for ``run`` (allocated on first use).
-        self.mixed = [None] + [wp.empty((n,) + s, dtype=dtype, device=device) for s in self.shapes[1:-1]]
         self.n = n
+        self.references = references
+        slices = references * n
+        self.guides = [None] + [wp.empty((references,) + s, dtype=wp.vec3, device=device) for s in self.shapes[1:]]
+        self.costs = [None] + [wp.empty((slices,) + s, dtype=dtype, device=device) for s in self.shapes[1:]]
+        # Level 0's mixed volume only exists for ``run`` (allocated on first use).
+        self.mixed = [None] + [wp.empty((slices,) + s, dtype=dtype, device=device) for s in self.shapes[1:-1]]
 
     @property
     def levels(self) -> int:
         return len(self.shapes)
 
+    def check_inputs(self, cost: wp.array, guide: wp.array) -> wp.array:
+        """The guide as (references, M, M) planes; raises ValueError where the inputs do not fit the
+        pyramid."""
+        guide = as_planes(guide)
+        h, w = self.shapes[0]
+        if tuple(cost.shape) != (self.references * self.n, h, w) or tuple(guide.shape) != (self.references, h, w):
+            raise ValueError(f"the pyramid aggregates {self.references} reference(s) of {self.n} slices of {h}x{w}: "
+                             f"costs {(self.references * self.n, h, w)} and guides {(self.references, h, w)}, "
+                             f"got {tuple(cost.shape)} and {tuple(guide.shape)}")
+        return guide
+
     def run_to_level1(self, cost: wp.array, guide: wp.array) -> wp.array:
-        """All downsampling, and the upsampling down to level 1; returns level 1's aggregated volume
-        (the guides of every level are in ``guides``). Needs at least two levels."""
-        self.guides[0] = guide
+        """All downsampling, and the upsampling down to level 1; returns level 1's aggregated volumes
+        (the guides of every level are in ``guides``, level 0's as planes). Needs at least two levels."""
+        self.guides[0] = self.check_inputs(cost, guide)
         self.costs[0] = cost
+        refs = self.references
         for l in range(1, len(self.shapes)):
             inputs = [self.costs[l - 1], self.guides[l - 1], self.inv_i]
             outputs = [self.costs[l], self.guides[l]]
             if self._per_slice(l):
-                wp.launch(downsample_cost_slices, dim=(self.n, *self.shapes[l]), inputs=inputs, outputs=outputs,
+                wp.launch(downsample_cost_slices, dim=self.costs[l].shape, inputs=inputs, outputs=outputs,
                           device=self.device)
             else:
-                launch_rows(downsample_cost, self.shapes[l], inputs, outputs, self.device, self.row_bands)
+                launch_rows(downsample_cost, (refs, *self.shapes[l]), inputs, outputs, self.device, self.row_bands,
+                            row_axis=1)
         upper = self.costs[-1]
         for l in range(len(self.shapes) - 2, 0, -1):
             inputs = [self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s]
             if self._per_slice(l):
-                wp.launch(upsample_mix_slices, dim=(self.n, *self.shapes[l]), inputs=inputs, outputs=[self.mixed[l]],
+                wp.launch(upsample_mix_slices, dim=self.mixed[l].shape, inputs=inputs, outputs=[self.mixed[l]],
                           device=self.device)
             else:
-                launch_rows(upsample_mix, self.shapes[l], inputs, [self.mixed[l]], self.device, self.row_bands)
+                launch_rows(upsample_mix, (refs, *self.shapes[l]), inputs, [self.mixed[l]], self.device,
+                            self.row_bands, row_axis=1)
             upper = self.mixed[l]
         return upper
 
@@ -276,10 +317,12 @@ class Pyramid:
 
     def run(self, cost: wp.array, guide: wp.array) -> wp.array:
         if len(self.shapes) == 1:
+            self.check_inputs(cost, guide)
             return cost
         upper = self.run_to_level1(cost, guide)
         if self.mixed[0] is None:
             self.mixed[0] = wp.empty(cost.shape, dtype=cost.dtype, device=self.device)
-        launch_rows(upsample_mix, self.shapes[0], [cost, guide, upper, self.guides[1], self.inv_i, self.inv_s],
-                    [self.mixed[0]], self.device, self.row_bands)
+        launch_rows(upsample_mix, (self.references, *self.shapes[0]),
+                    [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s], [self.mixed[0]],
+                    self.device, self.row_bands, row_axis=1)
         return self.mixed[0]

@@ -14,7 +14,7 @@ from typing import Any
 
 import warp as wp
 
-from .aggregate import Pyramid, mix_with_coarse, upsample_stencil
+from .aggregate import Pyramid, as_planes, mix_with_coarse, upsample_stencil
 from .bands import launch_rows
 from .coststore import SLICE_GROUP, load_cost
 from .sweep import INVALID_COST
@@ -59,51 +59,56 @@ def winner_distance(seen: bool, best: int, cbest: float, c_minus: float, c_plus:
 
 
 @wp.kernel(enable_backward=False)
-def winner_takes_all(cost: wp.array3d(dtype=Any), raw: wp.array3d(dtype=Any), selected: wp.array2d(dtype=wp.int32),
-                     valid: wp.array2d(dtype=wp.uint8), inv_near: float, inv_far: float,
-                     distance: wp.array2d(dtype=wp.float32)):
+def winner_takes_all(cost: wp.array3d(dtype=Any), raw: wp.array3d(dtype=Any), selected: wp.array3d(dtype=wp.int32),
+                     valid: wp.array3d(dtype=wp.uint8), inv_near: float, inv_far: float,
+                     distance: wp.array3d(dtype=wp.float32)):
     """Distance along the cell's water ray (metres) from the aggregated ``cost``, 0 where no camera could
-    match the cell (``raw``: the cost before aggregation, which tells; ``cost`` itself without a pyramid)."""
-    y, x = wp.tid()
-    n = cost.shape[0]
-    if selected[y, x] < 0 or valid[y, x] == wp.uint8(0):
-        distance[y, x] = 0.0
+    match the cell (``raw``: the cost before aggregation, which tells; ``cost`` itself without a pyramid).
+    R references at once, launched (R, M, M): reference r's candidates are slices [r * N, (r + 1) * N) of
+    the (R * N, M, M) volumes, its cells plane r of ``selected``, ``valid`` and ``distance`` (R, M, M)."""
+    r, y, x = wp.tid()
+    n = cost.shape[0] / distance.shape[0]
+    base = r * n
+    if selected[r, y, x] < 0 or valid[r, y, x] == wp.uint8(0):
+        distance[r, y, x] = 0.0
         return
     best = int(0)
-    cbest = load_cost(cost, 0, y, x)
-    seen = seen_at(raw, 0, y, x)
+    cbest = load_cost(cost, base, y, x)
+    seen = seen_at(raw, base, y, x)
     for i in range(1, n):
-        c = load_cost(cost, i, y, x)
+        c = load_cost(cost, base + i, y, x)
         if c < cbest:
             cbest = c
             best = i
         if not seen:
-            seen = seen_at(raw, i, y, x)
+            seen = seen_at(raw, base + i, y, x)
     c_minus = float(0.0)
     c_plus = float(0.0)
     if best > 0 and best < n - 1:
-        c_minus = load_cost(cost, best - 1, y, x)
-        c_plus = load_cost(cost, best + 1, y, x)
-    distance[y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
+        c_minus = load_cost(cost, base + best - 1, y, x)
+        c_plus = load_cost(cost, base + best + 1, y, x)
+    distance[r, y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
 
 
 @wp.kernel(enable_backward=False)
-def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2d(dtype=wp.vec3),
-                              coarse: wp.array3d(dtype=Any), coarse_guide: wp.array2d(dtype=wp.vec3),
-                              inv_two_sigma_i2: float, inv_two_sigma_s2: float, selected: wp.array2d(dtype=wp.int32),
-                              valid: wp.array2d(dtype=wp.uint8), inv_near: float, inv_far: float, row0: int,
-                              distance: wp.array2d(dtype=wp.float32)):
+def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
+                              coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
+                              inv_two_sigma_i2: float, inv_two_sigma_s2: float, selected: wp.array3d(dtype=wp.int32),
+                              valid: wp.array3d(dtype=wp.uint8), inv_near: float, inv_far: float, row0: int,
+                              distance: wp.array3d(dtype=wp.float32)):
     """The last guided upsampling (``aggregate.upsample_mix``) and the winner-takes-all in one pass: each
     candidate's aggregated cost is formed in registers and only the winner and its two neighbours are
     kept, with the same result as the two kernels in sequence (``fine`` is the raw cost, which tells whether a
-    camera saw the cell). row0: the first row of the launch."""
-    y, x = wp.tid()
+    camera saw the cell). R references at once, stacked as for ``winner_takes_all``. row0: the first row of
+    the launch (rows on axis 1)."""
+    r, y, x = wp.tid()
     y = y + row0
-    n = fine.shape[0]
-    if selected[y, x] < 0 or valid[y, x] == wp.uint8(0):
-        distance[y, x] = 0.0
+    n = fine.shape[0] / fine_guide.shape[0]
+    base = r * n
+    if selected[r, y, x] < 0 or valid[r, y, x] == wp.uint8(0):
+        distance[r, y, x] = 0.0
         return
-    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
+    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
     best = int(-1)
     cbest = float(0.0)
     c_minus = float(0.0)
@@ -115,7 +120,7 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2
         # A group's loads first (coststore.SLICE_GROUP), then its candidates in turn.
         values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
         for j in range(SLICE_GROUP):
-            i = wp.min(i0 + j, n - 1)
+            i = base + wp.min(i0 + j, n - 1)
             f = load_cost(fine, i, y, x)  # read once: the mix and whether a camera saw the candidate
             values[j] = mix_with_coarse(f, coarse, i, cells, w, lam, use_up)
             if seen_cost(f):
@@ -132,19 +137,27 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array2
                     c_minus = prev
                     want_plus = True
                 prev = v
-    distance[y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
+    distance[r, y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
 
 
 def aggregate_and_select(pyramid: Pyramid, cost: wp.array, guide: wp.array, selected: wp.array, valid: wp.array,
                          inv_near: float, inv_far: float, distance: wp.array, row_bands: int = 1) -> None:
-    """Pyramid aggregation of ``cost`` (N, M, M) guided by ``guide`` and the winner-takes-all into
-    ``distance`` (M, M), the last upsampling fused with the selection (in ``row_bands`` CPU threads)."""
+    """Pyramid aggregation of the references' costs guided by their guides and the winner-takes-all into
+    their ``distance``, the last upsampling fused with the selection (in ``row_bands`` CPU threads), for
+    all of the pyramid's references at once. Stacked as ``Pyramid`` takes them: costs (R * N, M, M), guides,
+    ``selected``, ``valid`` and ``distance`` (R, M, M); one reference's (M, M) arrays as they are."""
     dev = pyramid.device
+    selected, valid, distance = as_planes(selected), as_planes(valid), as_planes(distance)
+    planes = (pyramid.references, *pyramid.shapes[0])
+    for name, a in (("selected", selected), ("valid", valid), ("distance", distance)):
+        if tuple(a.shape) != planes:
+            raise ValueError(f"{name} must be {planes} for this pyramid, got {tuple(a.shape)}")
     if pyramid.levels == 1:
-        wp.launch(winner_takes_all, dim=distance.shape, device=dev,
+        pyramid.check_inputs(cost, guide)
+        wp.launch(winner_takes_all, dim=planes, device=dev,
                   inputs=[cost, cost, selected, valid, inv_near, inv_far], outputs=[distance])
         return
     upper = pyramid.run_to_level1(cost, guide)
-    launch_rows(upsample_winner_takes_all, distance.shape,
-                [cost, guide, upper, pyramid.guides[1], pyramid.inv_i, pyramid.inv_s, selected, valid, inv_near,
-                 inv_far], [distance], dev, row_bands)
+    launch_rows(upsample_winner_takes_all, planes,
+                [cost, pyramid.guides[0], upper, pyramid.guides[1], pyramid.inv_i, pyramid.inv_s, selected, valid,
+                 inv_near, inv_far], [distance], dev, row_bands, row_axis=1)

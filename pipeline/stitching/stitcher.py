@@ -224,14 +224,26 @@ class Stitcher:
         n = cfg.candidates
         H, W = cfg.pano_height, cfg.pano_width
         cost_dtype = coststore.dtype_of(cfg.cost_precision)
-        for r, ref in zip(cfg.references, self.refs):
+        # The references' per-frame arrays, stacked for the pyramid and the selection, which run for all of
+        # them in one launch per level (aggregate.Pyramid): each reference's entries are views of its part.
+        R = len(self.refs)
+        self.guides = wp.empty((R, M, M), dtype=wp.vec3, device=dev)
+        self.costs = wp.empty((R * n, M, M), dtype=cost_dtype, device=dev)
+        self.distances = wp.empty((R, M, M), dtype=wp.float32, device=dev)
+        self.selected = wp.empty((R, M, M), dtype=wp.int32, device=dev)
+        self.valid = wp.empty((R, M, M), dtype=wp.uint8, device=dev)
+        for i, (r, ref) in enumerate(zip(cfg.references, self.refs)):
             ref["index"] = r
             ref["T_rig_ref"] = T[r]
-            ref["guide"] = wp.empty((M, M), dtype=wp.vec3, device=dev)
-            ref["cost"] = wp.empty((n, M, M), dtype=cost_dtype, device=dev)
-            ref["distance"] = wp.empty((M, M), dtype=wp.float32, device=dev)
+            ref["guide"] = self.guides[i]
+            ref["cost"] = self.costs[i * n:(i + 1) * n]
+            ref["distance"] = self.distances[i]
+            for key in ("selected", "valid"):
+                stacked = getattr(self, key)[i]
+                wp.copy(stacked, ref[key])
+                ref[key] = stacked
         self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size, cost_dtype,
-                                         self.row_bands)
+                                         self.row_bands, references=R)
         # Each frame marks the panorama tiles that hold a distance (the inpainting plan's boxes refer to them).
         self.occupied = wp.empty(((H + self.tile - 1) // self.tile, W // self.tile), dtype=wp.uint8, device=dev)
         self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
@@ -418,11 +430,8 @@ class Stitcher:
                                       1.0 / self.pack_scale, ref["cost"], dev, nb, cfg.matching_order)
 
         def aggregate_and_select():
-            for ref in self.refs:
-                # The pyramid's buffers are shared by the references: each result is consumed by the
-                # winner-takes-all before the next reference runs.
-                depth.aggregate_and_select(self.pyramid, ref["cost"], ref["guide"], ref["selected"], ref["valid"],
-                                           self.inv_near, self.inv_far, ref["distance"], nb)
+            depth.aggregate_and_select(self.pyramid, self.costs, self.guides, self.selected, self.valid,
+                                       self.inv_near, self.inv_far, self.distances, nb)
 
         def rasterise():
             wp.launch(stitch.clear_depth, dim=(H, W), device=dev, outputs=[self.depth_buffer])

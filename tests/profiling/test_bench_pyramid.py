@@ -14,11 +14,12 @@ from uwkernels import aggregate, coststore, depth
 def _launched(pyr, n, m):
     """The kernels ``aggregate_and_select`` launches, in order (``wp.launch`` watched)."""
     dev = pyr.device
-    c = wp.zeros((n, m, m), dtype=pyr.costs[1].dtype, device=dev)
-    g = wp.zeros((m, m), dtype=wp.vec3, device=dev)
-    sel = wp.zeros((m, m), dtype=wp.int32, device=dev)
-    val = wp.ones((m, m), dtype=wp.uint8, device=dev)
-    out = wp.zeros((m, m), dtype=wp.float32, device=dev)
+    R = pyr.references
+    c = wp.zeros((R * n, m, m), dtype=pyr.costs[1].dtype, device=dev)
+    g = wp.zeros((R, m, m), dtype=wp.vec3, device=dev)
+    sel = wp.zeros((R, m, m), dtype=wp.int32, device=dev)
+    val = wp.ones((R, m, m), dtype=wp.uint8, device=dev)
+    out = wp.zeros((R, m, m), dtype=wp.float32, device=dev)
     names = []
     launch = wp.launch
 
@@ -35,10 +36,11 @@ def _launched(pyr, n, m):
     return names
 
 
-@pytest.mark.parametrize("slice_cells", [0, 65])
-def test_launch_plan_follows_the_launches(slice_cells):
+@pytest.mark.parametrize("slice_cells,references", [(0, 1), (65, 1), (65, 2)])
+def test_launch_plan_follows_the_launches(slice_cells, references):
     n, m = 4, 16
-    pyr = aggregate.Pyramid(n, m, m, "cpu", dtype=wp.uint16, slice_cells=slice_cells)  # levels 16, 8, 4
+    pyr = aggregate.Pyramid(n, m, m, "cpu", dtype=wp.uint16, slice_cells=slice_cells,
+                            references=references)  # levels 16, 8, 4
     plan = bench_pyramid.launch_plan(pyr)
     launched = _launched(pyr, n, m)
     assert len(plan) == len(launched) == 2 * (pyr.levels - 1)
@@ -51,9 +53,10 @@ def test_launch_plan_follows_the_launches(slice_cells):
     # 8x8 has 64 cells: below 65 it runs by slice, and 4x4 too
     assert ("(slices)" in plan[0][0]) == (slice_cells == 65)
     # bytes, counted by hand for fixed16 (2 bytes a cost, 12 a guide texel, 9 per cell for the selection)
-    assert plan[0][1] == n * 16 * 16 * 2 + 16 * 16 * 12 + n * 8 * 8 * 2 + 8 * 8 * 12
-    assert plan[2][1] == n * 4 * 4 * 2 + 4 * 4 * 12 + 2 * n * 8 * 8 * 2 + 8 * 8 * 12
-    assert plan[-1][1] == n * 16 * 16 * 2 + n * 8 * 8 * 2 + 16 * 16 * 12 + 8 * 8 * 12 + 16 * 16 * 9
+    R = references
+    assert plan[0][1] == R * (n * 16 * 16 * 2 + 16 * 16 * 12 + n * 8 * 8 * 2 + 8 * 8 * 12)
+    assert plan[2][1] == R * (n * 4 * 4 * 2 + 4 * 4 * 12 + 2 * n * 8 * 8 * 2 + 8 * 8 * 12)
+    assert plan[-1][1] == R * (n * 16 * 16 * 2 + n * 8 * 8 * 2 + 16 * 16 * 12 + 8 * 8 * 12 + 16 * 16 * 9)
 
 
 def test_main_runs_on_the_cpu(tmp_path, capsys):
@@ -69,3 +72,4 @@ def test_main_runs_on_the_cpu(tmp_path, capsys):
     assert len(doc["stages"]) == len(bench_pyramid.THRESHOLDS)
     assert np.isfinite([s["median_ms"] for s in doc["stages"]]).all()
     assert coststore.dtype_of(doc["setting"]["precision"]) == wp.uint16
+    assert doc["setting"]["references"] == 2

@@ -207,26 +207,30 @@ _STORE_TOL = {"single": dict(rtol=1e-4, atol=1e-3), "half": dict(rtol=1e-3, atol
 
 @pytest.mark.parametrize("precision", ["single", "half", "fixed16"])
 def test_pyramid_downsample_matches_reference(device, rng, precision):
-    h, w, n = 13, 18, 3
-    guide = rng.uniform(0, 255, size=(h, w, 3))
-    stored = coststore.encode(rng.uniform(0, 120, size=(n, h, w)), precision)
+    """Two references stacked ((R * N, h, w) costs, (R, h, w) guides), each against the reference alone."""
+    h, w, n, R = 13, 18, 3, 2
+    guides = rng.uniform(0, 255, size=(R, h, w, 3))
+    stored = coststore.encode(rng.uniform(0, 120, size=(R * n, h, w)), precision)
     cost = coststore.decode(stored).astype(np.float64)  # what the kernel reads
     dtype = coststore.dtype_of(precision)
     inv = 1.0 / (2 * 10.0**2)
-    ref = np.moveaxis(stitch_ref.downsample(np.moveaxis(guide, -1, 0), guide, 10.0), 0, -1)
-    inputs = [wp.array(stored, dtype=dtype, device=device), wp.array(guide.astype(np.float32), dtype=wp.vec3, device=device),
+    inputs = [wp.array(stored, dtype=dtype, device=device), wp.array(guides.astype(np.float32), dtype=wp.vec3, device=device),
               inv]
+    hc, wc = (h + 1) // 2, (w + 1) // 2
     for per_slice in (False, True):
-        out = wp.zeros((n, (h + 1) // 2, (w + 1) // 2), dtype=dtype, device=device)
-        g = wp.zeros(out.shape[1:], dtype=wp.vec3, device=device)
+        out = wp.zeros((R * n, hc, wc), dtype=dtype, device=device)
+        g = wp.zeros((R, hc, wc), dtype=wp.vec3, device=device)
         if per_slice:
             wp.launch(aggregate.downsample_cost_slices, dim=out.shape, inputs=inputs, outputs=[out, g], device=device)
         else:
-            bands.launch_rows(aggregate.downsample_cost, out.shape[1:], inputs, [out, g], device, 2)
-        np.testing.assert_allclose(coststore.decode(out.numpy()), stitch_ref.downsample(cost, guide, 10.0),
-                                   **_STORE_TOL[precision])
-        # The next level's guide, written by the same launch with the same weights.
-        np.testing.assert_allclose(g.numpy(), ref, rtol=1e-4, atol=1e-3)
+            bands.launch_rows(aggregate.downsample_cost, (R, hc, wc), inputs, [out, g], device, 2, row_axis=1)
+        for r in range(R):
+            part = slice(r * n, (r + 1) * n)
+            np.testing.assert_allclose(coststore.decode(out.numpy()[part]),
+                                       stitch_ref.downsample(cost[part], guides[r], 10.0), **_STORE_TOL[precision])
+            # The next level's guide, written by the same launch with the same weights.
+            ref = np.moveaxis(stitch_ref.downsample(np.moveaxis(guides[r], -1, 0), guides[r], 10.0), 0, -1)
+            np.testing.assert_allclose(g.numpy()[r], ref, rtol=1e-4, atol=1e-3)
 
 
 def test_pyramid_preserves_a_step_edge_and_smooths_flat_regions(device, rng):
@@ -253,31 +257,33 @@ def test_pyramid_preserves_a_step_edge_and_smooths_flat_regions(device, rng):
 
 def test_parabola_fit_and_winner_takes_all(device, rng):
     """Costs sampled from a parabola in candidate index with a known vertex: the kernel recovers the vertex
-    and converts it to distance through inverse distance."""
-    n, h, w = 16, 6, 7
+    and converts it to distance through inverse distance (two references stacked, each its own vertices)."""
+    n, h, w, R = 16, 6, 7, 2
     inv_near, inv_far = 1 / 0.5, 1 / 50.0
-    vertex = rng.uniform(1.2, n - 2.2, size=(h, w))
-    i = np.arange(n)[:, None, None]
-    cost = 3.0 * (i - vertex[None]) ** 2 + 7.0
-    selected = np.zeros((h, w), dtype=np.int32)
-    valid = np.ones((h, w), dtype=np.uint8)
-    selected[0, 0] = -1
-    valid[1, 1] = 0
-    out = wp.zeros((h, w), dtype=wp.float32, device=device)
-    wp.launch(depth.winner_takes_all, dim=(h, w), device=device,
-              inputs=[raw := wp.array(cost.astype(np.float32), device=device), raw, wp.array(selected, device=device),
-                      wp.array(valid, device=device), inv_near, inv_far], outputs=[out])
+    vertex = rng.uniform(1.2, n - 2.2, size=(R, h, w))
+    i = np.arange(n)[None, :, None, None]
+    cost = 3.0 * (i - vertex[:, None]) ** 2 + 7.0  # (R, n, h, w)
+    selected = np.zeros((R, h, w), dtype=np.int32)
+    valid = np.ones((R, h, w), dtype=np.uint8)
+    selected[0, 0, 0] = -1
+    valid[1, 1, 1] = 0
+    out = wp.zeros((R, h, w), dtype=wp.float32, device=device)
+    raw = wp.array(cost.reshape(R * n, h, w).astype(np.float32), device=device)
+    wp.launch(depth.winner_takes_all, dim=(R, h, w), device=device,
+              inputs=[raw, raw, wp.array(selected, device=device), wp.array(valid, device=device), inv_near, inv_far],
+              outputs=[out])
     d = out.numpy()
-    best = np.argmin(cost, axis=0)
-    ref = np.zeros((h, w))
-    for y in range(h):
-        for x in range(w):
-            b = best[y, x]
-            delta = stitch_ref.parabola_offset(cost[b - 1, y, x], cost[b, y, x], cost[b + 1, y, x])
-            ref[y, x] = 1.0 / (inv_near + (b + delta) / (n - 1) * (inv_far - inv_near))
+    best = np.argmin(cost, axis=1)
+    ref = np.zeros((R, h, w))
+    for r in range(R):
+        for y in range(h):
+            for x in range(w):
+                b = best[r, y, x]
+                delta = stitch_ref.parabola_offset(cost[r, b - 1, y, x], cost[r, b, y, x], cost[r, b + 1, y, x])
+                ref[r, y, x] = 1.0 / (inv_near + (b + delta) / (n - 1) * (inv_far - inv_near))
     expected_exact = 1.0 / (inv_near + vertex / (n - 1) * (inv_far - inv_near))
-    ref[0, 0] = ref[1, 1] = 0.0
-    expected_exact[0, 0] = expected_exact[1, 1] = 0.0
+    ref[0, 0, 0] = ref[1, 1, 1] = 0.0
+    expected_exact[0, 0, 0] = expected_exact[1, 1, 1] = 0.0
     np.testing.assert_allclose(d, ref, rtol=1e-5)
     np.testing.assert_allclose(d, expected_exact, rtol=1e-4)
 
@@ -321,25 +327,30 @@ def test_equirect_round_trip(device, rng):
 
 @pytest.mark.parametrize("precision", ["single", "half", "fixed16"])
 def test_pyramid_upsample_matches_reference(device, rng, precision):
-    h, w, n = 11, 14, 3
+    h, w, n, R = 11, 14, 3, 2
     hc, wc = (h + 1) // 2, (w + 1) // 2
-    fine_guide = rng.uniform(0, 255, size=(h, w, 3))
-    coarse_guide = rng.uniform(0, 255, size=(hc, wc, 3))
-    coarse_guide[::2] = fine_guide[::2, ::2][: len(coarse_guide[::2])]  # some cells alike, some not
+    fine_guide = rng.uniform(0, 255, size=(R, h, w, 3))
+    coarse_guide = rng.uniform(0, 255, size=(R, hc, wc, 3))
+    coarse_guide[:, ::2] = fine_guide[:, ::2, ::2][:, : coarse_guide[:, ::2].shape[1]]  # some cells alike, some not
     dtype = coststore.dtype_of(precision)
-    fine_s = coststore.encode(rng.uniform(0, 120, size=(n, h, w)), precision)
-    coarse_s = coststore.encode(rng.uniform(0, 120, size=(n, hc, wc)), precision)
-    out = wp.zeros((n, h, w), dtype=dtype, device=device)
+    fine_s = coststore.encode(rng.uniform(0, 120, size=(R * n, h, w)), precision)
+    coarse_s = coststore.encode(rng.uniform(0, 120, size=(R * n, hc, wc)), precision)
     si, ss = 30.0, 25.0
-    wp.launch(aggregate.upsample_mix, dim=(h, w), device=device,
-              inputs=[wp.array(fine_s, dtype=dtype, device=device),
-                      wp.array(fine_guide.astype(np.float32), dtype=wp.vec3, device=device),
-                      wp.array(coarse_s, dtype=dtype, device=device),
-                      wp.array(coarse_guide.astype(np.float32), dtype=wp.vec3, device=device),
-                      1 / (2 * si**2), 1 / (2 * ss**2), 0], outputs=[out])
-    ref = stitch_ref.upsample_mix(coststore.decode(fine_s).astype(np.float64), fine_guide,
-                                  coststore.decode(coarse_s).astype(np.float64), coarse_guide, si, ss)
-    np.testing.assert_allclose(coststore.decode(out.numpy()), ref, **_STORE_TOL[precision])
+    inputs = [wp.array(fine_s, dtype=dtype, device=device),
+              wp.array(fine_guide.astype(np.float32), dtype=wp.vec3, device=device),
+              wp.array(coarse_s, dtype=dtype, device=device),
+              wp.array(coarse_guide.astype(np.float32), dtype=wp.vec3, device=device), 1 / (2 * si**2), 1 / (2 * ss**2)]
+    for per_slice in (False, True):
+        out = wp.zeros((R * n, h, w), dtype=dtype, device=device)
+        if per_slice:
+            wp.launch(aggregate.upsample_mix_slices, dim=out.shape, device=device, inputs=inputs, outputs=[out])
+        else:
+            bands.launch_rows(aggregate.upsample_mix, (R, h, w), inputs, [out], device, 2, row_axis=1)
+        for r in range(R):
+            part = slice(r * n, (r + 1) * n)
+            ref = stitch_ref.upsample_mix(coststore.decode(fine_s[part]).astype(np.float64), fine_guide[r],
+                                          coststore.decode(coarse_s[part]).astype(np.float64), coarse_guide[r], si, ss)
+            np.testing.assert_allclose(coststore.decode(out.numpy()[part]), ref, **_STORE_TOL[precision])
 
 
 @pytest.mark.parametrize("precision", ["single", "half", "fixed16"])
@@ -377,7 +388,9 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, p
     volume = pyr.run(c, g)
     assert volume.dtype == dtype
     two = wp.zeros((m, m), dtype=wp.float32, device=device)
-    wp.launch(depth.winner_takes_all, dim=(m, m), device=device, inputs=[volume, c, sel, val, inv_near, inv_far], outputs=[two])
+    wp.launch(depth.winner_takes_all, dim=(1, m, m), device=device,
+              inputs=[volume, c, aggregate.as_planes(sel), aggregate.as_planes(val), inv_near, inv_far],
+              outputs=[aggregate.as_planes(two)])
     f, t = fused.numpy(), two.numpy()
     assert coststore.decode(volume.numpy())[(slice(None),) + unseen].min() < 0.99 * float(sweep.INVALID_COST)
     assert f[5, 5] == 0 and f[6, 7] == 0 and (f[:3, :3] == 0).all() and (f[unseen] == 0).all()
@@ -415,3 +428,57 @@ def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, p
                 np.testing.assert_array_equal(pyr.guides[l].numpy(), per_cell.guides[l].numpy())
             else:
                 np.testing.assert_allclose(pyr.guides[l].numpy(), per_cell.guides[l].numpy(), rtol=1e-5, atol=1e-3)
+
+
+@pytest.mark.parametrize("slice_cells", [0, 100, 1 << 30])
+def test_pyramid_of_stacked_references_equals_each_alone(device, rng, slice_cells):
+    """Two references aggregated and selected in one pass (the stitcher's stacked arrays) give, for each,
+    the volumes and distances of its pyramid alone: per cell, per slice at the small levels, or at every
+    level, and in CPU row bands. The same kernels on the same values: equal to the bit."""
+    dtype = wp.uint16
+    n, m, R = 12, 29, 2
+    inv_near, inv_far = 1 / 0.55, 1 / 100.0
+    guides = rng.uniform(0, 255, size=(R, m, m, 3)).astype(np.float32)
+    vertex = rng.uniform(0.5, n - 1.5, size=(R, m, m))
+    cost = 2.0 * (np.arange(n)[None, :, None, None] - vertex[:, None]) ** 2 + rng.uniform(0, 6, size=(R, n, m, m))
+    cost[1, :, :4, :4] = float(sweep.INVALID_COST)
+    selected = rng.integers(-1, 3, size=(R, m, m)).astype(np.int32)
+    valid = (rng.uniform(size=(R, m, m)) > 0.05).astype(np.uint8)
+    stored = coststore.encode(cost.reshape(R * n, m, m), "fixed16")
+
+    def arr(a, dt=None):
+        a = np.ascontiguousarray(a)
+        return wp.array(a, dtype=dt, device=device) if dt is not None else wp.array(a, device=device)
+
+    both = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=slice_cells, references=R)
+    distance = wp.zeros((R, m, m), dtype=wp.float32, device=device)
+    depth.aggregate_and_select(both, arr(stored, dtype), arr(guides, wp.vec3), arr(selected), arr(valid),
+                               inv_near, inv_far, distance, row_bands=3)
+    volumes = both.run(arr(stored, dtype), arr(guides, wp.vec3)).numpy()
+    for r in range(R):
+        part = slice(r * n, (r + 1) * n)
+        alone = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=slice_cells)
+        d = wp.zeros((m, m), dtype=wp.float32, device=device)
+        depth.aggregate_and_select(alone, arr(stored[part], dtype), arr(guides[r], wp.vec3), arr(selected[r]),
+                                   arr(valid[r]), inv_near, inv_far, d)
+        np.testing.assert_array_equal(distance.numpy()[r], d.numpy())
+        np.testing.assert_array_equal(volumes[part], alone.run(arr(stored[part], dtype), arr(guides[r], wp.vec3)).numpy())
+        for level in range(1, alone.levels):
+            np.testing.assert_array_equal(both.guides[level].numpy()[r], alone.guides[level].numpy()[0])
+    assert (distance.numpy()[1, :4, :4] == 0).all() and (distance.numpy() > 0).mean() > 0.5
+
+
+def test_pyramid_refuses_inputs_of_another_shape(device):
+    pyr = aggregate.Pyramid(4, 16, 16, device, references=2)
+    good_cost = wp.zeros((8, 16, 16), dtype=wp.float32, device=device)
+    good_guide = wp.zeros((2, 16, 16), dtype=wp.vec3, device=device)
+    with pytest.raises(ValueError, match=r"2 reference\(s\) of 4 slices of 16x16"):
+        pyr.run(wp.zeros((4, 16, 16), dtype=wp.float32, device=device), good_guide)
+    with pytest.raises(ValueError, match="guides"):
+        pyr.run(good_cost, wp.zeros((16, 16), dtype=wp.vec3, device=device))
+    planes = wp.zeros((2, 16, 16), dtype=wp.int32, device=device)
+    with pytest.raises(ValueError, match="distance must be"):
+        depth.aggregate_and_select(pyr, good_cost, good_guide, planes, wp.zeros((2, 16, 16), dtype=wp.uint8, device=device),
+                                   1.0, 0.1, wp.zeros((16, 16), dtype=wp.float32, device=device))
+    with pytest.raises(ValueError, match="at least one reference"):
+        aggregate.Pyramid(4, 16, 16, device, references=0)

@@ -11,7 +11,7 @@
    (background into an occlusion hole). The march's path per pixel is planned once (``inpaint_path_plan``: a
    cubic in the step where it follows the exact path within 0.1 px, with the box of panorama tiles it
    reads), so that a frame's probe costs a few multiply-adds and a side with no distance in its tiles
-   (``tile_occupancy``) is not marched at all.
+   (``mark_occupancy``) is not marched at all.
 3. Colours from every camera: the panorama point at its distance is projected through each camera's exact
    model; the colours are blended with plan weights that prefer cameras whose pixels move least with
    distance (the smallest parallax) and feather towards the edge of each lens's field of view.
@@ -31,9 +31,13 @@ FAR_SENTINEL = wp.constant(3.0e38)  # "no distance yet" in the depth buffer (ato
 
 
 @wp.kernel(enable_backward=False)
-def clear_depth(depth: wp.array2d(dtype=wp.float32)):
+def clear_depth(tile: int, depth: wp.array2d(dtype=wp.float32), occupied: wp.array2d(dtype=wp.uint8)):
+    """The depth buffer to FAR_SENTINEL and every occupancy tile (``tile`` pixels a side; see
+    ``mark_occupancy``) to 0, written by its first pixel."""
     y, x = wp.tid()
     depth[y, x] = FAR_SENTINEL
+    if y % tile == 0 and x % tile == 0:
+        occupied[y / tile, x / tile] = wp.uint8(0)
 
 
 @wp.kernel(enable_backward=False)
@@ -264,6 +268,9 @@ PATH_EXACT_POS = wp.constant(wp.uint8(1))
 PATH_EXACT_NEG = wp.constant(wp.uint8(2))
 PATH_NONE = wp.constant(wp.uint8(4))
 TILE_BOX_MAX = wp.constant(64)  # largest box of occupancy tiles a side is tested on (else it is marched)
+# Steps of a side the planned march probes at once (``inpaint_parallax_planned``): a hole's march is a chain
+# of dependent probes, and the group keeps this many loads in flight. A module-level int: its loops unroll.
+MARCH_GROUP = 4
 
 
 @wp.func
@@ -390,20 +397,13 @@ def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=w
 
 
 @wp.kernel(enable_backward=False)
-def tile_occupancy(depth: wp.array2d(dtype=wp.float32), tile: int, occupied: wp.array2d(dtype=wp.uint8)):
-    """occupied[ty, tx] = 1 where a tile of the depth buffer holds a distance, else 0."""
-    ty, tx = wp.tid()
-    height = depth.shape[0]
-    y1 = wp.min((ty + 1) * tile, height)
-    any_found = int(0)
-    for yy in range(ty * tile, y1):
-        for xx in range(tx * tile, (tx + 1) * tile):
-            if depth[yy, xx] < FAR_SENTINEL:
-                any_found = 1
-                break
-        if any_found == 1:
-            break
-    occupied[ty, tx] = wp.uint8(any_found)
+def mark_occupancy(depth: wp.array2d(dtype=wp.float32), tile: int, occupied: wp.array2d(dtype=wp.uint8)):
+    """occupied[ty, tx] = 1 where a tile of the depth buffer holds a distance (``clear_depth`` set every tile
+    to 0 before the rasterisation). One thread per pixel: one coalesced pass over the buffer, where one
+    thread per tile would read its pixels in turn; the threads that write a tile all write 1."""
+    y, x = wp.tid()
+    if depth[y, x] < FAR_SENTINEL:
+        occupied[y / tile, x / tile] = wp.uint8(1)
 
 
 @wp.func
@@ -430,7 +430,7 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
                              mode: wp.array2d(dtype=wp.uint8), occupied: wp.array2d(dtype=wp.uint8), row0: int,
                              out: wp.array2d(dtype=wp.float32)):
     """``inpaint_parallax`` with the path plan (``inpaint_path_plan``): the probes of a cubic path cost a
-    few multiply-adds, and a side whose tiles hold no distance (``tile_occupancy``) is not marched.
+    few multiply-adds, and a side whose tiles hold no distance (``mark_occupancy``) is not marched.
     row0: the first row of the launch (``bands.launch_rows``)."""
     y, x = wp.tid()
     y = y + row0
@@ -465,19 +465,29 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
     found_neg = float(0.0)
     k_pos = int(0)
     k_neg = int(0)
-    for k in range(1, max_steps + 1):
-        if not todo_pos and not todo_neg:
-            break
-        if todo_pos:
-            found_pos = _depth_at_pixel(depth, _side_pixel(exact_pos, g, t, cpx, cpy, p0, 1.0, k, width, height))
-            if found_pos > 0.0:
-                todo_pos = False
-                k_pos = k
-        if todo_neg:
-            found_neg = _depth_at_pixel(depth, _side_pixel(exact_neg, g, t, cnx, cny, p0, -1.0, k, width, height))
-            if found_neg > 0.0:
-                todo_neg = False
-                k_neg = k
+    k0 = int(1)
+    while k0 <= max_steps and (todo_pos or todo_neg):
+        # MARCH_GROUP steps of each side still marching probed at once (their loads in flight together),
+        # then the first that found a distance taken: the result of probing one step at a time.
+        pos = wp.vector(dtype=wp.float32, length=MARCH_GROUP)
+        neg = wp.vector(dtype=wp.float32, length=MARCH_GROUP)
+        for j in range(MARCH_GROUP):
+            k = wp.min(k0 + j, max_steps)
+            if todo_pos:
+                pos[j] = _depth_at_pixel(depth, _side_pixel(exact_pos, g, t, cpx, cpy, p0, 1.0, k, width, height))
+            if todo_neg:
+                neg[j] = _depth_at_pixel(depth, _side_pixel(exact_neg, g, t, cnx, cny, p0, -1.0, k, width, height))
+        for j in range(MARCH_GROUP):
+            if k0 + j <= max_steps:
+                if todo_pos and pos[j] > 0.0:
+                    found_pos = pos[j]
+                    k_pos = k0 + j
+                    todo_pos = False
+                if todo_neg and neg[j] > 0.0:
+                    found_neg = neg[j]
+                    k_neg = k0 + j
+                    todo_neg = False
+        k0 = k0 + MARCH_GROUP
     out[y, x] = fill_hole(found_pos, k_pos, found_neg, k_neg, blend_ratio)
 
 

@@ -434,7 +434,8 @@ class Stitcher:
                                        self.inv_near, self.inv_far, self.distances, nb)
 
         def rasterise():
-            wp.launch(stitch.clear_depth, dim=(H, W), device=dev, outputs=[self.depth_buffer])
+            wp.launch(stitch.clear_depth, dim=(H, W), device=dev, inputs=[self.tile],
+                      outputs=[self.depth_buffer, self.occupied])
             for ref in self.refs:
                 T = ref["T_rig_ref"]
                 wp.launch(stitch.reference_vertices, dim=(M, M), device=dev,
@@ -442,8 +443,8 @@ class Stitcher:
                                   centre, W, H], outputs=[self.vertices])
                 wp.launch(stitch.rasterise_reference, dim=(M, M), device=dev,
                           inputs=[self.vertices, cfg.max_depth_ratio, cfg.max_quad_span_px], outputs=[self.depth_bits])
-            wp.launch(stitch.tile_occupancy, dim=self.occupied.shape, device=dev,
-                      inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
+            wp.launch(stitch.mark_occupancy, dim=(H, W), device=dev, inputs=[self.depth_buffer, self.tile],
+                      outputs=[self.occupied])
             bands.launch_rows(stitch.inpaint_parallax_planned, (H, W),
                               [self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps,
                                float(cfg.inpaint_blend_ratio), self.inpaint_coeffs,

@@ -45,8 +45,13 @@ def _plan(baselines, axes, device):
 
 
 def _occupancy(dep, device):
-    occ = wp.empty(((H + TILE - 1) // TILE, W // TILE), dtype=wp.uint8, device=device)
-    wp.launch(stitch.tile_occupancy, dim=occ.shape, device=device, inputs=[dep, TILE], outputs=[occ])
+    """The occupancy tiles of ``dep`` as the stitcher makes them: cleared with the depth buffer (here a
+    scratch one, over stale marks), marked after the rasterisation."""
+    occ = wp.full(((H + TILE - 1) // TILE, W // TILE), 1, dtype=wp.uint8, device=device)
+    scratch = wp.empty((H, W), dtype=wp.float32, device=device)
+    wp.launch(stitch.clear_depth, dim=(H, W), device=device, inputs=[TILE], outputs=[scratch, occ])
+    assert (occ.numpy() == 0).all() and (scratch.numpy() == np.float32(stitch.FAR_SENTINEL)).all()
+    wp.launch(stitch.mark_occupancy, dim=(H, W), device=device, inputs=[dep, TILE], outputs=[occ])
     return occ
 
 

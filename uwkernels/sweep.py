@@ -245,7 +245,7 @@ def matching_cost_cells(images: Any, guide: wp.array2d(dtype=wp.vec3), selected:
     """``matching_cost`` with one thread per cell for all its candidates: the cell's camera and reference
     colour are read once, and its candidates, in turn, sample neighbouring texels along the epipolar curve
     (cache hits), where ``matching_cost``, whose candidate index varies slowest, sweeps the whole image once
-    per candidate. The same values."""
+    per candidate. The same values. The candidates are taken SLICE_GROUP at a time (``coststore``)."""
     y, x = wp.tid()
     y = y + row0
     cam = selected[y, x]

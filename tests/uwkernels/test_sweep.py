@@ -214,8 +214,8 @@ def test_pyramid_downsample_matches_reference(device, rng, precision):
     cost = coststore.decode(stored).astype(np.float64)  # what the kernel reads
     dtype = coststore.dtype_of(precision)
     inv = 1.0 / (2 * 10.0**2)
-    inputs = [wp.array(stored, dtype=dtype, device=device), wp.array(guides.astype(np.float32), dtype=wp.vec3, device=device),
-              inv]
+    inputs = [wp.array(stored, dtype=dtype, device=device),
+              wp.array(guides.astype(np.float32), dtype=wp.vec3, device=device), inv]
     hc, wc = (h + 1) // 2, (w + 1) // 2
     for per_slice in (False, True):
         out = wp.zeros((R * n, hc, wc), dtype=dtype, device=device)
@@ -462,7 +462,8 @@ def test_pyramid_of_stacked_references_equals_each_alone(device, rng, slice_cell
         depth.aggregate_and_select(alone, arr(stored[part], dtype), arr(guides[r], wp.vec3), arr(selected[r]),
                                    arr(valid[r]), inv_near, inv_far, d)
         np.testing.assert_array_equal(distance.numpy()[r], d.numpy())
-        np.testing.assert_array_equal(volumes[part], alone.run(arr(stored[part], dtype), arr(guides[r], wp.vec3)).numpy())
+        alone_volume = alone.run(arr(stored[part], dtype), arr(guides[r], wp.vec3)).numpy()
+        np.testing.assert_array_equal(volumes[part], alone_volume)
         for level in range(1, alone.levels):
             np.testing.assert_array_equal(both.guides[level].numpy()[r], alone.guides[level].numpy()[0])
     assert (distance.numpy()[1, :4, :4] == 0).all() and (distance.numpy() > 0).mean() > 0.5
@@ -478,7 +479,8 @@ def test_pyramid_refuses_inputs_of_another_shape(device):
         pyr.run(good_cost, wp.zeros((16, 16), dtype=wp.vec3, device=device))
     planes = wp.zeros((2, 16, 16), dtype=wp.int32, device=device)
     with pytest.raises(ValueError, match="distance must be"):
-        depth.aggregate_and_select(pyr, good_cost, good_guide, planes, wp.zeros((2, 16, 16), dtype=wp.uint8, device=device),
-                                   1.0, 0.1, wp.zeros((16, 16), dtype=wp.float32, device=device))
+        depth.aggregate_and_select(pyr, good_cost, good_guide, planes,
+                                   wp.zeros((2, 16, 16), dtype=wp.uint8, device=device), 1.0, 0.1,
+                                   wp.zeros((16, 16), dtype=wp.float32, device=device))
     with pytest.raises(ValueError, match="at least one reference"):
         aggregate.Pyramid(4, 16, 16, device, references=0)

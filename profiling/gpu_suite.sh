@@ -70,6 +70,25 @@ accuracy() {
   limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$precision" "$@" \
     --out "$OUT_DIR/stitch-accuracy-$precision${label:+-$label}-cuda.json"
 }
+# group_variants: the published frame and the pyramid with each compile-time group size in turn (coststore.SLICE_GROUP
+# for the per-cell slice loops, stitch.MARCH_GROUP for the inpainting's march), from copies of this tree with
+# the constant replaced (labels slice-G, march-G).
+group_variants() {
+  local name file g copy
+  for name in SLICE_GROUP:uwkernels/coststore.py:4 SLICE_GROUP:uwkernels/coststore.py:16 \
+              MARCH_GROUP:uwkernels/stitch.py:2 MARCH_GROUP:uwkernels/stitch.py:8; do
+    IFS=: read -r const file g <<< "$name"
+    copy=/tmp/uw360-$const-$g
+    rm -rf "$copy" && mkdir -p "$copy" && cp -r "$ROOT/uwkernels" "$ROOT/pipeline" "$ROOT/profiling" "$copy/"
+    sed -i "s/^$const = [0-9]*$/$const = $g/" "$copy/$file"
+    step "variant: $const = $g"
+    grep -q "^$const = $g$" "$copy/$file" || { echo "could not set $const in $file" | tee -a "$LOG"; continue; }
+    (cd "$copy" && PYTHONPATH="$copy:${PYTHONPATH:-}" limited 60 python -m profiling.bench_stitch --device cuda:0 \
+      --setting published --repeats 30 --json "$OUT_DIR/stitch-published-$const-$g-cuda.json")
+    [ "$const" = SLICE_GROUP ] && (cd "$copy" && PYTHONPATH="$copy:${PYTHONPATH:-}" limited 40 python -m \
+      profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-$const-$g-cuda.json")
+  done
+}
 old_bench() {
   [ -z "$OLD" ] && return 0
   step "baseline: $OLD, $1"
@@ -88,9 +107,10 @@ part1() {
   stitch_bench published fixed16 90
   step "matching alone, by thread layout and sampler (graph replays)"
   limited 60 python -m profiling.bench_matching --device cuda:0 --json "$OUT_DIR/matching-cuda.json"
-  step "CUDA tests of the paths new since the last GPU run (texture sampler, matching layouts, pyramid, stage)"
-  limited 120 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/pipeline/test_runtime.py \
-    -k "texture or known_shift or slice_parallel or downsample or stitch_stage"
+  step "CUDA tests of the paths new since the last GPU run (slice groups, stacked references, grouped march, occupancy)"
+  limited 120 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/uwkernels/test_inpaint.py \
+    tests/pipeline/test_runtime.py \
+    -k "texture or known_shift or slice_parallel or downsample or upsample or parabola or stacked or refuses or planned or occupancy or stitch_stage"
   stitch_bench published fixed16 60 kernel $KERNEL_SINGLE
   old_bench published
   step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
@@ -114,6 +134,7 @@ part2() {
   cuda_tests 240
 }
 part3() {
+  group_variants
   stitch_bench published single 60
   stitch_bench full single 60
   step "per-kernel profile, full"

@@ -79,7 +79,8 @@ def run(device: str, matching: int, candidates: int, precision: str, repeats: in
 def launch_plan(pyr) -> list[tuple[str, int]]:
     """What ``depth.aggregate_and_select`` launches, in order: (label, bytes the launch must move: the
     volumes it reads once and writes once, guides and distances included)."""
-    size = {wp.float32: 4, wp.float16: 2, wp.uint16: 2}[pyr.costs[1].dtype]
+    size = wp.types.type_size_in_bytes(pyr.costs[1].dtype)
+    texel = wp.types.type_size_in_bytes(wp.vec3)
     n, R = pyr.n, pyr.references
 
     def volume(level):
@@ -88,7 +89,7 @@ def launch_plan(pyr) -> list[tuple[str, int]]:
 
     def guide(level):
         h, w = pyr.shapes[level]
-        return R * h * w * 12
+        return R * h * w * texel
 
     def name(level):
         h, w = pyr.shapes[level]

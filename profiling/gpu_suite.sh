@@ -72,7 +72,7 @@ accuracy() {
 }
 # group_variants: the published frame and the pyramid with each compile-time group size in turn (coststore.SLICE_GROUP
 # for the per-cell slice loops, stitch.MARCH_GROUP for the inpainting's march), from copies of this tree with
-# the constant replaced (labels slice-G, march-G).
+# the constant replaced (files *-SLICE_GROUP-G-*, *-MARCH_GROUP-G-*).
 group_variants() {
   local name file g copy
   for name in SLICE_GROUP:uwkernels/coststore.py:4 SLICE_GROUP:uwkernels/coststore.py:16 \

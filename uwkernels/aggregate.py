@@ -24,7 +24,7 @@ from typing import Any
 import warp as wp
 
 from .bands import launch_rows
-from .coststore import SLICE_GROUP, load_cost, store_cost
+from .coststore import SLICE_GROUP, load_cost, store_cost, store_group
 
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
 SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
@@ -111,9 +111,7 @@ def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3
         values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
         for j in range(SLICE_GROUP):
             values[j] = _down_slice(fine, base + wp.min(i0 + j, n - 1), cy, cx, wgt, inv_tau)
-        for j in range(SLICE_GROUP):
-            if i0 + j < n:
-                store_cost(coarse, base + i0 + j, y, x, values[j])
+        store_group(coarse, base + i0, n - i0, y, x, values)
 
 
 @wp.kernel(enable_backward=False)
@@ -207,9 +205,7 @@ def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.ve
         values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
         for j in range(SLICE_GROUP):
             values[j] = mixed_cost(fine, coarse, base + wp.min(i0 + j, n - 1), y, x, cells, w, lam, use_up)
-        for j in range(SLICE_GROUP):
-            if i0 + j < n:
-                store_cost(out, base + i0 + j, y, x, values[j])
+        store_group(out, base + i0, n - i0, y, x, values)
 
 
 @wp.kernel(enable_backward=False)

@@ -13,6 +13,8 @@ candidate no camera sees), always computed and aggregated in float32; only their
 dtype, so one generic kernel serves every storage.
 """
 
+from typing import Any
+
 import numpy as np
 import warp as wp
 
@@ -65,6 +67,16 @@ def store_cost(a: wp.array3d(dtype=wp.float16), i: int, y: int, x: int, v: float
 @wp.func
 def store_cost(a: wp.array3d(dtype=wp.uint16), i: int, y: int, x: int, v: float):
     a[i, y, x] = wp.uint16(wp.clamp(v * FIXED_STEPS + 0.5, 0.0, _FIXED_MAX))
+
+
+@wp.func
+def store_group(a: wp.array3d(dtype=Any), first: int, count: int, y: int, x: int,
+                values: wp.types.vector(length=SLICE_GROUP, dtype=wp.float32)):
+    """Slices first .. first + count - 1 of cell (y, x) from a group's values (those of a last group beyond
+    the volume's ``count`` slices are dropped): the stores of a SLICE_GROUP loop."""
+    for j in range(SLICE_GROUP):
+        if j < count:
+            store_cost(a, first + j, y, x, values[j])
 
 
 def encode(values: np.ndarray, precision: str) -> np.ndarray:

@@ -28,7 +28,7 @@ import warp as wp
 
 from . import camera as camera_mod
 from .bands import launch_rows
-from .coststore import SLICE_GROUP, store_cost
+from .coststore import SLICE_GROUP, store_cost, store_group
 from .sample import bilinear
 
 # Cost of a candidate the selected camera cannot see: a poor but bounded match on the 0-255 scale, so that
@@ -260,9 +260,7 @@ def matching_cost_cells(images: Any, guide: wp.array2d(dtype=wp.vec3), selected:
         values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
         for j in range(SLICE_GROUP):
             values[j] = colour_cost(images, cam, sweep_uv[wp.min(i0 + j, n - 1), y, x], inv_scale, g)
-        for j in range(SLICE_GROUP):
-            if i0 + j < n:
-                store_cost(cost, i0 + j, y, x, values[j])
+        store_group(cost, i0, n - i0, y, x, values)
 
 
 MATCHING_ORDERS = ("candidates", "cells")  # matching_cost, matching_cost_cells

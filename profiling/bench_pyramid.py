@@ -29,7 +29,8 @@ def run(device: str, matching: int, candidates: int, precision: str, repeats: in
     from uwkernels import aggregate, coststore, depth
 
     rng = np.random.default_rng(0)
-    dtype = coststore.dtype_of(precision)
+    dtype = coststore.dtype_of(precision)  # the matching volume (level 0)
+    level_dtype = coststore.dtype_of(coststore.level_precision(precision))
     m, n, R = matching, candidates, references
     # smooth guides with edges (each reference its own), costs with a minimum per cell: the selection has
     # work to do
@@ -47,7 +48,7 @@ def run(device: str, matching: int, candidates: int, precision: str, repeats: in
     is_cuda = wp.get_device(device).is_cuda
     ref = None
     for cells in thresholds:
-        pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=cells, references=R)
+        pyr = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=cells, references=R)
         out = wp.zeros((R, m, m), dtype=wp.float32, device=device)
 
         def step(pyr=pyr, out=out):
@@ -67,25 +68,27 @@ def run(device: str, matching: int, candidates: int, precision: str, repeats: in
             ref = d
         record["max_distance_difference_m"] = float(np.abs(d - ref).max())
     if is_cuda:
-        pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype, references=R)
+        pyr = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, references=R)
         out = wp.zeros((R, m, m), dtype=wp.float32, device=device)
         launches = profile_launches(pyr, lambda: depth.aggregate_and_select(pyr, c, g, sel, val, 1 / 0.55,
-                                                                            1 / 100.0, out), repeats)
+                                                                            1 / 100.0, out), repeats, dtype)
     else:
         launches = []
     return timer, launches
 
 
-def launch_plan(pyr) -> list[tuple[str, int]]:
+def launch_plan(pyr, volume_dtype=None) -> list[tuple[str, int]]:
     """What ``depth.aggregate_and_select`` launches, in order: (label, bytes the launch must move: the
-    volumes it reads once and writes once, guides and distances included)."""
-    size = wp.types.type_size_in_bytes(pyr.costs[1].dtype)
+    volumes it reads once and writes once, guides and distances included). volume_dtype: the storage of
+    the matching volume, level 0 (default: the coarse levels')."""
+    sizes = [wp.types.type_size_in_bytes(volume_dtype or pyr.costs[1].dtype)]
+    sizes += [wp.types.type_size_in_bytes(c.dtype) for c in pyr.costs[1:]]
     texel = wp.types.type_size_in_bytes(wp.vec3)
     n, R = pyr.n, pyr.references
 
     def volume(level):
         h, w = pyr.shapes[level]
-        return R * n * h * w * size
+        return R * n * h * w * sizes[level]
 
     def guide(level):
         h, w = pyr.shapes[level]
@@ -105,10 +108,10 @@ def launch_plan(pyr) -> list[tuple[str, int]]:
     return plan
 
 
-def profile_launches(pyr, step, repeats: int) -> list[dict]:
+def profile_launches(pyr, step, repeats: int, volume_dtype=None) -> list[dict]:
     """Median device time of each launch of ``step`` (CUDA activity timing over ``repeats`` runs), by
     ``launch_plan``."""
-    plan = launch_plan(pyr)
+    plan = launch_plan(pyr, volume_dtype)
     step()
     per_run = []
     for _ in range(repeats):
@@ -134,11 +137,14 @@ def launch_table(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
+    from uwkernels import coststore
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cuda:0" if wp.get_cuda_device_count() else "cpu")
     p.add_argument("--matching", type=int, default=None, help="grid size (default 1024 CUDA, 128 CPU)")
     p.add_argument("--candidates", type=int, default=32)
-    p.add_argument("--precision", default="fixed16")
+    p.add_argument("--precision", default="fixed16", choices=tuple(coststore.PRECISIONS),
+                   help="storage of the costs (StitchConfig.cost_precision)")
     p.add_argument("--references", type=int, default=2, help="references aggregated at once (the stitcher's 2)")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--json", default=None)

@@ -235,7 +235,8 @@ class Pyramid:
     aggregated volumes, stacked (an internal buffer); ``run_to_level1`` stops before the last
     (full-resolution) upsampling, for callers that fuse it with what consumes the volume
     (``uwkernels.depth.aggregate_and_select``: no full-resolution aggregated volume is ever written).
-    ``dtype`` is the storage of the coarse levels (a ``coststore`` dtype); ``row_bands`` CPU threads run the
+    ``dtype`` is the storage of the coarse levels and of ``run``'s aggregated volume (a ``coststore`` dtype;
+    the input volume may have another, ``coststore.level_precision``); ``row_bands`` CPU threads run the
     cost kernels (``bands.launch_rows``; one launch on CUDA). Levels of fewer than ``slice_cells`` cells
     launch one thread per cell and slice (default: SLICE_PARALLEL_CELLS on CUDA, none on the CPU, whose one
     thread per band gains nothing from it); the volumes are the same.
@@ -259,6 +260,7 @@ class Pyramid:
             self.shapes.append(((h + 1) // 2, (w + 1) // 2))
         self.n = n
         self.references = references
+        self.dtype = dtype
         slices = references * n
         self.guides = [None] + [wp.empty((references,) + s, dtype=wp.vec3, device=device) for s in self.shapes[1:]]
         self.costs = [None] + [wp.empty((slices,) + s, dtype=dtype, device=device) for s in self.shapes[1:]]
@@ -317,7 +319,7 @@ class Pyramid:
             return cost
         upper = self.run_to_level1(cost, guide)
         if self.mixed[0] is None:
-            self.mixed[0] = wp.empty(cost.shape, dtype=cost.dtype, device=self.device)
+            self.mixed[0] = wp.empty(cost.shape, dtype=self.dtype, device=self.device)
         launch_rows(upsample_mix, (self.references, *self.shapes[0]),
                     [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s], [self.mixed[0]],
                     self.device, self.row_bands, row_axis=1)

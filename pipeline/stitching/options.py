@@ -44,7 +44,8 @@ def add_stitch_options(group, defaults: dict) -> None:
     group.add_argument("--max-dist", type=positive_float, default=None, metavar="M",
                        help=f"farthest candidate in metres (default: {DEFAULT_MAX_DIST_M:g})")
     group.add_argument("--cost-precision", choices=COST_PRECISIONS, default=None,
-                       help="storage of the cost volume and its pyramid: float32, float16 or 16-bit fixed point "
+                       help="storage of the cost volume and its pyramid: float32, float16, 16-bit fixed point, or the "
+                            "volume in an 8-bit square-root code and the pyramid in fixed point "
                             f"(default: {DEFAULT_COST_PRECISION})")
     group.add_argument("--inpaint-blend-ratio", type=float, default=None, metavar="R",
                        help=f"a hole whose parallax march finds distances on both sides, the farther less than R "

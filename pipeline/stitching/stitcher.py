@@ -32,9 +32,10 @@ class StitchConfig:
     sigma_s: float = aggregate.SIGMA_S
     pyramid_min_size: int = 4
     # Storage of the cost volume and its pyramid (uwkernels.coststore): "fixed16" (uint16, 1/256 of a colour
-    # level), "half" (float16) or "single" (float32); the 16-bit ones halve the bytes of the matching and
-    # aggregation passes. fixed16 keeps every stitching metric within 0.6 % of float32, float16 moves some
-    # by up to 1.8 % (profiling/PERFORMANCE.md).
+    # level), "half" (float16), "single" (float32), or "sqrt8" (the matching volume in an 8-bit square-root
+    # code, the coarse levels in fixed16); the 16-bit ones halve the bytes of the matching and aggregation
+    # passes, sqrt8 halves the matching volume's again. fixed16 keeps every stitching metric within 0.6 % of
+    # float32, float16 moves some by up to 1.8 % (profiling/PERFORMANCE.md).
     cost_precision: str = coststore.DEFAULT_PRECISION
     # The three fields below change only how the matching runs, not what it computes beyond rounding; each
     # None (default) takes the device's choice, DEVICE_KERNEL_DEFAULTS (``for_device``).
@@ -242,7 +243,8 @@ class Stitcher:
                 stacked = getattr(self, key)[i]
                 wp.copy(stacked, ref[key])
                 ref[key] = stacked
-        self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size, cost_dtype,
+        self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size,
+                                         coststore.dtype_of(coststore.level_precision(cfg.cost_precision)),
                                          self.row_bands, references=R)
         # Each frame marks the panorama tiles that hold a distance (the inpainting plan's boxes refer to them).
         self.occupied = wp.empty(((H + self.tile - 1) // self.tile, W // self.tile), dtype=wp.uint8, device=dev)

@@ -57,6 +57,10 @@ def test_launch_plan_follows_the_launches(slice_cells, references):
     assert plan[0][1] == R * (n * 16 * 16 * 2 + 16 * 16 * 12 + n * 8 * 8 * 2 + 8 * 8 * 12)
     assert plan[2][1] == R * (n * 4 * 4 * 2 + 4 * 4 * 12 + 2 * n * 8 * 8 * 2 + 8 * 8 * 12)
     assert plan[-1][1] == R * (n * 16 * 16 * 2 + n * 8 * 8 * 2 + 16 * 16 * 12 + 8 * 8 * 12 + 16 * 16 * 9)
+    # a sqrt8 matching volume (1 byte a cost) changes the launches that read level 0, the first and the last
+    sqrt8 = bench_pyramid.launch_plan(pyr, coststore.dtype_of("sqrt8"))
+    assert [b for _, b in sqrt8[1:-1]] == [b for _, b in plan[1:-1]]
+    assert plan[0][1] - sqrt8[0][1] == plan[-1][1] - sqrt8[-1][1] == R * n * 16 * 16
 
 
 def test_main_runs_on_the_cpu(tmp_path, capsys):

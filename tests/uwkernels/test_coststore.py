@@ -20,7 +20,8 @@ def _round_trip(src: wp.array3d(dtype=wp.float32), stored: wp.array3d(dtype=Any)
 def test_store_and_load_match_numpy(device, rng, precision):
     """Random costs over the whole 0-255 range, the invalid cost, the ends of the range and values beyond
     it: the kernel stores what ``encode`` gives and loads what ``decode`` gives; a 16-bit fixed-point
-    cost is within half a step (1/512) of the float32 one on [0, 256), clamped outside it."""
+    cost is within half a step (1/512) of the float32 one on [0, 256), clamped outside it; an 8-bit
+    square-root cost within half a step of its square root (1/32) on [0, 254], clamped outside it."""
     v = rng.uniform(0, 255, size=(3, 17, 29)).astype(np.float32)
     edges = [0.0, 1e-6, 1 / 512, 3 / 512, float(sweep.INVALID_COST), 255.0, 255.998, 256.5, 400.0, -3.0]
     v[0, 0, :len(edges)] = edges
@@ -41,6 +42,14 @@ def test_store_and_load_match_numpy(device, rng, precision):
         assert err.max() == 0
     elif precision == "half":
         assert (err <= np.abs(v[inside]) * 2.0**-11 + 1e-7).all()
+    elif precision == "sqrt8":
+        top = (255 / coststore.SQRT_STEPS) ** 2  # code 255: 254.00390625
+        inside = (v >= 0) & (v <= top)
+        root_err = np.abs(np.sqrt(b[inside]) - np.sqrt(v[inside]))
+        assert root_err.max() <= 0.5 / coststore.SQRT_STEPS + 1e-6
+        # so the cost's error grows as its square root: at most sqrt(c) / 16 + 1 / 1024
+        assert (np.abs(b - v)[inside] <= np.sqrt(v[inside]) / coststore.SQRT_STEPS + 1 / 1024 + 1e-5).all()
+        assert b[0, 0, 9] == 0.0 and b[0, 0, 8] == b[0, 0, 5] == top  # clamped below and above
     else:
         assert err.max() <= 0.5 / coststore.FIXED_STEPS + 1e-5
         assert b[0, 0, 9] == 0.0 and b[0, 0, 8] == pytest.approx(65535 / 256)  # clamped below and above

@@ -152,6 +152,14 @@ def test_matching_cost_of_a_known_shift(device, rng):
                           wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale, 0],
                   outputs=[stored])
         np.testing.assert_allclose(coststore.decode(stored.numpy()), c, rtol=1e-3, atol=2.0 / coststore.FIXED_STEPS)
+    sqrt8 = wp.zeros((n, h, w), dtype=coststore.dtype_of("sqrt8"), device=device)  # and the 8-bit code, by cell
+    sweep.launch_matching(images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
+                          wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale, sqrt8, device, 2,
+                          order="cells")
+    if device == "cpu":
+        np.testing.assert_array_equal(sqrt8.numpy(), coststore.encode(c, "sqrt8"))
+    np.testing.assert_allclose(np.sqrt(coststore.decode(sqrt8.numpy())), np.sqrt(c), rtol=0,
+                               atol=0.5 / coststore.SQRT_STEPS + 1e-4)
     samp = np.stack([stitch_ref.bilinear(shifted[:, :w], uv[i, ..., 0], uv[i, ..., 1]) for i in range(n)])
     ref = np.abs(samp - ref_img[None, :, :w]).mean(axis=-1)
     ref[np.isnan(ref)] = float(sweep.INVALID_COST)
@@ -200,25 +208,35 @@ def test_packed_sweep_pixels_round_trip(device, rng):
 
 
 # Tolerance of a pyramid kernel's stored output against the float64 reference, per storage: float32
-# arithmetic, then the storage's rounding (float16: 2^-11 relative; fixed16: 1/512 absolute).
+# arithmetic, then the storage's rounding (float16: 2^-11 relative; fixed16: 1/512 absolute). A sqrt8
+# volume's coarse levels are fixed16 (coststore.level_precision).
 _STORE_TOL = {"single": dict(rtol=1e-4, atol=1e-3), "half": dict(rtol=1e-3, atol=1e-3),
               "fixed16": dict(rtol=1e-4, atol=1e-3 + 0.5 / coststore.FIXED_STEPS)}
+_STORAGES = ["single", "half", "fixed16", "sqrt8"]
 
 
-@pytest.mark.parametrize("precision", ["single", "half", "fixed16"])
+def _level(precision):
+    """The storage of the coarse levels under ``precision``: its name and Warp dtype."""
+    name = coststore.level_precision(precision)
+    return name, coststore.dtype_of(name)
+
+
+@pytest.mark.parametrize("precision", _STORAGES)
 def test_pyramid_downsample_matches_reference(device, rng, precision):
-    """Two references stacked ((R * N, h, w) costs, (R, h, w) guides), each against the reference alone."""
+    """Two references stacked ((R * N, h, w) costs, (R, h, w) guides), each against the reference alone;
+    the first level reads the matching volume's storage and writes the coarse levels'."""
     h, w, n, R = 13, 18, 3, 2
     guides = rng.uniform(0, 255, size=(R, h, w, 3))
     stored = coststore.encode(rng.uniform(0, 120, size=(R * n, h, w)), precision)
     cost = coststore.decode(stored).astype(np.float64)  # what the kernel reads
     dtype = coststore.dtype_of(precision)
+    level, level_dtype = _level(precision)
     inv = 1.0 / (2 * 10.0**2)
     inputs = [wp.array(stored, dtype=dtype, device=device),
               wp.array(guides.astype(np.float32), dtype=wp.vec3, device=device), inv]
     hc, wc = (h + 1) // 2, (w + 1) // 2
     for per_slice in (False, True):
-        out = wp.zeros((R * n, hc, wc), dtype=dtype, device=device)
+        out = wp.zeros((R * n, hc, wc), dtype=level_dtype, device=device)
         g = wp.zeros((R, hc, wc), dtype=wp.vec3, device=device)
         if per_slice:
             wp.launch(aggregate.downsample_cost_slices, dim=out.shape, inputs=inputs, outputs=[out, g], device=device)
@@ -227,7 +245,7 @@ def test_pyramid_downsample_matches_reference(device, rng, precision):
         for r in range(R):
             part = slice(r * n, (r + 1) * n)
             np.testing.assert_allclose(coststore.decode(out.numpy()[part]),
-                                       stitch_ref.downsample(cost[part], guides[r], 10.0), **_STORE_TOL[precision])
+                                       stitch_ref.downsample(cost[part], guides[r], 10.0), **_STORE_TOL[level])
             # The next level's guide, written by the same launch with the same weights.
             ref = np.moveaxis(stitch_ref.downsample(np.moveaxis(guides[r], -1, 0), guides[r], 10.0), 0, -1)
             np.testing.assert_allclose(g.numpy()[r], ref, rtol=1e-4, atol=1e-3)
@@ -325,23 +343,26 @@ def test_equirect_round_trip(device, rng):
     np.testing.assert_allclose(equirect.directions(w, h)[h // 2, w // 2], [0, 0, 1], atol=0.07)
 
 
-@pytest.mark.parametrize("precision", ["single", "half", "fixed16"])
+@pytest.mark.parametrize("precision", _STORAGES)
 def test_pyramid_upsample_matches_reference(device, rng, precision):
+    """The fine cost in the volume's storage (the last upsampling reads the matching volume), the coarse
+    one and the output in the coarse levels'."""
     h, w, n, R = 11, 14, 3, 2
     hc, wc = (h + 1) // 2, (w + 1) // 2
     fine_guide = rng.uniform(0, 255, size=(R, h, w, 3))
     coarse_guide = rng.uniform(0, 255, size=(R, hc, wc, 3))
     coarse_guide[:, ::2] = fine_guide[:, ::2, ::2][:, : coarse_guide[:, ::2].shape[1]]  # some cells alike, some not
     dtype = coststore.dtype_of(precision)
+    level, level_dtype = _level(precision)
     fine_s = coststore.encode(rng.uniform(0, 120, size=(R * n, h, w)), precision)
-    coarse_s = coststore.encode(rng.uniform(0, 120, size=(R * n, hc, wc)), precision)
+    coarse_s = coststore.encode(rng.uniform(0, 120, size=(R * n, hc, wc)), level)
     si, ss = 30.0, 25.0
     inputs = [wp.array(fine_s, dtype=dtype, device=device),
               wp.array(fine_guide.astype(np.float32), dtype=wp.vec3, device=device),
-              wp.array(coarse_s, dtype=dtype, device=device),
+              wp.array(coarse_s, dtype=level_dtype, device=device),
               wp.array(coarse_guide.astype(np.float32), dtype=wp.vec3, device=device), 1 / (2 * si**2), 1 / (2 * ss**2)]
     for per_slice in (False, True):
-        out = wp.zeros((R * n, h, w), dtype=dtype, device=device)
+        out = wp.zeros((R * n, h, w), dtype=level_dtype, device=device)
         if per_slice:
             wp.launch(aggregate.upsample_mix_slices, dim=out.shape, device=device, inputs=inputs, outputs=[out])
         else:
@@ -350,14 +371,15 @@ def test_pyramid_upsample_matches_reference(device, rng, precision):
             part = slice(r * n, (r + 1) * n)
             ref = stitch_ref.upsample_mix(coststore.decode(fine_s[part]).astype(np.float64), fine_guide[r],
                                           coststore.decode(coarse_s[part]).astype(np.float64), coarse_guide[r], si, ss)
-            np.testing.assert_allclose(coststore.decode(out.numpy()[part]), ref, **_STORE_TOL[precision])
+            np.testing.assert_allclose(coststore.decode(out.numpy()[part]), ref, **_STORE_TOL[level])
 
 
-@pytest.mark.parametrize("precision", ["single", "half", "fixed16"])
+@pytest.mark.parametrize("precision", _STORAGES)
 def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, precision):
     """aggregate_and_select (last upsampling fused with the selection) gives the distances of the
     pyramid's full volume followed by winner_takes_all, in every cost storage."""
     dtype = coststore.dtype_of(precision)
+    level_dtype = _level(precision)[1]
     n, m = 12, 40
     inv_near, inv_far = 1 / 0.55, 1 / 100.0
     guide = rng.uniform(0, 255, size=(m, m, 3)).astype(np.float32)
@@ -377,16 +399,16 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, p
     g = wp.array(guide, dtype=wp.vec3, device=device)
     sel = wp.array(selected, device=device)
     val = wp.array(valid, device=device)
-    pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype)
+    pyr = aggregate.Pyramid(n, m, m, device, dtype=level_dtype)
     fused = wp.zeros((m, m), dtype=wp.float32, device=device)
     depth.aggregate_and_select(pyr, c, g, sel, val, inv_near, inv_far, fused)
     banded = wp.zeros((m, m), dtype=wp.float32, device=device)
     # every cost kernel in three row bands (threads on the CPU): the same distances
-    banded_pyr = aggregate.Pyramid(n, m, m, device, dtype=dtype, row_bands=3)
+    banded_pyr = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, row_bands=3)
     depth.aggregate_and_select(banded_pyr, c, g, sel, val, inv_near, inv_far, banded, row_bands=3)
     assert np.array_equal(banded.numpy(), fused.numpy())
     volume = pyr.run(c, g)
-    assert volume.dtype == dtype
+    assert volume.dtype == level_dtype
     two = wp.zeros((m, m), dtype=wp.float32, device=device)
     wp.launch(depth.winner_takes_all, dim=(1, m, m), device=device,
               inputs=[volume, c, aggregate.as_planes(sel), aggregate.as_planes(val), inv_near, inv_far],
@@ -399,22 +421,24 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, p
     if dtype == wp.float32:
         np.testing.assert_allclose(f, t, rtol=1e-5)
     else:
-        # The two-pass path rounds the aggregated volume to 16 bits before selecting; the fused path
-        # selects in single precision: equal except where two candidates are within rounding.
+        # The two-pass path rounds the aggregated volume to 16 bits (the coarse levels' storage) before
+        # selecting; the fused path selects in single precision: equal except where two candidates are
+        # within rounding.
         assert np.mean(np.abs(f - t) <= 1e-3 * t + 1e-6) > 0.97
 
 
-@pytest.mark.parametrize("precision", ["single", "fixed16"])
+@pytest.mark.parametrize("precision", ["single", "fixed16", "sqrt8"])
 def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, precision):
     """Levels run one thread per cell and slice (the small levels on CUDA) give the volumes of one thread
     per cell: the same weights, the same sums."""
     dtype = coststore.dtype_of(precision)
+    level_dtype = _level(precision)[1]
     n, m = 5, 37  # odd sizes: the clamped last row and column
     guide = wp.array(rng.uniform(0, 255, size=(m, m, 3)).astype(np.float32), dtype=wp.vec3, device=device)
     cost = wp.array(coststore.encode(rng.uniform(0, 120, size=(n, m, m)), precision), dtype=dtype, device=device)
-    per_cell = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=0)
-    per_slice = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=m * m)  # every level below 0
-    mixed = aggregate.Pyramid(n, m, m, device, dtype=dtype, slice_cells=100)  # the small levels only
+    per_cell = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=0)
+    per_slice = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=m * m)  # every level below 0
+    mixed = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=100)  # the small levels only
     assert per_slice._per_slice(1) and not mixed._per_slice(1) and mixed._per_slice(mixed.levels - 1)
     ref = per_cell.run(cost, guide).numpy()
     for pyr in (per_slice, mixed):

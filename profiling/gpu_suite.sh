@@ -107,14 +107,16 @@ part1() {
   stitch_bench published fixed16 90
   step "matching alone, by thread layout and sampler (graph replays)"
   limited 60 python -m profiling.bench_matching --device cuda:0 --json "$OUT_DIR/matching-cuda.json"
-  step "CUDA tests of the paths new since the last GPU run (slice groups, stacked references, grouped march, occupancy)"
+  step "CUDA tests of the paths new since the last GPU run (slice groups, stacked references, grouped march, occupancy, sqrt8)"
   limited 120 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/uwkernels/test_inpaint.py \
-    tests/pipeline/test_runtime.py \
-    -k "texture or known_shift or slice_parallel or downsample or upsample or parabola or stacked or refuses or planned or occupancy or stitch_stage"
+    tests/uwkernels/test_coststore.py tests/pipeline/test_runtime.py \
+    -k "texture or known_shift or slice_parallel or downsample or upsample or parabola or stacked or refuses or planned or occupancy or stitch_stage or store_and_load"
   stitch_bench published fixed16 60 kernel $KERNEL_SINGLE
   old_bench published
+  stitch_bench published sqrt8 40
   step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
   limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
+  limited 40 python -m profiling.bench_pyramid --device cuda:0 --precision sqrt8 --json "$OUT_DIR/pyramid-sqrt8-cuda.json"
   pipeline_bench 100 120
   step "per-kernel profile, published"
   limited 60 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
@@ -130,6 +132,7 @@ part2() {
   # float32 kernel path beside it: "metrics within 1 %" is judged against float32 storage (part 3, and the
   # earlier runs).
   accuracy fixed16
+  accuracy sqrt8
   accuracy fixed16 kernel $KERNEL_SINGLE
   cuda_tests 240
 }
@@ -137,6 +140,7 @@ part3() {
   group_variants
   stitch_bench published single 60
   stitch_bench full single 60
+  stitch_bench full sqrt8 60
   step "per-kernel profile, full"
   limited 60 python -m profiling.profile_kernels --setting full --frames tank --json "$OUT_DIR/kernels-full-cuda.json"
   accuracy half

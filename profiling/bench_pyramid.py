@@ -81,14 +81,14 @@ def launch_plan(pyr, volume_dtype=None) -> list[tuple[str, int]]:
     """What ``depth.aggregate_and_select`` launches, in order: (label, bytes the launch must move: the
     volumes it reads once and writes once, guides and distances included). volume_dtype: the storage of
     the matching volume, level 0 (default: the coarse levels')."""
-    sizes = [wp.types.type_size_in_bytes(volume_dtype or pyr.costs[1].dtype)]
-    sizes += [wp.types.type_size_in_bytes(c.dtype) for c in pyr.costs[1:]]
+    size0 = wp.types.type_size_in_bytes(volume_dtype or pyr.dtype)
+    size = wp.types.type_size_in_bytes(pyr.dtype)
     texel = wp.types.type_size_in_bytes(wp.vec3)
     n, R = pyr.n, pyr.references
 
     def volume(level):
         h, w = pyr.shapes[level]
-        return R * n * h * w * sizes[level]
+        return R * n * h * w * (size0 if level == 0 else size)
 
     def guide(level):
         h, w = pyr.shapes[level]

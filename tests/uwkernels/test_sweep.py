@@ -212,7 +212,7 @@ def test_packed_sweep_pixels_round_trip(device, rng):
 # volume's coarse levels are fixed16 (coststore.level_precision).
 _STORE_TOL = {"single": dict(rtol=1e-4, atol=1e-3), "half": dict(rtol=1e-3, atol=1e-3),
               "fixed16": dict(rtol=1e-4, atol=1e-3 + 0.5 / coststore.FIXED_STEPS)}
-_STORAGES = ["single", "half", "fixed16", "sqrt8"]
+_STORAGES = list(coststore.PRECISIONS)  # every storage, as test_coststore
 
 
 def _level(precision):

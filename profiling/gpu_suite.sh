@@ -70,13 +70,15 @@ accuracy() {
   limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$precision" "$@" \
     --out "$OUT_DIR/stitch-accuracy-$precision${label:+-$label}-cuda.json"
 }
-# group_variants: the published frame and the pyramid with each compile-time group size in turn (coststore.SLICE_GROUP
-# for the per-cell slice loops, stitch.MARCH_GROUP for the inpainting's march), from copies of this tree with
+# group_variants: the published frame and the pyramid with each compile-time group size in turn (stitch.LARGE_QUAD_PX
+# for the rasteriser's deferred quads, 10^9: none deferred; coststore.SLICE_GROUP for the per-cell slice loops,
+# stitch.MARCH_GROUP for the inpainting's march), from copies of this tree with
 # the constant replaced (files *-SLICE_GROUP-G-*, *-MARCH_GROUP-G-*).
 group_variants() {
   local name file g copy
-  for name in SLICE_GROUP:uwkernels/coststore.py:4 SLICE_GROUP:uwkernels/coststore.py:16 \
-              MARCH_GROUP:uwkernels/stitch.py:2 MARCH_GROUP:uwkernels/stitch.py:8; do
+  for name in LARGE_QUAD_PX:uwkernels/stitch.py:1000000000 LARGE_QUAD_PX:uwkernels/stitch.py:16 \
+              LARGE_QUAD_PX:uwkernels/stitch.py:64 SLICE_GROUP:uwkernels/coststore.py:4 \
+              SLICE_GROUP:uwkernels/coststore.py:16 MARCH_GROUP:uwkernels/stitch.py:2 MARCH_GROUP:uwkernels/stitch.py:8; do
     IFS=: read -r const file g <<< "$name"
     copy=/tmp/uw360-$const-$g
     rm -rf "$copy" && mkdir -p "$copy" && cp -r "$ROOT/uwkernels" "$ROOT/pipeline" "$ROOT/profiling" "$copy/"
@@ -107,10 +109,10 @@ part1() {
   stitch_bench published fixed16 90
   step "matching alone, by thread layout and sampler (graph replays)"
   limited 60 python -m profiling.bench_matching --device cuda:0 --json "$OUT_DIR/matching-cuda.json"
-  step "CUDA tests of the paths new since the last GPU run (slice groups, stacked references, grouped march, occupancy, sqrt8)"
+  step "CUDA tests of the paths new since the last GPU run (slice groups, stacked references, grouped march, occupancy, sqrt8, deferred quads)"
   limited 120 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/uwkernels/test_inpaint.py \
-    tests/uwkernels/test_coststore.py tests/pipeline/test_runtime.py \
-    -k "texture or known_shift or slice_parallel or downsample or upsample or parabola or stacked or refuses or planned or occupancy or stitch_stage or store_and_load"
+    tests/uwkernels/test_coststore.py tests/uwkernels/test_rasterise.py tests/pipeline/test_runtime.py \
+    -k "texture or known_shift or slice_parallel or downsample or upsample or parabola or stacked or refuses or planned or occupancy or stitch_stage or store_and_load or rasteris or deferred or nan_grids"
   stitch_bench published fixed16 60 kernel $KERNEL_SINGLE
   old_bench published
   stitch_bench published sqrt8 40

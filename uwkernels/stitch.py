@@ -72,30 +72,43 @@ def depth_min(depth_bits: wp.array2d(dtype=wp.int32), y: int, x: int, d: float):
 
 
 @wp.func
+def _triangle_box(a: wp.vec2, b: wp.vec2, c: wp.vec2, height: int):
+    """The pixel box (x0, x1, y0, y1) of the triangle abc, rows clamped to the panorama (columns wrap)."""
+    x0 = int(wp.ceil(wp.min(a[0], wp.min(b[0], c[0]))))
+    x1 = int(wp.floor(wp.max(a[0], wp.max(b[0], c[0]))))
+    y0 = wp.max(int(wp.ceil(wp.min(a[1], wp.min(b[1], c[1])))), 0)
+    y1 = wp.min(int(wp.floor(wp.max(a[1], wp.max(b[1], c[1])))), height - 1)
+    return x0, x1, y0, y1
+
+
+@wp.func
+def _raster_pixel(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2, da: float, db: float,
+                  dc: float, area: float, xx: int, yy: int, width: int):
+    """The depth test of the triangle abc (corner distances da, db, dc; signed area ``area``) at the
+    panorama pixel (xx, yy), xx not wrapped: written where the pixel is inside (or on an edge)."""
+    p = wp.vec2(float(xx), float(yy))
+    w0 = _edge(b, c, p) / area
+    w1 = _edge(c, a, p) / area
+    w2 = _edge(a, b, p) / area
+    if w0 >= -1.0e-6 and w1 >= -1.0e-6 and w2 >= -1.0e-6:
+        # Interpolate inverse distance (perspective-correct along the surface) and wrap longitude.
+        inv = w0 / da + w1 / db + w2 / dc
+        col = xx % width
+        if col < 0:
+            col = col + width
+        depth_min(depth, yy, col, 1.0 / inv)
+
+
+@wp.func
 def _raster_triangle(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2,
                      da: float, db: float, dc: float, width: int, height: int):
     area = _edge(a, b, c)
     if wp.abs(area) < 1.0e-12:
         return
-    x0 = int(wp.ceil(wp.min(a[0], wp.min(b[0], c[0]))))
-    x1 = int(wp.floor(wp.max(a[0], wp.max(b[0], c[0]))))
-    y0 = int(wp.ceil(wp.min(a[1], wp.min(b[1], c[1]))))
-    y1 = int(wp.floor(wp.max(a[1], wp.max(b[1], c[1]))))
-    y0 = wp.max(y0, 0)
-    y1 = wp.min(y1, height - 1)
+    x0, x1, y0, y1 = _triangle_box(a, b, c, height)
     for yy in range(y0, y1 + 1):
         for xx in range(x0, x1 + 1):
-            p = wp.vec2(float(xx), float(yy))
-            w0 = _edge(b, c, p) / area
-            w1 = _edge(c, a, p) / area
-            w2 = _edge(a, b, p) / area
-            if w0 >= -1.0e-6 and w1 >= -1.0e-6 and w2 >= -1.0e-6:
-                # Interpolate inverse distance (perspective-correct along the surface) and wrap longitude.
-                inv = w0 / da + w1 / db + w2 / dc
-                col = xx % width
-                if col < 0:
-                    col = col + width
-                depth_min(depth, yy, col, 1.0 / inv)
+            _raster_pixel(depth, a, b, c, da, db, dc, area, xx, yy, width)
 
 
 @wp.kernel(enable_backward=False)
@@ -115,15 +128,14 @@ def reference_vertices(distance: wp.array2d(dtype=wp.float32), origin: wp.array2
     vertex[y, x] = wp.vec3(uv[0], uv[1], wp.length(p))
 
 
-@wp.kernel(enable_backward=False)
-def rasterise_reference(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float,
-                        depth: wp.array2d(dtype=wp.int32)):
-    """Draw the reference's grid quads (corners from ``reference_vertices``) into the depth buffer (viewed
-    as int32, see ``depth_min``)."""
-    y, x = wp.tid()
-    m = vertex.shape[0]
-    if x + 1 >= vertex.shape[1] or y + 1 >= m:
-        return
+@wp.func
+def _quad_corners(vertex: wp.array2d(dtype=wp.vec3), y: int, x: int, max_ratio: float, max_span: float,
+                  width: int):
+    """The grid quad whose first corner is cell (y, x): (drawn, a, b, c, d, r00, r01, r10, r11), the corners
+    (col, row) with b, c, d moved to a's side of the longitude seam, and their distances. drawn is False for a
+    quad with a corner without distance, across a depth discontinuity (corner distances differing by more than
+    max_ratio: left as a hole for the parallax inpainting), or spanning more than max_span pixels (degenerate
+    near the poles, or stretched)."""
     v00 = vertex[y, x]
     v01 = vertex[y, x + 1]
     v10 = vertex[y + 1, x]
@@ -132,18 +144,19 @@ def rasterise_reference(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max
     r01 = v01[2]
     r10 = v10[2]
     r11 = v11[2]
-    if r00 <= 0.0 or r01 <= 0.0 or r10 <= 0.0 or r11 <= 0.0:
-        return
-    rmax = wp.max(wp.max(r00, r01), wp.max(r10, r11))
-    rmin = wp.min(wp.min(r00, r01), wp.min(r10, r11))
-    if rmax > max_ratio * rmin:
-        return  # a depth discontinuity: left as a hole for the parallax inpainting
-    width = depth.shape[1]
-    height = depth.shape[0]
     a = wp.vec2(v00[0], v00[1])
     b = wp.vec2(v01[0], v01[1])
     c = wp.vec2(v10[0], v10[1])
     d = wp.vec2(v11[0], v11[1])
+    drawn = True
+    if not (wp.isfinite(v00) and wp.isfinite(v01) and wp.isfinite(v10) and wp.isfinite(v11)):
+        drawn = False  # NaN corners (wp.min and wp.max below would drop a NaN)
+    if not (r00 > 0.0 and r01 > 0.0 and r10 > 0.0 and r11 > 0.0):
+        drawn = False
+    rmax = wp.max(wp.max(r00, r01), wp.max(r10, r11))
+    rmin = wp.min(wp.min(r00, r01), wp.min(r10, r11))
+    if not (rmax <= max_ratio * rmin):
+        drawn = False
     # Keep the quad on one side of the longitude seam.
     half = 0.5 * float(width)
     b = wp.vec2(b[0] + float(width) * wp.round((a[0] - b[0]) / float(width)), b[1])
@@ -151,10 +164,98 @@ def rasterise_reference(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max
     d = wp.vec2(d[0] + float(width) * wp.round((a[0] - d[0]) / float(width)), d[1])
     span = wp.max(wp.max(wp.abs(a[0] - b[0]), wp.abs(a[0] - c[0])), wp.abs(a[0] - d[0]))
     span = wp.max(span, wp.max(wp.max(wp.abs(a[1] - b[1]), wp.abs(a[1] - c[1])), wp.abs(a[1] - d[1])))
-    if span > max_span or span > half:
-        return  # degenerate near the poles or a stretched quad
+    if not (span <= max_span and span <= half):
+        drawn = False
+    return drawn, a, b, c, d, r00, r01, r10, r11
+
+
+@wp.kernel(enable_backward=False)
+def rasterise_reference(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float, large_px: int,
+                        depth: wp.array2d(dtype=wp.int32), deferred: wp.array(dtype=wp.int32),
+                        deferred_count: wp.array(dtype=wp.int32)):
+    """Draw the reference's grid quads (corners from ``reference_vertices``, see ``_quad_corners``) into the
+    depth buffer (viewed as int32, see ``depth_min``), one thread per quad, as two triangles (a, b, d) and
+    (a, d, c). A quad whose pixel box holds more than ``large_px`` pixels is not drawn here but appended to
+    ``deferred`` (its index y * columns + x; ``deferred_count[0]`` counts them, zero before the launch) for
+    ``rasterise_deferred``, which spreads its pixels over a group of threads: a warp of neighbouring quads
+    then waits for at most a box of ``large_px`` pixels, where a few large boxes set its time."""
+    y, x = wp.tid()
+    m = vertex.shape[0]
+    if x + 1 >= vertex.shape[1] or y + 1 >= m:
+        return
+    width = depth.shape[1]
+    height = depth.shape[0]
+    drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, x, max_ratio, max_span, width)
+    if not drawn:
+        return
+    x0, x1, y0, y1 = _triangle_box(a, b, d, height)
+    u0, u1, v0, v1 = _triangle_box(a, d, c, height)
+    box = (wp.max(x1, u1) - wp.min(x0, u0) + 1) * (wp.max(y1, v1) - wp.min(y0, v0) + 1)
+    if box > large_px:
+        slot = wp.atomic_add(deferred_count, 0, 1)
+        deferred[slot] = y * vertex.shape[1] + x
+        return
     _raster_triangle(depth, a, b, d, r00, r01, r11, width, height)
     _raster_triangle(depth, a, d, c, r00, r11, r10, width, height)
+
+
+RASTER_LANES = wp.constant(32)  # threads that share a deferred quad's pixels (one warp on CUDA)
+
+
+@wp.kernel(enable_backward=False)
+def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float,
+                       deferred: wp.array(dtype=wp.int32), deferred_count: wp.array(dtype=wp.int32), groups: int,
+                       depth: wp.array2d(dtype=wp.int32)):
+    """Draw the quads that ``rasterise_reference`` deferred: ``groups`` groups of RASTER_LANES threads (the
+    launch's size), group g taking deferred quads g, g + groups, ..., its lanes the box's pixels in turn.
+    Each pixel is tested and written exactly as ``_raster_triangle`` would, so the depth buffer is the
+    same as with every quad drawn by one thread."""
+    tid = wp.tid()
+    lane = tid % RASTER_LANES
+    width = depth.shape[1]
+    height = depth.shape[0]
+    columns = vertex.shape[1]
+    for i in range(tid / RASTER_LANES, deferred_count[0], groups):
+        q = deferred[i]
+        y = q / columns
+        x = q - y * columns
+        drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, x, max_ratio, max_span, width)
+        area1 = _edge(a, b, d)
+        area2 = _edge(a, d, c)
+        x0, x1, y0, y1 = _triangle_box(a, b, d, height)
+        u0, u1, v0, v1 = _triangle_box(a, d, c, height)
+        bx = wp.min(x0, u0)
+        by = wp.min(y0, v0)
+        bw = wp.max(x1, u1) - bx + 1
+        n = bw * (wp.max(y1, v1) - by + 1)
+        for p in range(lane, n, RASTER_LANES):
+            xx = bx + p % bw
+            yy = by + p / bw
+            if wp.abs(area1) >= 1.0e-12 and xx >= x0 and xx <= x1 and yy >= y0 and yy <= y1:
+                _raster_pixel(depth, a, b, d, r00, r01, r11, area1, xx, yy, width)
+            if wp.abs(area2) >= 1.0e-12 and xx >= u0 and xx <= u1 and yy >= v0 and yy <= v1:
+                _raster_pixel(depth, a, d, c, r00, r11, r10, area2, xx, yy, width)
+
+
+# Quads whose pixel box is larger than this are drawn by ``rasterise_deferred``, and the number of its groups of
+# RASTER_LANES threads by device kind (on the CPU the launch is one serial loop: a few groups suffice).
+LARGE_QUAD_PX = 32
+DEFERRED_GROUPS = {"cuda": 2048, "cpu": 4}
+
+
+def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_bits: wp.array,
+                     deferred: wp.array, deferred_count: wp.array, device, large_px: int = LARGE_QUAD_PX):
+    """Draw a reference's quads into the depth buffer's bits: small boxes one quad a thread
+    (``rasterise_reference``), boxes of more than ``large_px`` pixels afterwards with their pixels spread over
+    lanes (``rasterise_deferred``). ``deferred`` holds at least vertex.size int32, ``deferred_count`` one;
+    both are scratch. Only launches and a memset (capturable)."""
+    device = wp.get_device(device)
+    deferred_count.zero_()
+    wp.launch(rasterise_reference, dim=vertex.shape, device=device, inputs=[vertex, max_ratio, max_span, large_px],
+              outputs=[depth_bits, deferred, deferred_count])
+    groups = DEFERRED_GROUPS["cuda" if device.is_cuda else "cpu"]
+    wp.launch(rasterise_deferred, dim=groups * RASTER_LANES, device=device,
+              inputs=[vertex, max_ratio, max_span, deferred, deferred_count, groups], outputs=[depth_bits])
 
 
 @wp.func

@@ -167,3 +167,62 @@ def inpaint_parallax(depth, baselines, axes, max_steps, far=3.0e38, *, blend_rat
 def round_half_away(x):
     """Nearest integer, halves away from zero (C's round, as wp.round)."""
     return (np.sign(x) * np.floor(np.abs(x) + 0.5)).astype(int)
+
+
+def rasterise_quads(vertex, max_ratio, max_span, width, height, margin=1e-4):
+    """The reference grid's quads drawn into a (height, width) depth buffer, in float64: vertex (M, N, 3) of
+    (col, row, distance) per cell (distance <= 0 or NaN: none). A quad is drawn where all four corners have
+    a distance, the largest at most max_ratio times the smallest, and after moving its corners to the first's
+    side of the longitude seam it spans at most max_span pixels (and half the width); as the triangles
+    (00, 01, 11) and (00, 11, 10), each pixel centre inside one (barycentric weights >= -1e-6) taking the
+    inverse distance interpolated, the nearest where several cover it. Rows are clamped to the panorama,
+    columns wrap. Returns (depth with inf where none, ambiguous: pixels some triangle's smallest weight puts
+    within ``margin`` of the inside test, where float32 may decide either way, boxes: each drawn quad's
+    pixel box size by its first corner (0 where not drawn))."""
+    v = np.asarray(vertex, np.float64)
+    m, n = v.shape[:2]
+    depth = np.full((height, width), np.inf)
+    ambiguous = np.zeros((height, width), bool)
+    boxes = np.zeros((m - 1, n - 1), np.int64)
+    for y in range(m - 1):
+        for x in range(n - 1):
+            q = [v[y, x], v[y, x + 1], v[y + 1, x], v[y + 1, x + 1]]
+            r = np.array([c[2] for c in q])
+            if not (np.all(r > 0) and r.max() <= max_ratio * r.min()):
+                continue
+            a = q[0][:2].copy()
+            corners = [a] + [np.array([c[0] + width * np.round((a[0] - c[0]) / width), c[1]]) for c in q[1:]]
+            span = np.max(np.abs(np.array(corners[1:]) - a))  # NaN corners: NaN
+            if not (span <= max_span and span <= 0.5 * width):
+                continue
+            a, b, c, d = corners
+            tris = [((a, b, d), (r[0], r[1], r[3])), ((a, d, c), (r[0], r[3], r[2]))]
+            box = [np.inf, -np.inf, np.inf, -np.inf]
+            for (p0, p1, p2), dist in tris:
+                pts = np.array([p0, p1, p2])
+                x0, x1 = int(np.ceil(pts[:, 0].min())), int(np.floor(pts[:, 0].max()))
+                y0 = max(int(np.ceil(pts[:, 1].min())), 0)
+                y1 = min(int(np.floor(pts[:, 1].max())), height - 1)
+                box = [min(box[0], x0), max(box[1], x1), min(box[2], y0), max(box[3], y1)]
+                area = _edge(p0, p1, p2)
+                if abs(area) < 1e-12 or x1 < x0 or y1 < y0:
+                    continue
+                px, py = np.meshgrid(np.arange(x0, x1 + 1, dtype=float), np.arange(y0, y1 + 1, dtype=float))
+                p = np.stack([px, py], -1)
+                w = np.stack([_edge(p1, p2, p), _edge(p2, p0, p), _edge(p0, p1, p)], -1) / area
+                low = w.min(-1)
+                inside = low >= -1e-6
+                inv = (w / np.asarray(dist)).sum(-1)
+                cols = px.astype(int) % width
+                rows = py.astype(int)
+                np.minimum.at(depth, (rows[inside], cols[inside]), 1.0 / inv[inside])
+                near = np.abs(low + 1e-6) < margin
+                ambiguous[rows[near], cols[near]] = True
+            boxes[y, x] = max(box[1] - box[0] + 1, 0) * max(box[3] - box[2] + 1, 0)
+    return depth, ambiguous, boxes
+
+
+def _edge(a, b, p):
+    """(b - a) x (p - a), p (..., 2)."""
+    p = np.asarray(p, np.float64)
+    return (b[0] - a[0]) * (p[..., 1] - a[1]) - (b[1] - a[1]) * (p[..., 0] - a[0])

@@ -1,0 +1,83 @@
+"""The stitcher's rasteriser (a reference's grid quads into the panorama's depth buffer) against a float64
+NumPy reference: every quad drawn by one thread, every quad deferred to the lanes of ``rasterise_deferred``,
+and the two mixed, over the longitude seam and the poles, with corners without distance, NaN corners,
+depth discontinuities and stretched quads."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from tests.reference import stitch_ref
+from uwkernels import stitch
+
+H, W, M = 48, 96, 20
+MAX_RATIO, MAX_SPAN = 1.25, 12.0
+
+
+def _vertices(rng):
+    """(M, M, 3) cells (col, row, distance): a jittered grid whose spacing changes across it (boxes from under
+    one pixel to the span limit), started near the seam so that quads cross it, rows running past both poles;
+    some cells without distance (0 and NaN), some distance jumps, a few NaN columns."""
+    step = rng.uniform(0.3, 7.0, size=(1, M)) * rng.uniform(0.9, 1.1, size=(M, 1))
+    cols = np.cumsum(step, axis=1) + rng.uniform(W - 30, W - 10) + rng.normal(0, 0.4, (M, M))
+    rows = np.linspace(-4.0, H + 3.0, M)[:, None] + rng.normal(0, 0.6, (M, M))
+    dist = rng.uniform(1.0, 1.15, (M, M)) * np.exp(np.linspace(0.0, 1.0, M))[None, :]
+    jump = rng.random((M, M)) < 0.03
+    dist[jump] *= 1.6  # discontinuities: these cells' quads are holes
+    dist[rng.random((M, M)) < 0.02] = 0.0
+    dist[rng.random((M, M)) < 0.01] = np.nan
+    cols = np.mod(cols, W)  # the vertices' longitude is wrapped, as reference_vertices gives it
+    cols[rng.random((M, M)) < 0.005] = np.nan
+    return np.stack([cols, rows, dist], -1).astype(np.float32)
+
+
+def _rasterise(vertex_np, device, large_px):
+    """The depth buffer (float32, FAR_SENTINEL where none) and the number of deferred quads."""
+    vertex = wp.array(vertex_np, dtype=wp.vec3, device=device)
+    depth = wp.full((H, W), float(stitch.FAR_SENTINEL), dtype=wp.float32, device=device)
+    deferred = wp.full(M * M, -1, dtype=wp.int32, device=device)
+    count = wp.full(1, 12345, dtype=wp.int32, device=device)  # stale: the launch clears it
+    stitch.launch_rasterise(vertex, MAX_RATIO, MAX_SPAN, depth.view(wp.int32), deferred, count, device, large_px)
+    return depth.numpy(), int(count.numpy()[0]), deferred.numpy()
+
+
+@pytest.mark.parametrize("large_px", [1 << 30, 0, 6])
+def test_rasteriser_against_reference(device, rng, large_px):
+    """Every pixel away from a triangle's edge (where float32 may decide either way) holds the nearest
+    interpolated distance of the triangles covering it, or none; the deferred quads are exactly the drawn
+    quads whose box exceeds ``large_px`` pixels."""
+    v = _vertices(rng)
+    got, count, deferred = _rasterise(v, device, large_px)
+    ref, ambiguous, boxes = stitch_ref.rasterise_quads(v, MAX_RATIO, MAX_SPAN, W, H)
+    clear = ~ambiguous
+    none = ~np.isfinite(ref)
+    assert none[clear].sum() > 50 and (~none[clear]).sum() > 500  # holes and drawn pixels both tested
+    assert (got[clear & none] == np.float32(stitch.FAR_SENTINEL)).all()
+    np.testing.assert_allclose(got[clear & ~none], ref[clear & ~none], rtol=2e-5)
+    assert (got[ambiguous] > 0).all()  # drawn or not, never a wrong sign or NaN
+    expect = np.flatnonzero(np.pad(boxes, ((0, 1), (0, 1))).reshape(-1) > large_px)
+    assert sorted(deferred[:count]) == list(expect)
+    if large_px == 6:
+        assert 0 < count < (boxes > 0).sum()
+    # quads across the seam and at the poles were drawn
+    assert np.isfinite(ref[:, :3]).any() and np.isfinite(ref[:, -3:]).any()
+    assert np.isfinite(ref[0]).any() and np.isfinite(ref[-1]).any()
+
+
+def test_deferred_quads_leave_the_same_buffer(device, rng):
+    """Whatever the threshold, the depth buffer is the same to the bit: a deferred quad's pixels are tested
+    and written as the one-thread path does."""
+    v = _vertices(rng)
+    one_thread, _, _ = _rasterise(v, device, 1 << 30)
+    for large_px in (0, 3, 20):
+        got, count, _ = _rasterise(v, device, large_px)
+        assert count > 0
+        np.testing.assert_array_equal(got.view(np.int32), one_thread.view(np.int32))
+
+
+def test_empty_and_nan_grids_draw_nothing(device):
+    """No distance anywhere, or NaN everywhere: nothing drawn, nothing deferred."""
+    for fill in (0.0, np.nan):
+        v = np.full((M, M, 3), fill, np.float32)
+        got, count, _ = _rasterise(v, device, 0)
+        assert count == 0 and (got == np.float32(stitch.FAR_SENTINEL)).all()

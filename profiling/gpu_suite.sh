@@ -8,13 +8,14 @@
 # profiling | tar -x -C OLD_TREE`) timed on the same card as the baseline; its uwa360 preset must build the
 # same rig as this tree's (trees before the end caps moved to 65 mm: set UWA360_TUBE_HALF_LENGTH_M = 0.065
 # in OLD_TREE/pipeline/presets.py), or the log says that the two stitch different rigs. PART=1, 2 or 3 runs one part
-# (see part1 to part3 below) for a call of a few minutes; without it all three run in turn. A part writes
+# (see part1 to part3 below) for a call of a few minutes, PART=quick the figures that decide the newest changes
+# (about five minutes); without it parts 1 to 3 run in turn. A part writes
 # up to ten files: where a device call brings back only a few, write DIR outside its output folder and
 # bring back one archive (e.g. `... gpu_suite.sh /tmp/r ...; tar -czf $OUT/r.tgz -C /tmp r`).
 set -u
 case "${PART:-}" in
-  ""|1|2|3) ;;
-  *) echo "PART must be 1, 2 or 3, not ${PART}" >&2; exit 2 ;;
+  ""|1|2|3|quick) ;;
+  *) echo "PART must be 1, 2, 3 or quick, not ${PART}" >&2; exit 2 ;;
 esac
 OUT_DIR="${1:-profiling/results}"
 DEADLINE="${2:-3600}"
@@ -73,12 +74,14 @@ accuracy() {
 # group_variants: the published frame and the pyramid with each compile-time group size in turn (stitch.LARGE_QUAD_PX
 # for the rasteriser's deferred quads, 10^9: none deferred; coststore.SLICE_GROUP for the per-cell slice loops,
 # stitch.MARCH_GROUP for the inpainting's march), from copies of this tree with
-# the constant replaced (files *-SLICE_GROUP-G-*, *-MARCH_GROUP-G-*).
+# the constant replaced (files *-SLICE_GROUP-G-*, *-MARCH_GROUP-G-*). Arguments CONST:FILE:G name the variants
+# (default: all of them).
 group_variants() {
   local name file g copy
-  for name in LARGE_QUAD_PX:uwkernels/stitch.py:1000000000 LARGE_QUAD_PX:uwkernels/stitch.py:16 \
-              LARGE_QUAD_PX:uwkernels/stitch.py:64 SLICE_GROUP:uwkernels/coststore.py:4 \
-              SLICE_GROUP:uwkernels/coststore.py:16 MARCH_GROUP:uwkernels/stitch.py:2 MARCH_GROUP:uwkernels/stitch.py:8; do
+  [ $# -eq 0 ] && set -- LARGE_QUAD_PX:uwkernels/stitch.py:1000000000 LARGE_QUAD_PX:uwkernels/stitch.py:16 \
+    LARGE_QUAD_PX:uwkernels/stitch.py:64 SLICE_GROUP:uwkernels/coststore.py:4 SLICE_GROUP:uwkernels/coststore.py:16 \
+    MARCH_GROUP:uwkernels/stitch.py:2 MARCH_GROUP:uwkernels/stitch.py:8
+  for name in "$@"; do
     IFS=: read -r const file g <<< "$name"
     copy=/tmp/uw360-$const-$g
     rm -rf "$copy" && mkdir -p "$copy" && cp -r "$ROOT/uwkernels" "$ROOT/pipeline" "$ROOT/profiling" "$copy/"
@@ -154,6 +157,31 @@ part3() {
   step "ray tables, renderer"
   limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
+}
+# quick: the headline frames against the same-card baseline, the newest paths' CUDA tests, the frame without
+# the rasteriser's deferred quads, the pyramid per launch, the accuracy that decides sqrt8, the per-kernel
+# profile, the live pipeline; then the remaining CUDA tests.
+partquick() {
+  stitch_bench published fixed16 60
+  old_bench published
+  stitch_bench published sqrt8 40
+  step "CUDA tests of the paths new since the last GPU run"
+  limited 90 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/uwkernels/test_inpaint.py \
+    tests/uwkernels/test_coststore.py tests/uwkernels/test_rasterise.py tests/pipeline/test_runtime.py \
+    -k "slice_parallel or downsample or upsample or parabola or stacked or planned or occupancy or stitch_stage or store_and_load or rasteris or deferred or nan_grids"
+  stitch_bench full fixed16 40
+  stitch_bench full sqrt8 40
+  step "per-kernel profile, published"
+  limited 45 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
+  accuracy fixed16
+  accuracy sqrt8
+  accuracy single
+  group_variants LARGE_QUAD_PX:uwkernels/stitch.py:1000000000 SLICE_GROUP:uwkernels/coststore.py:4
+  step "cost pyramid and selection, per launch"
+  limited 40 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
+  limited 40 python -m profiling.bench_pyramid --device cuda:0 --precision sqrt8 --json "$OUT_DIR/pyramid-sqrt8-cuda.json"
+  pipeline_bench 100 90
+  cuda_tests 240
 }
 if [ -n "${PART:-}" ]; then "part$PART"; else part1; part2; part3; fi
 step done

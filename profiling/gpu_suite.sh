@@ -78,8 +78,8 @@ accuracy() {
 # (default: all of them).
 group_variants() {
   local name file g copy
-  [ $# -eq 0 ] && set -- LARGE_QUAD_PX:uwkernels/stitch.py:1000000000 LARGE_QUAD_PX:uwkernels/stitch.py:16 \
-    LARGE_QUAD_PX:uwkernels/stitch.py:64 SLICE_GROUP:uwkernels/coststore.py:4 SLICE_GROUP:uwkernels/coststore.py:16 \
+  [ $# -eq 0 ] && set -- LARGE_QUAD_PX:uwkernels/stitch.py:1000000000 LARGE_QUAD_PX:uwkernels/stitch.py:8 \
+    LARGE_QUAD_PX:uwkernels/stitch.py:32 SLICE_GROUP:uwkernels/coststore.py:4 SLICE_GROUP:uwkernels/coststore.py:16 \
     MARCH_GROUP:uwkernels/stitch.py:2 MARCH_GROUP:uwkernels/stitch.py:8
   for name in "$@"; do
     IFS=: read -r const file g <<< "$name"

@@ -169,93 +169,126 @@ def _quad_corners(vertex: wp.array2d(dtype=wp.vec3), y: int, x: int, max_ratio: 
     return drawn, a, b, c, d, r00, r01, r10, r11
 
 
+@wp.func
+def _quad_boxes(a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2, height: int):
+    """The pixel boxes of the quad's triangles (a, b, d) and (a, d, c) (``_triangle_box``), each a vec4i
+    (x0, x1, y0, y1), and the number of pixels of their union's box (0 where it is empty)."""
+    x0, x1, y0, y1 = _triangle_box(a, b, d, height)
+    u0, u1, v0, v1 = _triangle_box(a, d, c, height)
+    w = wp.max(x1, u1) - wp.min(x0, u0) + 1
+    h = wp.max(y1, v1) - wp.min(y0, v0) + 1
+    return wp.vec4i(x0, x1, y0, y1), wp.vec4i(u0, u1, v0, v1), wp.max(w, 0) * wp.max(h, 0)
+
+
 @wp.kernel(enable_backward=False)
-def rasterise_reference(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float, large_px: int,
-                        depth: wp.array2d(dtype=wp.int32), deferred: wp.array(dtype=wp.int32),
-                        deferred_count: wp.array(dtype=wp.int32)):
-    """Draw the reference's grid quads (corners from ``reference_vertices``, see ``_quad_corners``) into the
-    depth buffer (viewed as int32, see ``depth_min``), one thread per quad, as two triangles (a, b, d) and
-    (a, d, c). A quad whose pixel box holds more than ``large_px`` pixels is not drawn here but appended to
-    ``deferred`` (its index y * columns + x; ``deferred_count[0]`` counts them, zero before the launch) for
-    ``rasterise_deferred``, which spreads its pixels over a group of threads: a warp of neighbouring quads
-    then waits for at most a box of ``large_px`` pixels, where a few large boxes set its time."""
+def rasterise_classify(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float, large_px: int,
+                       width: int, height: int, listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
+    """The first pass of the rasteriser (``launch_rasterise``), one thread per quad of the reference grid
+    (corners from ``reference_vertices``, see ``_quad_corners``): each quad that is drawn is appended (its
+    index y * columns + x) to list 0 if its pixel box holds at most ``large_px`` pixels, else to list 1,
+    not at all if the box is empty; ``counts`` (zero before the launch) counts them. Most quads of a frame
+    are not drawn (no distance, a discontinuity) and box sizes vary: one thread per grid quad drawing its
+    box would leave most lanes of a warp idle while one draws."""
     y, x = wp.tid()
-    m = vertex.shape[0]
-    if x + 1 >= vertex.shape[1] or y + 1 >= m:
+    if x + 1 >= vertex.shape[1] or y + 1 >= vertex.shape[0]:
         return
-    width = depth.shape[1]
-    height = depth.shape[0]
     drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, x, max_ratio, max_span, width)
     if not drawn:
         return
-    x0, x1, y0, y1 = _triangle_box(a, b, d, height)
-    u0, u1, v0, v1 = _triangle_box(a, d, c, height)
-    box = (wp.max(x1, u1) - wp.min(x0, u0) + 1) * (wp.max(y1, v1) - wp.min(y0, v0) + 1)
-    if box > large_px:
-        slot = wp.atomic_add(deferred_count, 0, 1)
-        deferred[slot] = y * vertex.shape[1] + x
+    which = int(0)
+    box1, box2, n = _quad_boxes(a, b, c, d, height)
+    if n == 0:
+        return  # beyond a pole, or between pixel centres
+    if n > large_px:
+        which = 1
+    slot = wp.atomic_add(counts, which, 1)
+    listed[which, slot] = y * vertex.shape[1] + x
+
+
+@wp.func
+def _raster_quad_pixel(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2,
+                       r00: float, r01: float, r10: float, r11: float, box1: wp.vec4i, box2: wp.vec4i, xx: int,
+                       yy: int, width: int):
+    """The depth tests of a quad's two triangles at pixel (xx, yy), each where the pixel is in the
+    triangle's box: the same writes as ``_raster_triangle`` of each triangle over its box."""
+    area1 = _edge(a, b, d)
+    if wp.abs(area1) >= 1.0e-12 and xx >= box1[0] and xx <= box1[1] and yy >= box1[2] and yy <= box1[3]:
+        _raster_pixel(depth, a, b, d, r00, r01, r11, area1, xx, yy, width)
+    area2 = _edge(a, d, c)
+    if wp.abs(area2) >= 1.0e-12 and xx >= box2[0] and xx <= box2[1] and yy >= box2[2] and yy <= box2[3]:
+        _raster_pixel(depth, a, d, c, r00, r11, r10, area2, xx, yy, width)
+
+
+@wp.kernel(enable_backward=False)
+def rasterise_listed(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float,
+                     listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
+                     depth: wp.array2d(dtype=wp.int32)):
+    """Draw the quads of list 0 of ``rasterise_classify``, one thread each (launched over the list's
+    capacity; threads past ``counts[0]`` return), as two triangles (a, b, d) and (a, d, c) into the depth
+    buffer (viewed as int32, see ``depth_min``)."""
+    i = wp.tid()
+    if i >= counts[0]:
         return
-    _raster_triangle(depth, a, b, d, r00, r01, r11, width, height)
-    _raster_triangle(depth, a, d, c, r00, r11, r10, width, height)
+    q = listed[0, i]
+    columns = vertex.shape[1]
+    y = q / columns
+    width = depth.shape[1]
+    drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, q - y * columns, max_ratio, max_span, width)
+    _raster_triangle(depth, a, b, d, r00, r01, r11, width, depth.shape[0])
+    _raster_triangle(depth, a, d, c, r00, r11, r10, width, depth.shape[0])
 
 
-RASTER_LANES = wp.constant(32)  # threads that share a deferred quad's pixels (one warp on CUDA)
+RASTER_LANES = wp.constant(32)  # threads that share a large quad's pixels (one warp on CUDA)
 
 
 @wp.kernel(enable_backward=False)
 def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float,
-                       deferred: wp.array(dtype=wp.int32), deferred_count: wp.array(dtype=wp.int32), groups: int,
+                       listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32), groups: int,
                        depth: wp.array2d(dtype=wp.int32)):
-    """Draw the quads that ``rasterise_reference`` deferred: ``groups`` groups of RASTER_LANES threads (the
-    launch's size), group g taking deferred quads g, g + groups, ..., its lanes the box's pixels in turn.
-    Each pixel is tested and written exactly as ``_raster_triangle`` would, so the depth buffer is the
-    same as with every quad drawn by one thread."""
+    """Draw the quads of list 1 of ``rasterise_classify`` (the large boxes): ``groups`` groups of
+    RASTER_LANES threads (the launch's size), group g taking listed quads g, g + groups, ..., its lanes the
+    box's pixels in turn. Each pixel is tested and written as ``_raster_triangle`` would."""
     tid = wp.tid()
     lane = tid % RASTER_LANES
     width = depth.shape[1]
     height = depth.shape[0]
     columns = vertex.shape[1]
-    for i in range(tid / RASTER_LANES, deferred_count[0], groups):
-        q = deferred[i]
+    for i in range(tid / RASTER_LANES, counts[1], groups):
+        q = listed[1, i]
         y = q / columns
-        x = q - y * columns
-        drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, x, max_ratio, max_span, width)
-        area1 = _edge(a, b, d)
-        area2 = _edge(a, d, c)
-        x0, x1, y0, y1 = _triangle_box(a, b, d, height)
-        u0, u1, v0, v1 = _triangle_box(a, d, c, height)
-        bx = wp.min(x0, u0)
-        by = wp.min(y0, v0)
-        bw = wp.max(x1, u1) - bx + 1
-        n = bw * (wp.max(y1, v1) - by + 1)
+        drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, q - y * columns, max_ratio, max_span,
+                                                              width)
+        box1, box2, n = _quad_boxes(a, b, c, d, height)
+        bx = wp.min(box1[0], box2[0])
+        by = wp.min(box1[2], box2[2])
+        bw = wp.max(box1[1], box2[1]) - bx + 1
         for p in range(lane, n, RASTER_LANES):
-            xx = bx + p % bw
-            yy = by + p / bw
-            if wp.abs(area1) >= 1.0e-12 and xx >= x0 and xx <= x1 and yy >= y0 and yy <= y1:
-                _raster_pixel(depth, a, b, d, r00, r01, r11, area1, xx, yy, width)
-            if wp.abs(area2) >= 1.0e-12 and xx >= u0 and xx <= u1 and yy >= v0 and yy <= v1:
-                _raster_pixel(depth, a, d, c, r00, r11, r10, area2, xx, yy, width)
+            _raster_quad_pixel(depth, a, b, c, d, r00, r01, r10, r11, box1, box2, bx + p % bw, by + p / bw, width)
 
 
-# Quads whose pixel box is larger than this are drawn by ``rasterise_deferred``, and the number of its groups of
-# RASTER_LANES threads by device kind (on the CPU the launch is one serial loop: a few groups suffice).
-LARGE_QUAD_PX = 32
+# Quads whose pixel box holds more than this many pixels are drawn by ``rasterise_deferred``; the number of its
+# groups of RASTER_LANES threads by device kind (on the CPU the launch is one serial loop: a few suffice).
+LARGE_QUAD_PX = 16
 DEFERRED_GROUPS = {"cuda": 2048, "cpu": 4}
 
 
 def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_bits: wp.array,
-                     deferred: wp.array, deferred_count: wp.array, device, large_px: int = LARGE_QUAD_PX):
-    """Draw a reference's quads into the depth buffer's bits: small boxes one quad a thread
-    (``rasterise_reference``), boxes of more than ``large_px`` pixels afterwards with their pixels spread over
-    lanes (``rasterise_deferred``). ``deferred`` holds at least vertex.size int32, ``deferred_count`` one;
-    both are scratch. Only launches and a memset (capturable)."""
+                     listed: wp.array, counts: wp.array, device, large_px: int = LARGE_QUAD_PX):
+    """Draw a reference's grid quads into the depth buffer's bits in three launches: ``rasterise_classify``
+    lists the quads that are drawn, ``rasterise_listed`` draws those of at most ``large_px`` pixels one a
+    thread, ``rasterise_deferred`` the larger ones with their pixels spread over lanes. The buffer is the
+    same whatever ``large_px``. ``listed`` (2, >= vertex.size) and ``counts`` (2,) int32 are scratch. Only
+    launches and a memset (capturable)."""
     device = wp.get_device(device)
-    deferred_count.zero_()
-    wp.launch(rasterise_reference, dim=vertex.shape, device=device, inputs=[vertex, max_ratio, max_span, large_px],
-              outputs=[depth_bits, deferred, deferred_count])
+    counts.zero_()
+    height, width = depth_bits.shape
+    wp.launch(rasterise_classify, dim=vertex.shape, device=device,
+              inputs=[vertex, max_ratio, max_span, large_px, width, height], outputs=[listed, counts])
+    wp.launch(rasterise_listed, dim=vertex.size, device=device, inputs=[vertex, max_ratio, max_span, listed, counts],
+              outputs=[depth_bits])
     groups = DEFERRED_GROUPS["cuda" if device.is_cuda else "cpu"]
     wp.launch(rasterise_deferred, dim=groups * RASTER_LANES, device=device,
-              inputs=[vertex, max_ratio, max_span, deferred, deferred_count, groups], outputs=[depth_bits])
+              inputs=[vertex, max_ratio, max_span, listed, counts, groups], outputs=[depth_bits])
 
 
 @wp.func

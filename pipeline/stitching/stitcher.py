@@ -251,8 +251,8 @@ class Stitcher:
         self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.vertices = wp.empty((M, M), dtype=wp.vec3, device=dev)  # a reference's cells in the panorama
         self.depth_bits = self.depth_buffer.view(wp.int32)  # the rasteriser's depth test (stitch.depth_min)
-        self.deferred = wp.empty(M * M, dtype=wp.int32, device=dev)  # the rasteriser's large quads
-        self.deferred_count = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.quad_lists = wp.empty((2, M * M), dtype=wp.int32, device=dev)  # the rasteriser's drawn quads
+        self.quad_counts = wp.zeros(2, dtype=wp.int32, device=dev)
         self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)
         self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
@@ -446,7 +446,7 @@ class Stitcher:
                           inputs=[ref["distance"], ref["origin"], ref["direction"], _mat33(T[:3, :3]), _vec3(T[:3, 3]),
                                   centre, W, H], outputs=[self.vertices])
                 stitch.launch_rasterise(self.vertices, cfg.max_depth_ratio, cfg.max_quad_span_px, self.depth_bits,
-                                        self.deferred, self.deferred_count, dev)
+                                        self.quad_lists, self.quad_counts, dev)
             wp.launch(stitch.mark_occupancy, dim=(H, W), device=dev, inputs=[self.depth_buffer, self.tile],
                       outputs=[self.occupied])
             bands.launch_rows(stitch.inpaint_parallax_planned, (H, W),

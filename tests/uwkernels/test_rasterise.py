@@ -1,6 +1,6 @@
 """The stitcher's rasteriser (a reference's grid quads into the panorama's depth buffer) against a float64
-NumPy reference: every quad drawn by one thread, every quad deferred to the lanes of ``rasterise_deferred``,
-and the two mixed, over the longitude seam and the poles, with corners without distance, NaN corners,
+NumPy reference: every drawn quad by one thread (``rasterise_listed``), every one spread over the lanes of
+``rasterise_deferred``, and the two mixed, over the longitude seam and the poles, with corners without distance, NaN corners,
 depth discontinuities and stretched quads."""
 
 import numpy as np
@@ -32,22 +32,24 @@ def _vertices(rng):
 
 
 def _rasterise(vertex_np, device, large_px):
-    """The depth buffer (float32, FAR_SENTINEL where none) and the number of deferred quads."""
+    """The depth buffer (float32, FAR_SENTINEL where none) and the two lists of drawn quads (small, large),
+    sorted."""
     vertex = wp.array(vertex_np, dtype=wp.vec3, device=device)
     depth = wp.full((H, W), float(stitch.FAR_SENTINEL), dtype=wp.float32, device=device)
-    deferred = wp.full(M * M, -1, dtype=wp.int32, device=device)
-    count = wp.full(1, 12345, dtype=wp.int32, device=device)  # stale: the launch clears it
-    stitch.launch_rasterise(vertex, MAX_RATIO, MAX_SPAN, depth.view(wp.int32), deferred, count, device, large_px)
-    return depth.numpy(), int(count.numpy()[0]), deferred.numpy()
+    listed = wp.full((2, M * M), -1, dtype=wp.int32, device=device)
+    counts = wp.full(2, 12345, dtype=wp.int32, device=device)  # stale: the launch clears them
+    stitch.launch_rasterise(vertex, MAX_RATIO, MAX_SPAN, depth.view(wp.int32), listed, counts, device, large_px)
+    n = counts.numpy()
+    return depth.numpy(), [sorted(listed.numpy()[i, :n[i]]) for i in range(2)]
 
 
 @pytest.mark.parametrize("large_px", [1 << 30, 0, 6])
 def test_rasteriser_against_reference(device, rng, large_px):
     """Every pixel away from a triangle's edge (where float32 may decide either way) holds the nearest
-    interpolated distance of the triangles covering it, or none; the deferred quads are exactly the drawn
-    quads whose box exceeds ``large_px`` pixels."""
+    interpolated distance of the triangles covering it, or none; the lists hold exactly the drawn quads,
+    those whose box exceeds ``large_px`` pixels in the second."""
     v = _vertices(rng)
-    got, count, deferred = _rasterise(v, device, large_px)
+    got, (small, large) = _rasterise(v, device, large_px)
     ref, ambiguous, boxes = stitch_ref.rasterise_quads(v, MAX_RATIO, MAX_SPAN, W, H)
     clear = ~ambiguous
     none = ~np.isfinite(ref)
@@ -55,23 +57,24 @@ def test_rasteriser_against_reference(device, rng, large_px):
     assert (got[clear & none] == np.float32(stitch.FAR_SENTINEL)).all()
     np.testing.assert_allclose(got[clear & ~none], ref[clear & ~none], rtol=2e-5)
     assert (got[ambiguous] > 0).all()  # drawn or not, never a wrong sign or NaN
-    expect = np.flatnonzero(np.pad(boxes, ((0, 1), (0, 1))).reshape(-1) > large_px)
-    assert sorted(deferred[:count]) == list(expect)
+    index = np.pad(boxes, ((0, 1), (0, 1))).reshape(-1)  # a quad's index: y * M + x
+    assert large == list(np.flatnonzero(index > large_px))
+    assert small == list(np.flatnonzero((index > 0) & (index <= large_px)))
     if large_px == 6:
-        assert 0 < count < (boxes > 0).sum()
+        assert len(small) > 0 and len(large) > 0
     # quads across the seam and at the poles were drawn
     assert np.isfinite(ref[:, :3]).any() and np.isfinite(ref[:, -3:]).any()
     assert np.isfinite(ref[0]).any() and np.isfinite(ref[-1]).any()
 
 
 def test_deferred_quads_leave_the_same_buffer(device, rng):
-    """Whatever the threshold, the depth buffer is the same to the bit: a deferred quad's pixels are tested
-    and written as the one-thread path does."""
+    """Whatever the threshold, the depth buffer is the same to the bit: a large quad's pixels are tested and
+    written as the one-thread path does."""
     v = _vertices(rng)
-    one_thread, _, _ = _rasterise(v, device, 1 << 30)
+    one_thread, _ = _rasterise(v, device, 1 << 30)
     for large_px in (0, 3, 20):
-        got, count, _ = _rasterise(v, device, large_px)
-        assert count > 0
+        got, (_, large) = _rasterise(v, device, large_px)
+        assert len(large) > 0
         np.testing.assert_array_equal(got.view(np.int32), one_thread.view(np.int32))
 
 
@@ -79,5 +82,5 @@ def test_empty_and_nan_grids_draw_nothing(device):
     """No distance anywhere, or NaN everywhere: nothing drawn, nothing deferred."""
     for fill in (0.0, np.nan):
         v = np.full((M, M, 3), fill, np.float32)
-        got, count, _ = _rasterise(v, device, 0)
-        assert count == 0 and (got == np.float32(stitch.FAR_SENTINEL)).all()
+        got, lists = _rasterise(v, device, 0)
+        assert lists == [[], []] and (got == np.float32(stitch.FAR_SENTINEL)).all()

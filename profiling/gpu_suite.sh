@@ -72,13 +72,13 @@ accuracy() {
     --out "$OUT_DIR/stitch-accuracy-$precision${label:+-$label}-cuda.json"
 }
 # group_variants: the published frame and the pyramid with each compile-time group size in turn (stitch.LARGE_QUAD_PX
-# for the rasteriser's deferred quads, 10^9: none deferred; coststore.SLICE_GROUP for the per-cell slice loops,
+# for the rasteriser in three passes (0: one); coststore.SLICE_GROUP for the per-cell slice loops,
 # stitch.MARCH_GROUP for the inpainting's march), from copies of this tree with
 # the constant replaced (files *-SLICE_GROUP-G-*, *-MARCH_GROUP-G-*). Arguments CONST:FILE:G name the variants
 # (default: all of them).
 group_variants() {
   local name file g copy
-  [ $# -eq 0 ] && set -- LARGE_QUAD_PX:uwkernels/stitch.py:1000000000 LARGE_QUAD_PX:uwkernels/stitch.py:8 \
+  [ $# -eq 0 ] && set -- LARGE_QUAD_PX:uwkernels/stitch.py:16 LARGE_QUAD_PX:uwkernels/stitch.py:8 \
     LARGE_QUAD_PX:uwkernels/stitch.py:32 SLICE_GROUP:uwkernels/coststore.py:4 SLICE_GROUP:uwkernels/coststore.py:16 \
     MARCH_GROUP:uwkernels/stitch.py:2 MARCH_GROUP:uwkernels/stitch.py:8
   for name in "$@"; do
@@ -176,7 +176,7 @@ partquick() {
   accuracy fixed16
   accuracy sqrt8
   accuracy single
-  group_variants LARGE_QUAD_PX:uwkernels/stitch.py:1000000000 SLICE_GROUP:uwkernels/coststore.py:4
+  group_variants LARGE_QUAD_PX:uwkernels/stitch.py:16 SLICE_GROUP:uwkernels/coststore.py:4
   step "cost pyramid and selection, per launch"
   limited 40 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
   limited 40 python -m profiling.bench_pyramid --device cuda:0 --precision sqrt8 --json "$OUT_DIR/pyramid-sqrt8-cuda.json"

@@ -148,15 +148,15 @@ def _quad_corners(vertex: wp.array2d(dtype=wp.vec3), y: int, x: int, max_ratio: 
     b = wp.vec2(v01[0], v01[1])
     c = wp.vec2(v10[0], v10[1])
     d = wp.vec2(v11[0], v11[1])
-    drawn = True
-    if not (wp.isfinite(v00) and wp.isfinite(v01) and wp.isfinite(v10) and wp.isfinite(v11)):
-        drawn = False  # NaN corners (wp.min and wp.max below would drop a NaN)
+    # NaN or infinite corners (wp.min and wp.max below would drop a NaN): one test of their sum
+    if not wp.isfinite(a[0] + a[1] + b[0] + b[1] + c[0] + c[1] + d[0] + d[1]):
+        return False, a, b, c, d, r00, r01, r10, r11
     if not (r00 > 0.0 and r01 > 0.0 and r10 > 0.0 and r11 > 0.0):
-        drawn = False
+        return False, a, b, c, d, r00, r01, r10, r11
     rmax = wp.max(wp.max(r00, r01), wp.max(r10, r11))
     rmin = wp.min(wp.min(r00, r01), wp.min(r10, r11))
     if not (rmax <= max_ratio * rmin):
-        drawn = False
+        return False, a, b, c, d, r00, r01, r10, r11
     # Keep the quad on one side of the longitude seam.
     half = 0.5 * float(width)
     b = wp.vec2(b[0] + float(width) * wp.round((a[0] - b[0]) / float(width)), b[1])
@@ -164,9 +164,23 @@ def _quad_corners(vertex: wp.array2d(dtype=wp.vec3), y: int, x: int, max_ratio: 
     d = wp.vec2(d[0] + float(width) * wp.round((a[0] - d[0]) / float(width)), d[1])
     span = wp.max(wp.max(wp.abs(a[0] - b[0]), wp.abs(a[0] - c[0])), wp.abs(a[0] - d[0]))
     span = wp.max(span, wp.max(wp.max(wp.abs(a[1] - b[1]), wp.abs(a[1] - c[1])), wp.abs(a[1] - d[1])))
-    if not (span <= max_span and span <= half):
-        drawn = False
-    return drawn, a, b, c, d, r00, r01, r10, r11
+    return span <= max_span and span <= half, a, b, c, d, r00, r01, r10, r11
+
+
+@wp.kernel(enable_backward=False)
+def rasterise_reference(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float,
+                        depth: wp.array2d(dtype=wp.int32)):
+    """Draw the reference's grid quads (corners from ``reference_vertices``, see ``_quad_corners``) into the
+    depth buffer (viewed as int32, see ``depth_min``), one thread per quad, as two triangles (a, b, d) and
+    (a, d, c): the rasteriser in one pass (``launch_rasterise`` with large_px 0)."""
+    y, x = wp.tid()
+    if x + 1 >= vertex.shape[1] or y + 1 >= vertex.shape[0]:
+        return
+    width = depth.shape[1]
+    drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, x, max_ratio, max_span, width)
+    if drawn:
+        _raster_triangle(depth, a, b, d, r00, r01, r11, width, depth.shape[0])
+        _raster_triangle(depth, a, d, c, r00, r11, r10, width, depth.shape[0])
 
 
 @wp.func
@@ -266,20 +280,31 @@ def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
             _raster_quad_pixel(depth, a, b, c, d, r00, r01, r10, r11, box1, box2, bx + p % bw, by + p / bw, width)
 
 
-# Quads whose pixel box holds more than this many pixels are drawn by ``rasterise_deferred``; the number of its
-# groups of RASTER_LANES threads by device kind (on the CPU the launch is one serial loop: a few suffice).
-LARGE_QUAD_PX = 16
+# The rasteriser's passes (``launch_rasterise``): 0 draws every quad by its own thread in one pass
+# (``rasterise_reference``); N > 0 lists the drawn quads first, then draws those of at most N pixels a thread
+# each and the larger ones over RASTER_LANES lanes, so that a warp holds only quads that draw and none waits
+# for one large box. Counted on a published tank frame, that cuts the warps' pixel steps by 14 % (N = 16),
+# on bench_stitch's noise frames by 63 %; on the CPU (one thread) the two extra passes over the quads make
+# it 2.7x slower. Untimed on CUDA (profiling/gpu_suite.sh times N = 16 and 32): one pass until it is.
+LARGE_QUAD_PX = 0
+# The number of rasterise_deferred's groups of RASTER_LANES threads by device kind (on the CPU the launch is
+# one serial loop: a few suffice).
 DEFERRED_GROUPS = {"cuda": 2048, "cpu": 4}
 
 
 def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_bits: wp.array,
                      listed: wp.array, counts: wp.array, device, large_px: int = LARGE_QUAD_PX):
-    """Draw a reference's grid quads into the depth buffer's bits in three launches: ``rasterise_classify``
-    lists the quads that are drawn, ``rasterise_listed`` draws those of at most ``large_px`` pixels one a
-    thread, ``rasterise_deferred`` the larger ones with their pixels spread over lanes. The buffer is the
-    same whatever ``large_px``. ``listed`` (2, >= vertex.size) and ``counts`` (2,) int32 are scratch. Only
-    launches and a memset (capturable)."""
+    """Draw a reference's grid quads into the depth buffer's bits: large_px 0 in one pass
+    (``rasterise_reference``), else in three: ``rasterise_classify`` lists the quads that are drawn,
+    ``rasterise_listed`` draws those of at most ``large_px`` pixels one a thread, ``rasterise_deferred``
+    the larger ones with their pixels spread over lanes. The buffer is the same to the bit either way.
+    ``listed`` (2, >= vertex.size) and ``counts`` (2,) int32 are the three passes' scratch. Only launches
+    and a memset (capturable)."""
     device = wp.get_device(device)
+    if large_px <= 0:
+        wp.launch(rasterise_reference, dim=vertex.shape, device=device, inputs=[vertex, max_ratio, max_span],
+                  outputs=[depth_bits])
+        return
     counts.zero_()
     height, width = depth_bits.shape
     wp.launch(rasterise_classify, dim=vertex.shape, device=device,

@@ -39,48 +39,56 @@ def _rasterise(vertex_np, device, large_px):
     listed = wp.full((2, M * M), -1, dtype=wp.int32, device=device)
     counts = wp.full(2, 12345, dtype=wp.int32, device=device)  # stale: the launch clears them
     stitch.launch_rasterise(vertex, MAX_RATIO, MAX_SPAN, depth.view(wp.int32), listed, counts, device, large_px)
+    if large_px == 0:  # one pass: no lists
+        assert (counts.numpy() == 12345).all()
+        return depth.numpy(), [[], []]
     n = counts.numpy()
     return depth.numpy(), [sorted(listed.numpy()[i, :n[i]]) for i in range(2)]
 
 
-@pytest.mark.parametrize("large_px", [1 << 30, 0, 6])
+@pytest.mark.parametrize("large_px", [0, 1 << 30, 1, 6])
 def test_rasteriser_against_reference(device, rng, large_px):
     """Every pixel away from a triangle's edge (where float32 may decide either way) holds the nearest
-    interpolated distance of the triangles covering it, or none; the lists hold exactly the drawn quads,
-    those whose box exceeds ``large_px`` pixels in the second."""
+    interpolated distance of the triangles covering it, or none, in one pass (large_px 0) and in three;
+    there the lists hold exactly the drawn quads with a pixel in their box, those whose box exceeds
+    ``large_px`` pixels in the second."""
     v = _vertices(rng)
     got, (small, large) = _rasterise(v, device, large_px)
     ref, ambiguous, boxes = stitch_ref.rasterise_quads(v, MAX_RATIO, MAX_SPAN, W, H)
+    # quads across the seam and at the poles are drawn
+    assert np.isfinite(ref[:, :3]).any() and np.isfinite(ref[:, -3:]).any()
+    assert np.isfinite(ref[0]).any() and np.isfinite(ref[-1]).any()
     clear = ~ambiguous
     none = ~np.isfinite(ref)
     assert none[clear].sum() > 50 and (~none[clear]).sum() > 500  # holes and drawn pixels both tested
     assert (got[clear & none] == np.float32(stitch.FAR_SENTINEL)).all()
     np.testing.assert_allclose(got[clear & ~none], ref[clear & ~none], rtol=2e-5)
     assert (got[ambiguous] > 0).all()  # drawn or not, never a wrong sign or NaN
+    if large_px == 0:
+        return
     index = np.pad(boxes, ((0, 1), (0, 1))).reshape(-1)  # a quad's index: y * M + x
     assert large == list(np.flatnonzero(index > large_px))
     assert small == list(np.flatnonzero((index > 0) & (index <= large_px)))
+    assert len(large) > 0 or large_px > 100
     if large_px == 6:
-        assert len(small) > 0 and len(large) > 0
-    # quads across the seam and at the poles were drawn
-    assert np.isfinite(ref[:, :3]).any() and np.isfinite(ref[:, -3:]).any()
-    assert np.isfinite(ref[0]).any() and np.isfinite(ref[-1]).any()
+        assert len(small) > 0
 
 
 def test_deferred_quads_leave_the_same_buffer(device, rng):
-    """Whatever the threshold, the depth buffer is the same to the bit: a large quad's pixels are tested and
-    written as the one-thread path does."""
+    """In one pass or three, whatever the threshold, the depth buffer is the same to the bit: a large quad's
+    pixels are tested and written as the one-thread path does."""
     v = _vertices(rng)
-    one_thread, _ = _rasterise(v, device, 1 << 30)
-    for large_px in (0, 3, 20):
+    one_pass, _ = _rasterise(v, device, 0)
+    for large_px in (1, 3, 20):
         got, (_, large) = _rasterise(v, device, large_px)
         assert len(large) > 0
-        np.testing.assert_array_equal(got.view(np.int32), one_thread.view(np.int32))
+        np.testing.assert_array_equal(got.view(np.int32), one_pass.view(np.int32))
 
 
 def test_empty_and_nan_grids_draw_nothing(device):
     """No distance anywhere, or NaN everywhere: nothing drawn, nothing deferred."""
     for fill in (0.0, np.nan):
         v = np.full((M, M, 3), fill, np.float32)
-        got, lists = _rasterise(v, device, 0)
-        assert lists == [[], []] and (got == np.float32(stitch.FAR_SENTINEL)).all()
+        for large_px in (0, 1):
+            got, lists = _rasterise(v, device, large_px)
+            assert lists == [[], []] and (got == np.float32(stitch.FAR_SENTINEL)).all()

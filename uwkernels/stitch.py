@@ -285,7 +285,7 @@ def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
 # each and the larger ones over RASTER_LANES lanes, so that a warp holds only quads that draw and none waits
 # for one large box. Counted on a published tank frame, that cuts the warps' pixel steps by 14 % (N = 16),
 # on bench_stitch's noise frames by 63 %; on the CPU (one thread) the two extra passes over the quads make
-# it 2.7x slower. Untimed on CUDA (profiling/gpu_suite.sh times N = 16 and 32): one pass until it is.
+# it 2.7x slower. Untimed on CUDA (profiling/gpu_suite.sh times N = 8, 16 and 32): one pass until it is.
 LARGE_QUAD_PX = 0
 # The number of rasterise_deferred's groups of RASTER_LANES threads by device kind (on the CPU the launch is
 # one serial loop: a few suffice).

@@ -251,7 +251,8 @@ class Stitcher:
         self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.vertices = wp.empty((M, M), dtype=wp.vec3, device=dev)  # a reference's cells in the panorama
         self.depth_bits = self.depth_buffer.view(wp.int32)  # the rasteriser's depth test (stitch.depth_min)
-        self.quad_lists = wp.empty((2, M * M), dtype=wp.int32, device=dev)  # the rasteriser's drawn quads
+        # the rasteriser's lists of drawn quads, used where it runs in three passes (stitch.LARGE_QUAD_PX)
+        self.quad_lists = wp.empty((2, M * M if stitch.LARGE_QUAD_PX > 0 else 1), dtype=wp.int32, device=dev)
         self.quad_counts = wp.zeros(2, dtype=wp.int32, device=dev)
         self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)

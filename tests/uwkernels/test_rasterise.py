@@ -1,7 +1,7 @@
 """The stitcher's rasteriser (a reference's grid quads into the panorama's depth buffer) against a float64
-NumPy reference: every drawn quad by one thread (``rasterise_listed``), every one spread over the lanes of
-``rasterise_deferred``, and the two mixed, over the longitude seam and the poles, with corners without distance, NaN corners,
-depth discontinuities and stretched quads."""
+NumPy reference, in one pass and in three (every drawn quad by one thread in ``rasterise_listed``, every
+one spread over the lanes of ``rasterise_deferred``, and the two mixed), over the longitude seam and the
+poles, with corners without distance, NaN corners, depth discontinuities and stretched quads."""
 
 import numpy as np
 import pytest

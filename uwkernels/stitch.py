@@ -111,6 +111,15 @@ def _raster_triangle(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, 
             _raster_pixel(depth, a, b, c, da, db, dc, area, xx, yy, width)
 
 
+@wp.func
+def _raster_quad(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2, r00: float,
+                 r01: float, r10: float, r11: float, width: int, height: int):
+    """A grid quad (corners a = 00, b = 01, c = 10, d = 11 and their distances) drawn by one thread as the
+    triangles (a, b, d) and (a, d, c)."""
+    _raster_triangle(depth, a, b, d, r00, r01, r11, width, height)
+    _raster_triangle(depth, a, d, c, r00, r11, r10, width, height)
+
+
 @wp.kernel(enable_backward=False)
 def reference_vertices(distance: wp.array2d(dtype=wp.float32), origin: wp.array2d(dtype=wp.vec3),
                        direction: wp.array2d(dtype=wp.vec3), R_rig_ref: wp.mat33, t_rig_ref: wp.vec3,
@@ -179,8 +188,7 @@ def rasterise_reference(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max
     width = depth.shape[1]
     drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, x, max_ratio, max_span, width)
     if drawn:
-        _raster_triangle(depth, a, b, d, r00, r01, r11, width, depth.shape[0])
-        _raster_triangle(depth, a, d, c, r00, r11, r10, width, depth.shape[0])
+        _raster_quad(depth, a, b, c, d, r00, r01, r10, r11, width, depth.shape[0])
 
 
 @wp.func
@@ -221,14 +229,12 @@ def rasterise_classify(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
 
 @wp.func
 def _raster_quad_pixel(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2,
-                       r00: float, r01: float, r10: float, r11: float, box1: wp.vec4i, box2: wp.vec4i, xx: int,
-                       yy: int, width: int):
-    """The depth tests of a quad's two triangles at pixel (xx, yy), each where the pixel is in the
-    triangle's box: the same writes as ``_raster_triangle`` of each triangle over its box."""
-    area1 = _edge(a, b, d)
+                       r00: float, r01: float, r10: float, r11: float, area1: float, area2: float,
+                       box1: wp.vec4i, box2: wp.vec4i, xx: int, yy: int, width: int):
+    """The depth tests of a quad's two triangles (a, b, d) and (a, d, c) (signed areas area1, area2) at pixel
+    (xx, yy), each where the pixel is in the triangle's box: the same writes as ``_raster_quad``."""
     if wp.abs(area1) >= 1.0e-12 and xx >= box1[0] and xx <= box1[1] and yy >= box1[2] and yy <= box1[3]:
         _raster_pixel(depth, a, b, d, r00, r01, r11, area1, xx, yy, width)
-    area2 = _edge(a, d, c)
     if wp.abs(area2) >= 1.0e-12 and xx >= box2[0] and xx <= box2[1] and yy >= box2[2] and yy <= box2[3]:
         _raster_pixel(depth, a, d, c, r00, r11, r10, area2, xx, yy, width)
 
@@ -248,8 +254,7 @@ def rasterise_listed(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_sp
     y = q / columns
     width = depth.shape[1]
     drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, q - y * columns, max_ratio, max_span, width)
-    _raster_triangle(depth, a, b, d, r00, r01, r11, width, depth.shape[0])
-    _raster_triangle(depth, a, d, c, r00, r11, r10, width, depth.shape[0])
+    _raster_quad(depth, a, b, c, d, r00, r01, r10, r11, width, depth.shape[0])
 
 
 RASTER_LANES = wp.constant(32)  # threads that share a large quad's pixels (one warp on CUDA)
@@ -261,7 +266,7 @@ def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
                        depth: wp.array2d(dtype=wp.int32)):
     """Draw the quads of list 1 of ``rasterise_classify`` (the large boxes): ``groups`` groups of
     RASTER_LANES threads (the launch's size), group g taking listed quads g, g + groups, ..., its lanes the
-    box's pixels in turn. Each pixel is tested and written as ``_raster_triangle`` would."""
+    box's pixels in turn. Each pixel is tested and written as ``_raster_quad`` would."""
     tid = wp.tid()
     lane = tid % RASTER_LANES
     width = depth.shape[1]
@@ -273,11 +278,14 @@ def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
         drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, q - y * columns, max_ratio, max_span,
                                                               width)
         box1, box2, n = _quad_boxes(a, b, c, d, height)
+        area1 = _edge(a, b, d)
+        area2 = _edge(a, d, c)
         bx = wp.min(box1[0], box2[0])
         by = wp.min(box1[2], box2[2])
         bw = wp.max(box1[1], box2[1]) - bx + 1
         for p in range(lane, n, RASTER_LANES):
-            _raster_quad_pixel(depth, a, b, c, d, r00, r01, r10, r11, box1, box2, bx + p % bw, by + p / bw, width)
+            _raster_quad_pixel(depth, a, b, c, d, r00, r01, r10, r11, area1, area2, box1, box2, bx + p % bw,
+                               by + p / bw, width)
 
 
 # The rasteriser's passes (``launch_rasterise``): 0 draws every quad by its own thread in one pass

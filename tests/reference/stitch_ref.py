@@ -171,8 +171,8 @@ def round_half_away(x):
 
 def rasterise_quads(vertex, max_ratio, max_span, width, height, margin=1e-4):
     """The reference grid's quads drawn into a (height, width) depth buffer, in float64: vertex (M, N, 3) of
-    (col, row, distance) per cell (distance <= 0 or NaN: none). A quad is drawn where all four corners have
-    a distance, the largest at most max_ratio times the smallest, and after moving its corners to the first's
+    (col, row, distance) per cell (distance <= 0 or NaN: none). A quad is drawn where all four corners are
+    finite and have a distance, the largest at most max_ratio times the smallest, and after moving its corners to the first's
     side of the longitude seam it spans at most max_span pixels (and half the width); as the triangles
     (00, 01, 11) and (00, 11, 10), each pixel centre inside one (barycentric weights >= -1e-6) taking the
     inverse distance interpolated, the nearest where several cover it. Rows are clamped to the panorama,
@@ -188,11 +188,11 @@ def rasterise_quads(vertex, max_ratio, max_span, width, height, margin=1e-4):
         for x in range(n - 1):
             q = [v[y, x], v[y, x + 1], v[y + 1, x], v[y + 1, x + 1]]
             r = np.array([c[2] for c in q])
-            if not (np.all(r > 0) and r.max() <= max_ratio * r.min()):
+            if not (np.all(np.isfinite(q)) and np.all(r > 0) and r.max() <= max_ratio * r.min()):
                 continue
             a = q[0][:2].copy()
-            corners = [a] + [np.array([c[0] + width * np.round((a[0] - c[0]) / width), c[1]]) for c in q[1:]]
-            span = np.max(np.abs(np.array(corners[1:]) - a))  # NaN corners: NaN
+            corners = [a] + [np.array([c[0] + width * round_half_away((a[0] - c[0]) / width), c[1]]) for c in q[1:]]
+            span = np.max(np.abs(np.array(corners[1:]) - a))
             if not (span <= max_span and span <= 0.5 * width):
                 continue
             a, b, c, d = corners

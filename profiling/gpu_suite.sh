@@ -63,6 +63,13 @@ cuda_tests() {
   limited "$1" python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
   limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
 }
+# new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
+new_path_tests() {
+  step "CUDA tests of the paths new since the last GPU run (slice groups, stacked references, grouped march, occupancy, sqrt8, three-pass rasteriser)"
+  limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/uwkernels/test_inpaint.py \
+    tests/uwkernels/test_coststore.py tests/uwkernels/test_rasterise.py tests/pipeline/test_runtime.py \
+    -k "texture or known_shift or slice_parallel or downsample or upsample or parabola or stacked or refuses or planned or occupancy or stitch_stage or store_and_load or rasteris or deferred or nan_grids"
+}
 # accuracy PRECISION [LABEL ARGS...]: as stitch_bench, ARGS to eval_stitch
 accuracy() {
   local precision=$1 label=${2:-}
@@ -112,10 +119,7 @@ part1() {
   stitch_bench published fixed16 90
   step "matching alone, by thread layout and sampler (graph replays)"
   limited 60 python -m profiling.bench_matching --device cuda:0 --json "$OUT_DIR/matching-cuda.json"
-  step "CUDA tests of the paths new since the last GPU run (slice groups, stacked references, grouped march, occupancy, sqrt8, deferred quads)"
-  limited 120 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/uwkernels/test_inpaint.py \
-    tests/uwkernels/test_coststore.py tests/uwkernels/test_rasterise.py tests/pipeline/test_runtime.py \
-    -k "texture or known_shift or slice_parallel or downsample or upsample or parabola or stacked or refuses or planned or occupancy or stitch_stage or store_and_load or rasteris or deferred or nan_grids"
+  new_path_tests 120
   stitch_bench published fixed16 60 kernel $KERNEL_SINGLE
   old_bench published
   stitch_bench published sqrt8 40
@@ -158,17 +162,14 @@ part3() {
   limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
-# quick: the headline frames against the same-card baseline, the newest paths' CUDA tests, the frame without
-# the rasteriser's deferred quads, the pyramid per launch, the accuracy that decides sqrt8, the per-kernel
-# profile, the live pipeline; then the remaining CUDA tests.
+# quick: the headline frames against the same-card baseline, the newest paths' CUDA tests, the per-kernel
+# profile, the accuracy that decides sqrt8, the frame with the rasteriser in three passes and with SLICE_GROUP
+# 4, the pyramid per launch, the live pipeline; then the remaining CUDA tests.
 partquick() {
   stitch_bench published fixed16 60
   old_bench published
   stitch_bench published sqrt8 40
-  step "CUDA tests of the paths new since the last GPU run"
-  limited 90 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/uwkernels/test_inpaint.py \
-    tests/uwkernels/test_coststore.py tests/uwkernels/test_rasterise.py tests/pipeline/test_runtime.py \
-    -k "slice_parallel or downsample or upsample or parabola or stacked or planned or occupancy or stitch_stage or store_and_load or rasteris or deferred or nan_grids"
+  new_path_tests 90
   stitch_bench full fixed16 40
   stitch_bench full sqrt8 40
   step "per-kernel profile, published"

@@ -39,8 +39,11 @@ DEFAULT_PRECISION = "fixed16"  # every stitching metric within 0.6 % of float32 
 # per-cell levels, the selection) take them this many at a time: a group's loads are all issued before the
 # first of its values is used, so that a thread keeps a group's loads in flight instead of waiting on each
 # slice's in turn (memory-level parallelism). Each slice's value is computed as it would be alone: the
-# volumes do not change. A module-level int, so that the group's loops are unrolled.
-SLICE_GROUP = 8
+# volumes do not change. A module-level int, so that the group's loops are unrolled. Measured on an H100
+# (published frame, captured graph; profiling/results/2026-12-21-h100): 1 (one slice at a time) 2.13 ms,
+# 2 2.16, 8 2.73; the level-1 downsampling alone 0.22 ms at 1 against 0.57 at 8 (the registers a group
+# holds probably cost more than the loads in flight gain), so the default is 1.
+SLICE_GROUP = 1
 
 
 def dtype_of(precision: str):

@@ -293,7 +293,8 @@ def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
 # each and the larger ones over RASTER_LANES lanes, so that a warp holds only quads that draw and none waits
 # for one large box. Counted on a published tank frame, that cuts the warps' pixel steps by 14 % (N = 16),
 # on bench_stitch's noise frames by 63 %; on the CPU (one thread) the two extra passes over the quads make
-# it 2.7x slower. Untimed on CUDA (profiling/gpu_suite.sh times N = 8, 16 and 32): one pass until it is.
+# it 2.7x slower. On an H100 (published frame, captured graph, profiling/results/2026-12-21-h100) N = 16
+# made the frame slower, 3.15 against 3.01 ms (rasterise + inpaint 1.19 against 1.06 ms): one pass.
 LARGE_QUAD_PX = 0
 # The number of rasterise_deferred's groups of RASTER_LANES threads by device kind (on the CPU the launch is
 # one serial loop: a few suffice).
@@ -305,7 +306,9 @@ def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_
     """Draw a reference's grid quads into the depth buffer's bits: large_px 0 in one pass
     (``rasterise_reference``), else in three: ``rasterise_classify`` lists the quads that are drawn,
     ``rasterise_listed`` draws those of at most ``large_px`` pixels one a thread, ``rasterise_deferred``
-    the larger ones with their pixels spread over lanes. The buffer is the same to the bit either way.
+    the larger ones with their pixels spread over lanes. The same pixels are drawn either way, with the same
+    distances to the bit on the CPU and within a few ulp on CUDA (whose compiler contracts the interpolation's
+    multiply-adds differently in each kernel).
     ``listed`` (2, >= vertex.size) and ``counts`` (2,) int32 are the three passes' scratch. Only launches
     and a memset (capturable)."""
     device = wp.get_device(device)
@@ -437,7 +440,10 @@ PATH_NONE = wp.constant(wp.uint8(4))
 TILE_BOX_MAX = wp.constant(64)  # largest box of occupancy tiles a side is tested on (else it is marched)
 # Steps of a side the planned march probes at once (``inpaint_parallax_planned``): a hole's march is a chain
 # of dependent probes, and the group keeps this many loads in flight. A module-level int: its loops unroll.
-MARCH_GROUP = 4
+# Measured on an H100 (published frame, captured graph; profiling/results/2026-12-21-h100): 1 2.13 ms, 4
+# 2.40 ms (the inpainting kernel 0.32 against 0.46 ms; the probes beyond a side's first distance are
+# probably what it loses), so the default is 1 (one probe at a time).
+MARCH_GROUP = 1
 
 
 @wp.func

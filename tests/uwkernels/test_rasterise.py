@@ -74,15 +74,28 @@ def test_rasteriser_against_reference(device, rng, large_px):
         assert len(small) > 0
 
 
+# How far (in units in the last place) the three passes' distances may lie from the one pass's. On the CPU
+# none: the same functions give the same bits. On CUDA the compiler contracts the barycentric
+# interpolation's multiply-adds differently in each kernel; an H100 gave up to 4 ulp on 14 % of the pixels
+# (profiling/results/2026-12-21-h100).
+ULP_ONE_AGAINST_THREE = {"cpu": 0, "cuda": 16}
+
+
 def test_deferred_quads_leave_the_same_buffer(device, rng):
-    """In one pass or three, whatever the threshold, the depth buffer is the same to the bit: a large quad's
-    pixels are tested and written as the one-thread path does."""
+    """In one pass or three, whatever the threshold, the same pixels are drawn, with the same distances
+    (to the bit on the CPU, within a few ulp on CUDA): a large quad's pixels are tested and written as the
+    one-thread path does."""
     v = _vertices(rng)
     one_pass, _ = _rasterise(v, device, 0)
+    drawn = one_pass != np.float32(stitch.FAR_SENTINEL)
+    assert drawn.sum() > 500
+    ulp = ULP_ONE_AGAINST_THREE["cuda" if wp.get_device(device).is_cuda else "cpu"]
     for large_px in (1, 3, 20):
         got, (_, large) = _rasterise(v, device, large_px)
         assert len(large) > 0
-        np.testing.assert_array_equal(got.view(np.int32), one_pass.view(np.int32))
+        np.testing.assert_array_equal(got != np.float32(stitch.FAR_SENTINEL), drawn)
+        apart = np.abs(got.view(np.int32).astype(np.int64) - one_pass.view(np.int32))
+        assert apart.max() <= ulp, f"large_px {large_px}: {apart.max()} ulp apart, at most {ulp} allowed"
 
 
 def test_empty_and_nan_grids_draw_nothing(device):

@@ -166,28 +166,27 @@ part3() {
   limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
-# quick: the headline frames against the same-card baseline, the cost volume's layout (bench_costlayout), the
-# newest paths' CUDA tests, the per-kernel
-# profile, the accuracy that decides sqrt8, the frame with the rasteriser in three passes and with SLICE_GROUP
-# 4, the pyramid per launch, the live pipeline; then the remaining CUDA tests.
+# quick: the headline frames against the same-card baseline (fixed16 and sqrt8, published and full: whether
+# sqrt8 becomes the default), the cost volume's layout (bench_costlayout), the per-kernel profile, the
+# pyramid per launch, the accuracy of fixed16 and sqrt8 against float32, the live pipeline, the CUDA tests of
+# the newest paths, then the remaining CUDA tests.
 partquick() {
   stitch_bench published fixed16 60
   old_bench published
   stitch_bench published sqrt8 40
   costlayout
-  new_path_tests 90
   stitch_bench full fixed16 40
   stitch_bench full sqrt8 40
   step "per-kernel profile, published"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
-  accuracy fixed16
-  accuracy sqrt8
-  accuracy single
-  group_variants LARGE_QUAD_PX:uwkernels/stitch.py:16 SLICE_GROUP:uwkernels/coststore.py:4
   step "cost pyramid and selection, per launch"
   limited 40 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
   limited 40 python -m profiling.bench_pyramid --device cuda:0 --precision sqrt8 --json "$OUT_DIR/pyramid-sqrt8-cuda.json"
+  accuracy fixed16
+  accuracy sqrt8
+  accuracy single
   pipeline_bench 100 90
+  new_path_tests 150
   cuda_tests 240
 }
 if [ -n "${PART:-}" ]; then "part$PART"; else part1; part2; part3; fi

@@ -13,10 +13,12 @@ C'(p) = (1 - lambda) * C(p) + lambda * U(p), so flat regions (where the pixel lo
 neighbourhood) take the coarse scales' aggregated cost and edges and fine texture keep their own evidence. The UWA360CAM text names the scale weight (sigma_s = 25) without its formula;
 this is uw360's reading, documented here and in the README.
 
-The kernels aggregate R references' volumes in one launch: the costs of reference r are slices
-[r * N, (r + 1) * N) of an (R * N, h, w) array, its guide is plane r of an (R, h, w) array (N = the
-slices / the guide planes), so that the small levels, whose launches leave the device mostly idle, run once
-for all references.
+The kernels aggregate R references' volumes in one launch: the costs of reference r are elements
+[r * E, (r + 1) * E) of an (R * E, h, w) volume (``coststore``: E = N candidates, or N / 4 packed words),
+its guide is plane r of an (R, h, w) array (E = the elements / the guide planes), so that the small levels,
+whose launches leave the device mostly idle, run once for all references. Each thread takes an element at a
+time (four candidates of a packed volume in one load): every candidate's arithmetic is the same whatever
+the element holds, so fixed16x4 gives fixed16's volumes bit for bit.
 """
 
 from typing import Any
@@ -24,7 +26,8 @@ from typing import Any
 import warp as wp
 
 from .bands import launch_rows
-from .coststore import SLICE_GROUP, load_cost, store_cost, store_group
+from . import coststore
+from .coststore import load_element, store_element
 
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
 SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
@@ -70,12 +73,13 @@ def _down_weights(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int, in
 
 
 @wp.func
-def _down_slice(fine: wp.array3d(dtype=Any), i: int, cy: int, cx: int, wgt: wp.types.vector(length=9, dtype=wp.float32),
-                inv_tau: float):
-    acc = float(0.0)
+def _down_element(fine: wp.array3d(dtype=Any), k: int, cy: int, cx: int,
+                  wgt: wp.types.vector(length=9, dtype=wp.float32), inv_tau: float):
+    """eq. 19 on element k's candidates around fine cell (cy, cx)."""
+    acc = wp.vec4(0.0)
     for n9 in range(9):
         if wgt[n9] > 0.0:
-            acc = acc + wgt[n9] * load_cost(fine, i, cy + n9 / 3 - 1, cx + n9 % 3 - 1)
+            acc = acc + wgt[n9] * load_element(fine, k, cy + n9 / 3 - 1, cx + n9 % 3 - 1)
     return acc * inv_tau
 
 
@@ -93,43 +97,38 @@ def _down_guide(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int,
 @wp.kernel(enable_backward=False)
 def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
                     row0: int, coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3)):
-    """eq. 19 on every cost slice: (R * N, h, w) -> (R * N, ceil(h/2), ceil(w/2)), and on the guidance
+    """eq. 19 on every cost slice: (R * E, h, w) -> (R * E, ceil(h/2), ceil(w/2)), and on the guidance
     images (R, h, w) (the next level's guides, with the same weights). One thread per reference and coarse
     cell, launched (R, ceil(h/2), ceil(w/2)), computes the nine weights once and applies them to the guide
-    and to the reference's N slices (SLICE_GROUP at a time). Cost arrays in any ``coststore`` storage
-    (accumulation in float32 either way). row0: the first row of the launch (``bands.launch_rows``, rows
-    on axis 1)."""
+    and to the reference's E elements in turn. Cost arrays in any ``coststore`` storage, the same number of
+    candidates an element (accumulation in float32 either way). row0: the first row of the launch
+    (``bands.launch_rows``, rows on axis 1)."""
     r, y, x = wp.tid()
     y = y + row0
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
     wgt, inv_tau = _down_weights(guide, r, cy, cx, inv_two_sigma2)
     coarse_guide[r, y, x] = _down_guide(guide, r, cy, cx, wgt, inv_tau)
-    n = fine.shape[0] / guide.shape[0]
-    base = r * n
-    for i0 in range(0, n, SLICE_GROUP):
-        values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
-        for j in range(SLICE_GROUP):
-            values[j] = _down_slice(fine, base + wp.min(i0 + j, n - 1), cy, cx, wgt, inv_tau)
-        store_group(coarse, base + i0, n - i0, y, x, values)
+    e = fine.shape[0] / guide.shape[0]
+    for k in range(r * e, (r + 1) * e):
+        store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
 
 
 @wp.kernel(enable_backward=False)
 def downsample_cost_slices(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
                            coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3)):
-    """``downsample_cost`` with one thread per coarse cell and slice (launched (R * N, ...)), for the small
-    levels: there one thread per cell leaves the device mostly idle and each thread waits on N loads in
-    turn; the nine weights are computed once per slice instead (the same functions: the same values), and
-    each reference's slice 0 thread writes its guide."""
-    i, y, x = wp.tid()
-    n = fine.shape[0] / guide.shape[0]
-    r = i / n
+    """``downsample_cost`` with one thread per coarse cell and element (launched (R * E, ...)), for the small
+    levels: there one thread per cell leaves the device mostly idle and each thread waits on E loads in
+    turn; the nine weights are computed once per element instead (the same functions: the same values), and
+    each reference's element 0 thread writes its guide."""
+    k, y, x = wp.tid()
+    r = k / (fine.shape[0] / guide.shape[0])
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
     wgt, inv_tau = _down_weights(guide, r, cy, cx, inv_two_sigma2)
-    if i == r * n:
+    if k == r * (fine.shape[0] / guide.shape[0]):
         coarse_guide[r, y, x] = _down_guide(guide, r, cy, cx, wgt, inv_tau)
-    store_cost(coarse, i, y, x, _down_slice(fine, i, cy, cx, wgt, inv_tau))
+    store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
 
 
 @wp.func
@@ -171,21 +170,22 @@ def upsample_stencil(fine_guide: wp.array3d(dtype=wp.vec3), coarse_guide: wp.arr
 
 
 @wp.func
-def mix_with_coarse(f: float, coarse: wp.array3d(dtype=Any), i: int, cells: wp.vec4i, w: wp.vec4, lam: float,
+def mix_with_coarse(f: wp.vec4, coarse: wp.array3d(dtype=Any), k: int, cells: wp.vec4i, w: wp.vec4, lam: float,
                     use_up: bool):
-    """C'(p) = (1 - lambda) C(p) + lambda U(p) for candidate slice i, C(p) = f (see the module docstring)."""
+    """C'(p) = (1 - lambda) C(p) + lambda U(p) for the candidates of element k, C(p) = f (see the module
+    docstring)."""
     up = f
     if use_up:
-        up = (w[0] * load_cost(coarse, i, cells[0], cells[1]) + w[1] * load_cost(coarse, i, cells[0], cells[3])
-              + w[2] * load_cost(coarse, i, cells[2], cells[1]) + w[3] * load_cost(coarse, i, cells[2], cells[3]))
+        up = (w[0] * load_element(coarse, k, cells[0], cells[1]) + w[1] * load_element(coarse, k, cells[0], cells[3])
+              + w[2] * load_element(coarse, k, cells[2], cells[1]) + w[3] * load_element(coarse, k, cells[2], cells[3]))
     return (1.0 - lam) * f + lam * up
 
 
 @wp.func
-def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), i: int, y: int, x: int, cells: wp.vec4i,
+def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), k: int, y: int, x: int, cells: wp.vec4i,
                w: wp.vec4, lam: float, use_up: bool):
-    """``mix_with_coarse`` of the fine cost at (i, y, x)."""
-    return mix_with_coarse(load_cost(fine, i, y, x), coarse, i, cells, w, lam, use_up)
+    """``mix_with_coarse`` of the fine costs of element k at (y, x)."""
+    return mix_with_coarse(load_element(fine, k, y, x), coarse, k, cells, w, lam, use_up)
 
 
 @wp.kernel(enable_backward=False)
@@ -194,30 +194,26 @@ def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.ve
                  inv_two_sigma_i2: float, inv_two_sigma_s2: float, row0: int, out: wp.array3d(dtype=Any)):
     """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
     One thread per reference and fine cell (launched (R, h, w)): the four guidance weights and the scale
-    weight once, then the reference's N slices (SLICE_GROUP at a time). row0: the first row of the launch
-    (rows on axis 1)."""
+    weight once, then the reference's E elements in turn. row0: the first row of the launch (rows on
+    axis 1)."""
     r, y, x = wp.tid()
     y = y + row0
     cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
-    n = fine.shape[0] / fine_guide.shape[0]
-    base = r * n
-    for i0 in range(0, n, SLICE_GROUP):
-        values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
-        for j in range(SLICE_GROUP):
-            values[j] = mixed_cost(fine, coarse, base + wp.min(i0 + j, n - 1), y, x, cells, w, lam, use_up)
-        store_group(out, base + i0, n - i0, y, x, values)
+    e = fine.shape[0] / fine_guide.shape[0]
+    for k in range(r * e, (r + 1) * e):
+        store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))
 
 
 @wp.kernel(enable_backward=False)
 def upsample_mix_slices(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
                         coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
                         inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=Any)):
-    """``upsample_mix`` with one thread per fine cell and slice (launched (R * N, h, w)), for the small
+    """``upsample_mix`` with one thread per fine cell and element (launched (R * E, h, w)), for the small
     levels (see ``downsample_cost_slices``)."""
-    i, y, x = wp.tid()
-    r = i / (fine.shape[0] / fine_guide.shape[0])
+    k, y, x = wp.tid()
+    r = k / (fine.shape[0] / fine_guide.shape[0])
     cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
-    store_cost(out, i, y, x, mixed_cost(fine, coarse, i, y, x, cells, w, lam, use_up))
+    store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))
 
 
 def as_planes(a: wp.array) -> wp.array:
@@ -226,17 +222,18 @@ def as_planes(a: wp.array) -> wp.array:
 
 
 class Pyramid:
-    """Preallocated levels for the (N, M, M) cost volumes of ``references`` references; ``run`` launches the
-    fixed kernel sequence for all of them at once.
+    """Preallocated levels for the N-candidate cost volumes of ``references`` references over M x M cells;
+    ``run`` launches the fixed kernel sequence for all of them at once.
 
-    The volumes are stacked as one (references * N, M, M) array, their guides as (references, M, M) (one
-    reference: its (N, M, M) volume and (M, M) guide as they are). Levels halve down to ``min_size`` (a few
+    The volumes are stacked as one volume of references * N candidates (``coststore``: (references * N, M, M)
+    elements, or a quarter of that in fixed16x4's words), their guides as (references, M, M) (one
+    reference: its volume and (M, M) guide as they are). Levels halve down to ``min_size`` (a few
     pixels, as published). Constructor allocates only; no compute. ``run(cost, guide)`` returns the
     aggregated volumes, stacked (an internal buffer); ``run_to_level1`` stops before the last
     (full-resolution) upsampling, for callers that fuse it with what consumes the volume
     (``uwkernels.depth.aggregate_and_select``: no full-resolution aggregated volume is ever written).
     ``dtype`` is the storage of the coarse levels and of ``run``'s aggregated volume (a ``coststore`` dtype;
-    the input volume may have another, ``coststore.level_precision``); ``row_bands`` CPU threads run the
+    the input volume may have another of as many candidates an element, ``coststore.level_precision``); ``row_bands`` CPU threads run the
     cost kernels (``bands.launch_rows``; one launch on CUDA). Levels of fewer than ``slice_cells`` cells
     launch one thread per cell and slice (default: SLICE_PARALLEL_CELLS on CUDA, none on the CPU, whose one
     thread per band gains nothing from it); the volumes are the same.
@@ -262,10 +259,11 @@ class Pyramid:
         self.references = references
         self.dtype = dtype
         slices = references * n
+        coststore.elements(slices, dtype)  # raises where a packed storage cannot hold n candidates
         self.guides = [None] + [wp.empty((references,) + s, dtype=wp.vec3, device=device) for s in self.shapes[1:]]
-        self.costs = [None] + [wp.empty((slices,) + s, dtype=dtype, device=device) for s in self.shapes[1:]]
+        self.costs = [None] + [coststore.empty(slices, *s, dtype, device) for s in self.shapes[1:]]
         # Level 0's mixed volume only exists for ``run`` (allocated on first use).
-        self.mixed = [None] + [wp.empty((slices,) + s, dtype=dtype, device=device) for s in self.shapes[1:-1]]
+        self.mixed = [None] + [coststore.empty(slices, *s, dtype, device) for s in self.shapes[1:-1]]
 
     @property
     def levels(self) -> int:
@@ -276,9 +274,15 @@ class Pyramid:
         pyramid."""
         guide = as_planes(guide)
         h, w = self.shapes[0]
-        if tuple(cost.shape) != (self.references * self.n, h, w) or tuple(guide.shape) != (self.references, h, w):
+        per = coststore.element_slices_of(self.dtype)
+        if coststore.element_slices_of(cost.dtype) != per:
+            raise ValueError(f"the pyramid's levels hold {per} candidate(s) an element, the costs "
+                             f"{coststore.element_slices_of(cost.dtype)} ({cost.dtype.__name__}): both must be "
+                             f"packed or neither")
+        want = (self.references * self.n // per, h, w)
+        if tuple(cost.shape) != want or tuple(guide.shape) != (self.references, h, w):
             raise ValueError(f"the pyramid aggregates {self.references} reference(s) of {self.n} slices of {h}x{w}: "
-                             f"costs {(self.references * self.n, h, w)} and guides {(self.references, h, w)}, "
+                             f"costs {want} and guides {(self.references, h, w)}, "
                              f"got {tuple(cost.shape)} and {tuple(guide.shape)}")
         return guide
 
@@ -319,7 +323,7 @@ class Pyramid:
             return cost
         upper = self.run_to_level1(cost, guide)
         if self.mixed[0] is None:
-            self.mixed[0] = wp.empty(cost.shape, dtype=self.dtype, device=self.device)
+            self.mixed[0] = wp.empty(cost.shape, dtype=self.dtype, device=self.device)  # as many elements
         launch_rows(upsample_mix, (self.references, *self.shapes[0]),
                     [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s], [self.mixed[0]],
                     self.device, self.row_bands, row_axis=1)

@@ -1,5 +1,5 @@
-"""Storage of the matching cost volume and its pyramid: float32, float16, 16-bit fixed point, or an 8-bit
-square-root code for the matching volume.
+"""Storage of the matching cost volume and its pyramid: float32, float16, 16-bit fixed point (one candidate
+to an element, or four packed in a 64-bit word), or an 8-bit square-root code for the matching volume.
 
 Costs are mean absolute colour differences on the 0-255 scale (``sweep.INVALID_COST`` = 100 for a
 candidate no camera sees), always computed and aggregated in float32; only their storage changes:
@@ -15,10 +15,18 @@ candidate no camera sees), always computed and aggregated in float32; only their
   1/2 at 16, 1 at 64, where a raw cell's cost is noise of that order; the coarse levels average many cells
   and keep fixed16's finer absolute step. The matching volume is the largest array of the frame (written
   by the matching, read by the first downsampling and by the selection): 1 byte a cost instead of 2.
+- ``fixed16x4``: fixed16's codes, four candidates of a cell packed in one uint64 word (candidate 4k + j in
+  bits 16j of word k), so that a cell's kernel loads and stores four costs at a time; the same values as
+  fixed16, bit for bit. Needs a multiple of four candidates; the coarse levels are packed too.
 
-``load_cost(array, i, y, x)`` and ``store_cost(array, i, y, x, value)`` are overloaded on the array's
-dtype, so one generic kernel serves every storage. ``dtype_of`` gives the matching volume's storage,
-``level_precision`` names the coarse levels'.
+A volume of N candidates over an h x w grid is an (N / S, h, w) array of elements, S = the candidates an
+element holds (4 for fixed16x4, 1 otherwise; ``element_slices``); R references' volumes are stacked on
+the first axis, reference r's elements [r * N / S, (r + 1) * N / S). In kernels, ``load_element`` and
+``store_element`` move one element (its S costs, in the first S entries of a ``wp.vec4``), and
+``load_cost(array, i, y, x)`` reads candidate i; ``store_cost`` writes one candidate of a one-candidate
+storage. All are overloaded on the array's dtype, so one generic kernel serves every storage. On the host,
+``empty`` allocates a volume, ``slice_count`` and ``candidate_view`` read its candidates, ``dtype_of`` gives
+the matching volume's storage, ``level_precision`` names the coarse levels'.
 """
 
 from typing import Any
@@ -31,19 +39,12 @@ _FIXED_MAX = wp.constant(65535.0)
 SQRT_STEPS = wp.constant(16.0)  # sqrt8 steps per unit of sqrt(cost): a power of two, so decoding is exact
 _SQRT_MAX = wp.constant(255.0)
 
-PRECISIONS = {"single": wp.float32, "half": wp.float16, "fixed16": wp.uint16, "sqrt8": wp.uint8}
+PRECISIONS = {"single": wp.float32, "half": wp.float16, "fixed16": wp.uint16, "sqrt8": wp.uint8,
+              "fixed16x4": wp.uint64}
+PACK = 4  # fixed16x4 candidates per uint64 word; every element's costs fit a wp.vec4
 # The coarse levels' storage where it differs from the matching volume's.
-_LEVEL_PRECISION = {"sqrt8": "fixed16"}
+_LEVEL_PRECISION = {"sqrt8": "fixed16"}  # fixed16x4's levels are packed too: elements must match
 DEFAULT_PRECISION = "fixed16"  # every stitching metric within 0.6 % of float32 (profiling/PERFORMANCE.md)
-# Kernels with one thread per cell that loop over the cell's N slices (the matching by cell, the pyramid's
-# per-cell levels, the selection) take them this many at a time: a group's loads are all issued before the
-# first of its values is used, so that a thread keeps a group's loads in flight instead of waiting on each
-# slice's in turn (memory-level parallelism). Each slice's value is computed as it would be alone: the
-# volumes do not change. A module-level int, so that the group's loops are unrolled. Measured on an H100
-# (published frame, captured graph; profiling/results/2026-12-21-h100): 1 (one slice at a time) 2.13 ms,
-# 2 2.16, 8 2.73; the level-1 downsampling alone 0.22 ms at 1 against 0.57 at 8 (the registers a group
-# holds probably cost more than the loads in flight gain), so the default is 1.
-SLICE_GROUP = 1
 
 
 def dtype_of(precision: str):
@@ -114,19 +115,108 @@ def store_cost(a: wp.array3d(dtype=wp.uint8), i: int, y: int, x: int, v: float):
 
 
 @wp.func
-def store_group(a: wp.array3d(dtype=Any), first: int, count: int, y: int, x: int,
-                values: wp.types.vector(length=SLICE_GROUP, dtype=wp.float32)):
-    """Slices first .. first + count - 1 of cell (y, x) from a group's values (those of a last group beyond
-    the volume's ``count`` slices are dropped): the stores of a SLICE_GROUP loop."""
-    for j in range(SLICE_GROUP):
-        if j < count:
-            store_cost(a, first + j, y, x, values[j])
+def _fixed16_at(word: wp.uint64, j: int):
+    """Candidate j (0..3) of a fixed16x4 word, decoded."""
+    return fixed16_value(wp.uint16((word >> wp.uint64(16 * j)) & wp.uint64(0xFFFF)))
+
+
+@wp.func
+def load_cost(a: wp.array3d(dtype=wp.uint64), i: int, y: int, x: int):
+    return _fixed16_at(a[i / PACK, y, x], i % PACK)
+
+
+# One candidate per element: element k is candidate k.
+@wp.func
+def element_slices(a: wp.array3d(dtype=wp.float32)):
+    return 1
+
+
+@wp.func
+def element_slices(a: wp.array3d(dtype=wp.float16)):
+    return 1
+
+
+@wp.func
+def element_slices(a: wp.array3d(dtype=wp.uint16)):
+    return 1
+
+
+@wp.func
+def element_slices(a: wp.array3d(dtype=wp.uint8)):
+    return 1
+
+
+@wp.func
+def element_slices(a: wp.array3d(dtype=wp.uint64)):
+    return PACK
+
+
+@wp.func
+def load_element(a: wp.array3d(dtype=Any), k: int, y: int, x: int):
+    """Element k of cell (y, x): its one cost in entry 0 (one-candidate storages)."""
+    return wp.vec4(load_cost(a, k, y, x), 0.0, 0.0, 0.0)
+
+
+@wp.func
+def load_element(a: wp.array3d(dtype=wp.uint64), k: int, y: int, x: int):
+    """Word k of cell (y, x): candidates 4k .. 4k + 3, decoded, in one load."""
+    word = a[k, y, x]
+    return wp.vec4(_fixed16_at(word, 0), _fixed16_at(word, 1), _fixed16_at(word, 2), _fixed16_at(word, 3))
+
+
+@wp.func
+def store_element(a: wp.array3d(dtype=Any), k: int, y: int, x: int, v: wp.vec4):
+    """Element k of cell (y, x) from v's entry 0 (one-candidate storages)."""
+    store_cost(a, k, y, x, v[0])
+
+
+@wp.func
+def store_element(a: wp.array3d(dtype=wp.uint64), k: int, y: int, x: int, v: wp.vec4):
+    """Word k of cell (y, x) from v's four costs, coded as fixed16, in one store."""
+    word = wp.uint64(0)
+    for j in range(PACK):
+        word = word | (wp.uint64(fixed16_code(v[j])) << wp.uint64(16 * j))
+    a[k, y, x] = word
+
+
+def element_slices_of(dtype) -> int:
+    """The candidates an element of a ``dtype`` volume holds (host twin of ``element_slices``)."""
+    return PACK if dtype == wp.uint64 else 1
+
+
+def elements(slices: int, dtype) -> int:
+    """The elements that hold ``slices`` candidates in a ``dtype`` volume; ValueError where they do not fill
+    whole elements."""
+    s = element_slices_of(dtype)
+    if slices % s:
+        raise ValueError(f"fixed16x4 packs {s} candidates to a word: the candidates of a volume must be a "
+                         f"multiple of {s}, got {slices} (fixed16 stores any number)")
+    return slices // s
+
+
+def empty(slices: int, height: int, width: int, dtype, device) -> wp.array:
+    """An uninitialised volume of ``slices`` candidates (all references' together) over height x width."""
+    return wp.empty((elements(slices, dtype), height, width), dtype=dtype, device=device)
+
+
+def slice_count(volume: wp.array) -> int:
+    """The candidates a volume holds (all references' together)."""
+    return volume.shape[0] * element_slices_of(volume.dtype)
+
+
+def candidate_view(volume: wp.array, first: int, count: int) -> wp.array:
+    """Candidates first .. first + count - 1 of a volume, as a view (whole elements: one reference's part of
+    a stacked volume)."""
+    return volume[elements(first, volume.dtype):elements(first + count, volume.dtype)]
 
 
 def encode(values: np.ndarray, precision: str) -> np.ndarray:
-    """NumPy twin of ``store_cost``: float costs as stored in ``precision``."""
+    """NumPy twin of ``store_element``: (N, ...) float costs as stored in ``precision`` ((N / 4, ...) words
+    for fixed16x4)."""
     dtype_of(precision)  # raises with the valid names
     v = np.asarray(values, dtype=np.float32)
+    if precision == "fixed16x4":
+        return pack(encode(v, "fixed16"))
     if precision == "fixed16":
         return np.clip(np.floor(v * np.float32(FIXED_STEPS) + np.float32(0.5)), 0, _FIXED_MAX).astype(np.uint16)
     if precision == "sqrt8":
@@ -136,12 +226,33 @@ def encode(values: np.ndarray, precision: str) -> np.ndarray:
 
 
 def decode(stored: np.ndarray) -> np.ndarray:
-    """NumPy twin of ``load_cost``: stored costs (float32, float16, fixed16 uint16 or sqrt8 uint8) as
-    float32."""
+    """NumPy twin of ``load_cost``: stored costs (float32, float16, fixed16 uint16, sqrt8 uint8 or fixed16x4
+    uint64 words, unpacked to (N, ...)) as float32."""
     s = np.asarray(stored)
+    if s.dtype == np.uint64:
+        return decode(unpack(s))
     if s.dtype == np.uint8:
         q = s.astype(np.float32) * np.float32(1.0 / SQRT_STEPS)
         return q * q
     if s.dtype == np.uint16:
         return s.astype(np.float32) * np.float32(1.0 / FIXED_STEPS)
     return s.astype(np.float32)
+
+
+def pack(codes: np.ndarray) -> np.ndarray:
+    """(N, ...) fixed16 codes -> (N / 4, ...) fixed16x4 words: candidate 4k + j in bits 16j of word k."""
+    c = np.asarray(codes, dtype=np.uint16)
+    elements(c.shape[0], wp.uint64)  # raises where N is not a multiple of 4
+    words = c.reshape((c.shape[0] // PACK, PACK) + c.shape[1:]).astype(np.uint64)
+    out = np.zeros((words.shape[0],) + c.shape[1:], dtype=np.uint64)
+    for j in range(PACK):
+        out |= words[:, j] << np.uint64(16 * j)
+    return out
+
+
+def unpack(words: np.ndarray) -> np.ndarray:
+    """``pack``'s inverse: (K, ...) words -> (4K, ...) fixed16 codes."""
+    w = np.asarray(words, dtype=np.uint64)
+    codes = np.stack([((w >> np.uint64(16 * j)) & np.uint64(0xFFFF)).astype(np.uint16) for j in range(PACK)],
+                     axis=1)
+    return codes.reshape((w.shape[0] * PACK,) + w.shape[1:])

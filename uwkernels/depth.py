@@ -16,7 +16,7 @@ import warp as wp
 
 from .aggregate import Pyramid, as_planes, mix_with_coarse, upsample_stencil
 from .bands import launch_rows
-from .coststore import SLICE_GROUP, load_cost
+from .coststore import PACK, element_slices, load_cost, load_element
 from .sweep import INVALID_COST
 
 
@@ -64,10 +64,10 @@ def winner_takes_all(cost: wp.array3d(dtype=Any), raw: wp.array3d(dtype=Any), se
                      distance: wp.array3d(dtype=wp.float32)):
     """Distance along the cell's water ray (metres) from the aggregated ``cost``, 0 where no camera could
     match the cell (``raw``: the cost before aggregation, which tells; ``cost`` itself without a pyramid).
-    R references at once, launched (R, M, M): reference r's candidates are slices [r * N, (r + 1) * N) of
-    the (R * N, M, M) volumes, its cells plane r of ``selected``, ``valid`` and ``distance`` (R, M, M)."""
+    R references at once, launched (R, M, M): reference r's candidates are [r * N, (r + 1) * N) of the
+    stacked volumes (``coststore``), its cells plane r of ``selected``, ``valid`` and ``distance`` (R, M, M)."""
     r, y, x = wp.tid()
-    n = cost.shape[0] / distance.shape[0]
+    n = cost.shape[0] * element_slices(cost) / distance.shape[0]
     base = r * n
     if selected[r, y, x] < 0 or valid[r, y, x] == wp.uint8(0):
         distance[r, y, x] = 0.0
@@ -103,8 +103,9 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array3
     the launch (rows on axis 1)."""
     r, y, x = wp.tid()
     y = y + row0
-    n = fine.shape[0] / fine_guide.shape[0]
-    base = r * n
+    e = fine.shape[0] / fine_guide.shape[0]
+    per = element_slices(fine)
+    n = e * per
     if selected[r, y, x] < 0 or valid[r, y, x] == wp.uint8(0):
         distance[r, y, x] = 0.0
         return
@@ -116,23 +117,21 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array3
     prev = float(0.0)
     want_plus = bool(False)
     seen = bool(False)
-    for i0 in range(0, n, SLICE_GROUP):
-        # A group's loads first (coststore.SLICE_GROUP), then its candidates in turn.
-        values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
-        for j in range(SLICE_GROUP):
-            i = base + wp.min(i0 + j, n - 1)
-            f = load_cost(fine, i, y, x)  # read once: the mix and whether a camera saw the candidate
-            values[j] = mix_with_coarse(f, coarse, i, cells, w, lam, use_up)
-            if seen_cost(f):
-                seen = True
-        for j in range(SLICE_GROUP):
-            if i0 + j < n:
+    for k in range(e):
+        # An element's costs (one candidate, or a packed word's four) are read once: the mix and whether a
+        # camera saw the candidate; then its candidates in turn.
+        f = load_element(fine, r * e + k, y, x)
+        values = mix_with_coarse(f, coarse, r * e + k, cells, w, lam, use_up)
+        for j in range(PACK):
+            if j < per:
+                if seen_cost(f[j]):
+                    seen = True
                 v = values[j]
                 if want_plus:
                     c_plus = v
                     want_plus = False
                 if best < 0 or v < cbest:
-                    best = i0 + j
+                    best = k * per + j
                     cbest = v
                     c_minus = prev
                     want_plus = True

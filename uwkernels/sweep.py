@@ -28,7 +28,8 @@ import warp as wp
 
 from . import camera as camera_mod
 from .bands import launch_rows
-from .coststore import SLICE_GROUP, store_cost, store_group
+from . import coststore
+from .coststore import PACK, element_slices, store_element
 from .sample import bilinear
 
 # Cost of a candidate the selected camera cannot see: a poor but bounded match on the 0-255 scale, so that
@@ -222,20 +223,35 @@ def colour_cost(images: Any, cam: int, uv_packed: wp.uint32, inv_scale: float, g
     return float(INVALID_COST)
 
 
+@wp.func
+def element_costs(images: Any, cam: int, sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, g: wp.vec3,
+                  first: int, count: int, y: int, x: int):
+    """eq. 17 for candidates first .. first + count - 1 (count <= 4) of cell (y, x) seen from camera cam
+    (< 0: none), in a vec4's first entries: their samples are all issued before the element is stored."""
+    values = wp.vec4(float(INVALID_COST))
+    if cam >= 0:
+        for j in range(PACK):
+            if j < count:
+                values[j] = colour_cost(images, cam, sweep_uv[first + j, y, x], inv_scale, g)
+    return values
+
+
 @wp.kernel(enable_backward=False)
 def matching_cost(images: Any, guide: wp.array2d(dtype=wp.vec3), selected: wp.array2d(dtype=wp.int32),
                   sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int, cost: wp.array3d(dtype=Any)):
     """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale), one
-    thread per candidate and cell. images: the prepared images (``sample.IMAGE_PRECISIONS``) or
-    ``sample.CameraTextures``; sweep_uv: the packed sweep grid (pack_pixel with 1 / inv_scale); cost in any
-    ``coststore`` storage; row0: the first row of the launch (``bands.launch_rows``)."""
-    i, y, x = wp.tid()
+    thread per element of the volume and cell (launched like the volume: a candidate, or four of a packed
+    word). images: the prepared images (``sample.IMAGE_PRECISIONS``) or ``sample.CameraTextures``;
+    sweep_uv: the packed sweep grid (pack_pixel with 1 / inv_scale); cost in any ``coststore`` storage;
+    row0: the first row of the launch (``bands.launch_rows``)."""
+    k, y, x = wp.tid()
     y = y + row0
+    per = element_slices(cost)
     cam = selected[y, x]
-    value = float(INVALID_COST)
+    g = wp.vec3(0.0)
     if cam >= 0:
-        value = colour_cost(images, cam, sweep_uv[i, y, x], inv_scale, guide[y, x])
-    store_cost(cost, i, y, x, value)
+        g = guide[y, x]
+    store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
 
 
 @wp.kernel(enable_backward=False)
@@ -245,22 +261,16 @@ def matching_cost_cells(images: Any, guide: wp.array2d(dtype=wp.vec3), selected:
     """``matching_cost`` with one thread per cell for all its candidates: the cell's camera and reference
     colour are read once, and its candidates, in turn, sample neighbouring texels along the epipolar curve
     (cache hits), where ``matching_cost``, whose candidate index varies slowest, sweeps the whole image once
-    per candidate. The same values. The candidates are taken SLICE_GROUP at a time (``coststore``)."""
+    per element. The same values. The candidates are taken an element at a time (``coststore``)."""
     y, x = wp.tid()
     y = y + row0
+    per = element_slices(cost)
     cam = selected[y, x]
-    n = cost.shape[0]
-    if cam < 0:
-        for i in range(n):
-            store_cost(cost, i, y, x, float(INVALID_COST))
-        return
-    g = guide[y, x]
-    for i0 in range(0, n, SLICE_GROUP):
-        # A group's samples first (coststore.SLICE_GROUP: their loads in flight together), then its stores.
-        values = wp.vector(dtype=wp.float32, length=SLICE_GROUP)
-        for j in range(SLICE_GROUP):
-            values[j] = colour_cost(images, cam, sweep_uv[wp.min(i0 + j, n - 1), y, x], inv_scale, g)
-        store_group(cost, i0, n - i0, y, x, values)
+    g = wp.vec3(0.0)
+    if cam >= 0:
+        g = guide[y, x]
+    for k in range(cost.shape[0]):
+        store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
 
 
 MATCHING_ORDERS = ("candidates", "cells")  # matching_cost, matching_cost_cells
@@ -269,12 +279,16 @@ DEFAULT_MATCHING_ORDER = "candidates"
 
 def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.array, inv_scale: float,
                     cost: wp.array, device, row_bands: int = 1, order: str = DEFAULT_MATCHING_ORDER) -> None:
-    """The matching cost of one reference into ``cost`` (N, M, M), by ``order`` (``MATCHING_ORDERS``): one
-    thread per candidate and cell, or per cell for all candidates; in ``row_bands`` CPU threads."""
+    """The matching cost of one reference into ``cost`` (a ``coststore`` volume of N candidates over M x M
+    cells), by ``order`` (``MATCHING_ORDERS``): one thread per element (a candidate, or a packed word) and
+    cell, or per cell for all candidates; in ``row_bands`` CPU threads."""
     inputs = [images, guide, selected, sweep_uv, inv_scale]
-    n, m_rows, m_cols = cost.shape
+    elements, m_rows, m_cols = cost.shape
+    if sweep_uv.shape[0] != coststore.slice_count(cost):
+        raise ValueError(f"the sweep grid has {sweep_uv.shape[0]} candidates, the cost volume "
+                         f"{coststore.slice_count(cost)}")
     if order == "candidates":
-        launch_rows(matching_cost, (n, m_rows, m_cols), inputs, [cost], device, row_bands, row_axis=1)
+        launch_rows(matching_cost, (elements, m_rows, m_cols), inputs, [cost], device, row_bands, row_axis=1)
     elif order == "cells":
         launch_rows(matching_cost_cells, (m_rows, m_cols), inputs, [cost], device, row_bands)
     else:

@@ -32,9 +32,10 @@ class StitchConfig:
     sigma_s: float = aggregate.SIGMA_S
     pyramid_min_size: int = 4
     # Storage of the cost volume and its pyramid (uwkernels.coststore): "fixed16" (uint16, 1/256 of a colour
-    # level), "half" (float16), "single" (float32), or "sqrt8" (the matching volume in an 8-bit square-root
-    # code, the coarse levels in fixed16); the 16-bit ones halve the bytes of the matching and aggregation
-    # passes, sqrt8 halves the matching volume's again. fixed16 keeps every stitching metric within 0.6 % of
+    # level), "half" (float16), "single" (float32), "sqrt8" (the matching volume in an 8-bit square-root
+    # code, the coarse levels in fixed16), or "fixed16x4" (fixed16's costs, four candidates to a 64-bit
+    # word: one load or store for four; candidates a multiple of 4); the 16-bit ones halve the bytes of the
+    # matching and aggregation passes, sqrt8 halves the matching volume's again. fixed16 keeps every stitching metric within 0.6 % of
     # float32, float16 moves some by up to 1.8 % (profiling/PERFORMANCE.md).
     cost_precision: str = coststore.DEFAULT_PRECISION
     # The three fields below change only how the matching runs, not what it computes beyond rounding; each
@@ -106,7 +107,12 @@ class StitchConfig:
             problems.append(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
             return False
 
-        one_of("cost_precision", coststore.PRECISIONS)
+        if one_of("cost_precision", coststore.PRECISIONS) and self.candidates >= 3:
+            per = coststore.element_slices_of(coststore.dtype_of(self.cost_precision))
+            if self.candidates % per:
+                problems.append(f"cost precision {self.cost_precision!r} packs {per} candidates to a word: "
+                                f"candidates must be a multiple of {per}, got {self.candidates} "
+                                f"(fixed16 stores the same costs for any number)")
         one_of("image_precision", sample.IMAGE_PRECISIONS)
         if one_of("sampler", sample.SAMPLERS) and self.sampler == "texture":
             if self.image_precision != "half":
@@ -229,7 +235,7 @@ class Stitcher:
         # them in one launch per level (aggregate.Pyramid): each reference's entries are views of its part.
         R = len(self.refs)
         self.guides = wp.empty((R, M, M), dtype=wp.vec3, device=dev)
-        self.costs = wp.empty((R * n, M, M), dtype=cost_dtype, device=dev)
+        self.costs = coststore.empty(R * n, M, M, cost_dtype, dev)
         self.distances = wp.empty((R, M, M), dtype=wp.float32, device=dev)
         self.selected = wp.empty((R, M, M), dtype=wp.int32, device=dev)
         self.valid = wp.empty((R, M, M), dtype=wp.uint8, device=dev)
@@ -237,7 +243,7 @@ class Stitcher:
             ref["index"] = r
             ref["T_rig_ref"] = T[r]
             ref["guide"] = self.guides[i]
-            ref["cost"] = self.costs[i * n:(i + 1) * n]
+            ref["cost"] = coststore.candidate_view(self.costs, i * n, n)
             ref["distance"] = self.distances[i]
             for key in ("selected", "valid"):
                 stacked = getattr(self, key)[i]

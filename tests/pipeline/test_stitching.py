@@ -168,6 +168,20 @@ def test_16_bit_cost_storage_keeps_the_distances(scene, stitched, stitched_singl
     assert abs(m_b["inv_mae"] - m_a["inv_mae"]) < 0.05 * m_a["inv_mae"] + 1e-4, (m_a, m_b)
 
 
+def test_packed_cost_storage_gives_the_fixed16_panorama(scene, stitched):
+    """cost_precision "fixed16x4" packs fixed16's codes four candidates to a word: the stitched frame
+    (distances, colours, points) is the fixed16 one to the bit on the CPU, in row bands too."""
+    rig, frames, _ = scene
+    st, a = stitched
+    packed = Stitcher(rig, _config(cost_precision="fixed16x4"), "cpu", row_bands=2).build()
+    assert packed.costs.dtype == wp.uint64 and packed.costs.shape[0] == len(packed.refs) * 24 // 4
+    assert packed.refs[0]["cost"].shape == (6, 96, 96)
+    b = packed.stitch_numpy(frames)
+    assert set(a) == set(b)
+    for key in a:
+        np.testing.assert_array_equal(b[key], a[key], err_msg=key)
+
+
 def test_half_precision_images_keep_the_panorama(scene, stitched):
     """image_precision "half" stores the prepared images in float16 (1/8 of a colour level at 128-255): the
     distances stay those of float32 images within a small share of the candidate spacing, the colours
@@ -222,6 +236,9 @@ def test_bad_input(scene, stitched, tmp_path):
     for ratio in (0.5, float("nan")):
         with pytest.raises(Uw360Error, match=r"inpaint_blend_ratio must be >= 1 .*got"):
             Stitcher(rig, _config(inpaint_blend_ratio=ratio), "cpu")
+    with pytest.raises(Uw360Error, match=r"'fixed16x4' packs 4 candidates to a word: candidates must be a multiple "
+                                         r"of 4, got 22 \(fixed16 stores"):
+        Stitcher(rig, _config(cost_precision="fixed16x4", candidates=22), "cpu")
     with pytest.raises(Uw360Error, match=r"image_precision must be one of 'single', 'half', got 'fp8'"):
         Stitcher(rig, _config(image_precision="fp8"), "cpu")
     with pytest.raises(Uw360Error, match=r"texture sampler filters float16 images: it needs image_precision 'half'"):

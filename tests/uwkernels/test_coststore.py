@@ -11,8 +11,24 @@ from uwkernels import coststore, sweep
 
 @wp.kernel
 def _round_trip(src: wp.array3d(dtype=wp.float32), stored: wp.array3d(dtype=Any), back: wp.array3d(dtype=wp.float32)):
+    """One thread per element of the stored volume: its candidates stored as one element, loaded back."""
+    k, y, x = wp.tid()
+    per = coststore.element_slices(stored)
+    v = wp.vec4(0.0)
+    for j in range(coststore.PACK):
+        if j < per:
+            v[j] = src[k * per + j, y, x]
+    coststore.store_element(stored, k, y, x, v)
+    e = coststore.load_element(stored, k, y, x)
+    for j in range(coststore.PACK):
+        if j < per:
+            back[k * per + j, y, x] = e[j]
+
+
+@wp.kernel
+def _load_each(stored: wp.array3d(dtype=Any), back: wp.array3d(dtype=wp.float32)):
+    """One thread per candidate: ``load_cost``."""
     i, y, x = wp.tid()
-    coststore.store_cost(stored, i, y, x, src[i, y, x])
     back[i, y, x] = coststore.load_cost(stored, i, y, x)
 
 
@@ -22,18 +38,24 @@ def test_store_and_load_match_numpy(device, rng, precision):
     it: the kernel stores what ``encode`` gives and loads what ``decode`` gives; a 16-bit fixed-point
     cost is within half a step (1/512) of the float32 one on [0, 256), clamped outside it; an 8-bit
     square-root cost within half a step of its square root (1/32) on [0, 254], clamped outside it."""
-    v = rng.uniform(0, 255, size=(3, 17, 29)).astype(np.float32)
+    v = rng.uniform(0, 255, size=(8, 17, 29)).astype(np.float32)
     edges = [0.0, 1e-6, 1 / 512, 3 / 512, float(sweep.INVALID_COST), 255.0, 255.998, 256.5, 400.0, -3.0]
     v[0, 0, :len(edges)] = edges
     src = wp.array(v, device=device)
     dtype = coststore.dtype_of(precision)
-    stored = wp.zeros(v.shape, dtype=dtype, device=device)
+    stored = coststore.empty(v.shape[0], *v.shape[1:], dtype, device)
+    assert coststore.slice_count(stored) == v.shape[0]
     back = wp.zeros(v.shape, dtype=wp.float32, device=device)
-    wp.launch(_round_trip, dim=v.shape, inputs=[src], outputs=[stored, back], device=device)
+    each = wp.zeros(v.shape, dtype=wp.float32, device=device)
+    wp.launch(_round_trip, dim=stored.shape, inputs=[src], outputs=[stored, back], device=device)
+    wp.launch(_load_each, dim=v.shape, inputs=[stored], outputs=[each], device=device)
     enc = coststore.encode(v, precision)
     assert enc.dtype == stored.numpy().dtype
     np.testing.assert_array_equal(stored.numpy(), enc)
     np.testing.assert_array_equal(back.numpy(), coststore.decode(enc))
+    np.testing.assert_array_equal(each.numpy(), back.numpy())
+    if precision == "fixed16x4":  # fixed16's codes, packed
+        np.testing.assert_array_equal(coststore.unpack(stored.numpy()), coststore.encode(v, "fixed16"))
     b = back.numpy()
     assert b[0, 0, 4] == float(sweep.INVALID_COST)  # the invalid cost is exact in every storage
     inside = (v >= 0) & (v < 256 - 1 / 512)
@@ -57,6 +79,25 @@ def test_store_and_load_match_numpy(device, rng, precision):
         big = v[inside] > 8
         half_err = np.abs(v[inside][big].astype(np.float16).astype(np.float32) - v[inside][big])
         assert err[big].mean() < 0.5 * half_err.mean()
+
+
+def test_pack_round_trip_and_bit_order(rng):
+    """Candidate 4k + j of a fixed16x4 volume sits in bits 16j of word k; ``unpack`` inverts ``pack``; a
+    volume, a view of a reference's candidates and a stacked volume count their candidates; a number of
+    candidates that fills no whole word is refused, naming the multiple."""
+    codes = rng.integers(0, 65536, size=(8, 5, 3), dtype=np.uint16)
+    words = coststore.pack(codes)
+    assert words.shape == (2, 5, 3) and words.dtype == np.uint64
+    assert np.array_equal(coststore.unpack(words), codes)
+    assert int(words[1, 2, 1]) >> 32 & 0xFFFF == int(codes[6, 2, 1])
+    volume = coststore.empty(12, 5, 3, wp.uint64, "cpu")
+    assert volume.shape == (3, 5, 3) and coststore.slice_count(volume) == 12
+    assert coststore.candidate_view(volume, 4, 8).shape == (2, 5, 3)
+    assert coststore.empty(3, 5, 3, wp.uint16, "cpu").shape == (3, 5, 3)
+    for bad in (lambda: coststore.pack(codes[:6]), lambda: coststore.empty(6, 5, 3, wp.uint64, "cpu"),
+                lambda: coststore.candidate_view(volume, 2, 4)):
+        with pytest.raises(ValueError, match="multiple of 4"):
+            bad()
 
 
 def test_unknown_precision_is_named():

@@ -63,8 +63,10 @@ def _exercise():
 
     for precision in coststore.PRECISIONS:
         dtype = coststore.dtype_of(precision)
-        pyr = aggregate.Pyramid(2, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30)
-        pyr.run(wp.zeros((2, 12, 12), dtype=dtype, device="cpu"), wp.zeros((12, 12), dtype=wp.vec3, device="cpu"))
+        pyr = aggregate.Pyramid(4, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30)
+        cost = coststore.empty(4, 12, 12, dtype, "cpu")
+        cost.zero_()
+        pyr.run(cost, wp.zeros((12, 12), dtype=wp.vec3, device="cpu"))
 
 
 def _compile_loaded(arch: int) -> dict:

@@ -212,7 +212,9 @@ def test_packed_sweep_pixels_round_trip(device, rng):
 # volume's coarse levels are fixed16 (coststore.level_precision).
 _STORE_TOL = {"single": dict(rtol=1e-4, atol=1e-3), "half": dict(rtol=1e-3, atol=1e-3),
               "fixed16": dict(rtol=1e-4, atol=1e-3 + 0.5 / coststore.FIXED_STEPS)}
-_STORAGES = list(coststore.PRECISIONS)  # every storage, as test_coststore
+# The storages of one candidate an element, against the float64 reference; fixed16x4 (fixed16's codes,
+# packed) is held to fixed16's volumes bit for bit (test_packed_storage_equals_fixed16).
+_STORAGES = [p for p in coststore.PRECISIONS if p != "fixed16x4"]
 
 
 def _level(precision):
@@ -491,6 +493,88 @@ def test_pyramid_of_stacked_references_equals_each_alone(device, rng, slice_cell
         for level in range(1, alone.levels):
             np.testing.assert_array_equal(both.guides[level].numpy()[r], alone.guides[level].numpy()[0])
     assert (distance.numpy()[1, :4, :4] == 0).all() and (distance.numpy() > 0).mean() > 0.5
+
+
+def test_packed_storage_equals_fixed16(device, rng):
+    """fixed16x4 (four candidates a uint64 word) gives fixed16's matching volume, pyramid levels,
+    aggregated volume and distances: the matching in both orders and CPU row bands, the pyramid per cell and
+    per element, two references stacked, the fused selection and the plain winner-takes-all, on odd grid
+    sizes and with unseen cells. The same float32 arithmetic per candidate: equal to the bit on the CPU; on
+    CUDA the compiler may contract each kernel's sums differently."""
+    h = w = 21
+    n, R = 8, 2
+    inv_near, inv_far = 1 / 0.55, 1 / 100.0
+    ref_img = rng.uniform(0, 255, size=(h, w + 8, 3))
+    images = _stack([ref_img[:, :w], np.roll(ref_img, 2, axis=1)[:, :w]]).to(device)
+    guide = wp.array(ref_img[:, :w].astype(np.float32), dtype=wp.vec3, device=device)
+    yy, xx = np.mgrid[0:h, 0:w]
+    uv = np.stack([np.stack([xx + 0.7 * i - 1.0, yy + 0.1 * i], axis=-1) for i in range(n)]).astype(np.float32)
+    uv[3, 4, 5] = np.nan
+    selected = np.ones((h, w), dtype=np.int32)
+    selected[0, :3] = -1
+    scale = sweep.pack_scale(w, h)
+    sweep_uv = wp.array(sweep.pack_pixels(uv, scale), dtype=wp.uint32, device=device)
+    sel = wp.array(selected, device=device)
+    exact = device == "cpu"
+
+    def same(a, b, what):
+        if exact:
+            np.testing.assert_array_equal(a, b, err_msg=what)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1.5 / 256, err_msg=what)
+
+    volumes = {}
+    for name in ("fixed16", "fixed16x4"):
+        dt = coststore.dtype_of(name)
+        for order, bands_ in (("candidates", 1), ("cells", 1), ("candidates", 3), ("cells", 2)):
+            c = coststore.empty(n, h, w, dt, device)
+            sweep.launch_matching(images, guide, sel, sweep_uv, 1.0 / scale, c, device, bands_, order)
+            volumes[name, order, bands_] = coststore.decode(c.numpy())
+    ref = volumes["fixed16", "candidates", 1]
+    assert (ref[:, 0, :3] == float(sweep.INVALID_COST)).all() and ref[3, 4, 5] == float(sweep.INVALID_COST)
+    assert 0 < np.median(ref) < 80
+    for key, v in volumes.items():
+        same(v, ref, f"matching {key}")
+    with pytest.raises(ValueError, match="sweep grid has 8 candidates, the cost volume 4"):
+        sweep.launch_matching(images, guide, sel, sweep_uv, 1.0, coststore.empty(4, h, w, wp.uint64, device), device)
+
+    # Two references' volumes stacked, each with its parabola and some unseen cells, through the pyramid.
+    vertex = rng.uniform(0.5, n - 1.5, size=(R, h, w))
+    cost = 2.0 * (np.arange(n)[None, :, None, None] - vertex[:, None]) ** 2 + rng.uniform(0, 6, size=(R, n, h, w))
+    cost[1, :, :4, :4] = float(sweep.INVALID_COST)
+    cost = cost.reshape(R * n, h, w)
+    guides = wp.array(rng.uniform(0, 255, size=(R, h, w, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+    planes_sel = wp.array(rng.integers(-1, 2, size=(R, h, w)).astype(np.int32), device=device)
+    planes_val = wp.array((rng.uniform(size=(R, h, w)) > 0.05).astype(np.uint8), device=device)
+    for slice_cells in (0, 40, 1 << 30):
+        out = {}
+        for name in ("fixed16", "fixed16x4"):
+            dt = coststore.dtype_of(name)
+            c = wp.array(coststore.encode(cost, name), dtype=dt, device=device)
+            pyr = aggregate.Pyramid(n, h, w, device, dtype=dt, slice_cells=slice_cells, references=R, row_bands=2)
+            d = wp.zeros((R, h, w), dtype=wp.float32, device=device)
+            depth.aggregate_and_select(pyr, c, guides, planes_sel, planes_val, inv_near, inv_far, d, row_bands=2)
+            volume = pyr.run(c, guides)
+            one = wp.zeros((R, h, w), dtype=wp.float32, device=device)  # winner-takes-all of the volume
+            wp.launch(depth.winner_takes_all, dim=(R, h, w), device=device,
+                      inputs=[volume, c, planes_sel, planes_val, inv_near, inv_far], outputs=[one])
+            out[name] = ([coststore.decode(l.numpy()) for l in pyr.costs[1:]], coststore.decode(volume.numpy()),
+                         d.numpy(), one.numpy())
+        a, b = out["fixed16"], out["fixed16x4"]
+        for l, (x, y) in enumerate(zip(a[0], b[0])):
+            same(y, x, f"level {l + 1}, slice_cells {slice_cells}")
+        same(b[1], a[1], f"aggregated volume, slice_cells {slice_cells}")
+        for x, y, what in ((a[2], b[2], "fused selection"), (a[3], b[3], "winner-takes-all")):
+            if exact:
+                np.testing.assert_array_equal(y, x, err_msg=what)
+            else:
+                assert np.mean(np.abs(y - x) <= 1e-4 * x + 1e-6) > 0.99, what
+        assert (a[2][1, :4, :4] == 0).all() and (a[2] > 0).mean() > 0.5
+    with pytest.raises(ValueError, match="multiple of 4"):
+        aggregate.Pyramid(6, h, w, device, dtype=wp.uint64)
+    pyr = aggregate.Pyramid(n, h, w, device, dtype=wp.uint64)
+    with pytest.raises(ValueError, match="both must be packed or neither"):
+        pyr.run(wp.zeros((n, h, w), dtype=wp.uint16, device=device), guide)
 
 
 def test_pyramid_refuses_inputs_of_another_shape(device):

@@ -10,7 +10,8 @@ DEVICE_PATTERN = re.compile(r"^(cpu|cuda(:\d+)?)$")
 # uwkernels.coststore.PRECISIONS and DEFAULT_PRECISION, named here so that parsing needs no Warp (a test
 # checks that they agree).
 COST_PRECISIONS = ("single", "half", "fixed16", "sqrt8", "fixed16x4")
-DEFAULT_COST_PRECISION = "fixed16"
+DEFAULT_COST_PRECISION = "fixed16x4"  # where the candidates are a multiple of 4; fixed16 otherwise
+COST_PRECISION_DEFAULT_TEXT = "fixed16x4 where the candidates are a multiple of 4, fixed16 otherwise"
 # uwkernels.sample.IMAGE_PRECISIONS, sample.SAMPLERS and sweep.MATCHING_ORDERS (checked by the same test;
 # their defaults depend on the device: pipeline.stitching.stitcher.DEVICE_KERNEL_DEFAULTS).
 IMAGE_PRECISIONS = ("single", "half")

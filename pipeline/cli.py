@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import Uw360Error
-from .argtypes import COST_PRECISIONS, DEFAULT_COST_PRECISION
+from .argtypes import COST_PRECISION_DEFAULT_TEXT, COST_PRECISIONS
 from .argtypes import positive_float as _positive_float, positive_int as _positive_int, device as _device
 from .stitching.options import add_kernel_options, kernel_overrides
 
@@ -678,8 +678,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_device(b)
     b.add_argument("--setting", choices=BENCH_STITCH_SETTINGS, default=None,
                    help="benchmark setting (default: published on CUDA, cpu on the CPU)")
-    b.add_argument("--cost-precision", choices=COST_PRECISIONS, default=DEFAULT_COST_PRECISION,
-                   help=f"storage of the cost volume and its pyramid (default: {DEFAULT_COST_PRECISION})")
+    b.add_argument("--cost-precision", choices=COST_PRECISIONS, default=None,
+                   help=f"storage of the cost volume and its pyramid (default: {COST_PRECISION_DEFAULT_TEXT})")
     add_kernel_options(b)
     b.add_argument("--repeats", type=_positive_int, default=20, metavar="N", help="timed runs per stage (default: 20)")
     b.add_argument("--json", default=None, metavar="FILE", help="also write the results as JSON to FILE")

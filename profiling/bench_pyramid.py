@@ -86,14 +86,17 @@ def launch_plan(pyr, volume_dtype=None) -> list[tuple[str, int]]:
     """What ``depth.aggregate_and_select`` launches, in order: (label, bytes the launch must move: the
     volumes it reads once and writes once, guides and distances included). volume_dtype: the storage of
     the matching volume, level 0 (default: the coarse levels')."""
-    size0 = wp.types.type_size_in_bytes(volume_dtype or pyr.dtype)
-    size = wp.types.type_size_in_bytes(pyr.dtype)
+    from uwkernels import coststore
+
+    # bytes a candidate (a fixed16x4 word holds four)
+    size0 = wp.types.type_size_in_bytes(volume_dtype or pyr.dtype) / coststore.element_slices_of(volume_dtype or pyr.dtype)
+    size = wp.types.type_size_in_bytes(pyr.dtype) / coststore.element_slices_of(pyr.dtype)
     texel = wp.types.type_size_in_bytes(wp.vec3)
     n, R = pyr.n, pyr.references
 
     def volume(level):
         h, w = pyr.shapes[level]
-        return R * n * h * w * (size0 if level == 0 else size)
+        return int(R * n * h * w * (size0 if level == 0 else size))
 
     def guide(level):
         h, w = pyr.shapes[level]
@@ -146,8 +149,8 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cuda:0" if wp.get_cuda_device_count() else "cpu")
     p.add_argument("--matching", type=int, default=None, help="grid size (default 1024 CUDA, 128 CPU)")
     p.add_argument("--candidates", type=int, default=32)
-    p.add_argument("--precision", default="fixed16", choices=tuple(coststore.PRECISIONS),
-                   help="storage of the costs (StitchConfig.cost_precision)")
+    p.add_argument("--precision", default=coststore.DEFAULT_PRECISION, choices=tuple(coststore.PRECISIONS),
+                   help=f"storage of the costs (StitchConfig.cost_precision; default {coststore.DEFAULT_PRECISION})")
     p.add_argument("--references", type=int, default=2, help="references aggregated at once (the stitcher's 2)")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--json", default=None)

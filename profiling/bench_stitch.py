@@ -65,7 +65,7 @@ def textured_frames(rig, seed: int = 0) -> np.ndarray:
 
 
 def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3,
-        cost_precision: str = coststore.DEFAULT_PRECISION, row_bands: int | None = None, **kernel_fields):
+        cost_precision: str | None = None, row_bands: int | None = None, **kernel_fields):
     """kernel_fields: StitchConfig's fields of ``stitching.options.KERNEL_FIELDS`` (None: the device's choice)."""
     from pipeline.stitching import StitchConfig, Stitcher
 
@@ -116,8 +116,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cuda:0" if wp.is_cuda_available() else "cpu")
     ap.add_argument("--setting", choices=sorted(SETTINGS), default=None)
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=coststore.DEFAULT_PRECISION,
-                    help="storage of the cost volume (StitchConfig.cost_precision)")
+    ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=None,
+                    help="storage of the cost volume (StitchConfig.cost_precision; default: fixed16x4 where the "
+                         "candidates are a multiple of 4, fixed16 otherwise)")
     add_kernel_options(ap)
     ap.add_argument("--row-bands", type=int, default=None,
                     help="CPU threads for the banded per-frame kernels (default: the CPU count)")

@@ -110,8 +110,9 @@ def main(argv=None) -> int:
     ap.add_argument("--candidates", type=int, default=32)
     ap.add_argument("--pano", default=None, help="WxH (default 512x256 CPU, 2048x1024 CUDA)")
     ap.add_argument("--supersample", type=int, default=2)
-    ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=coststore.DEFAULT_PRECISION,
-                    help="storage of the cost volume (StitchConfig.cost_precision)")
+    ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=None,
+                    help="storage of the cost volume (StitchConfig.cost_precision; default: fixed16x4 where the "
+                         "candidates are a multiple of 4, fixed16 otherwise)")
     add_kernel_options(ap)
     ap.add_argument("--inpaint-blend-ratio", type=float, default=None,
                     help="StitchConfig.inpaint_blend_ratio (default: StitchConfig's; 1: the farther side everywhere)")
@@ -177,7 +178,7 @@ def main(argv=None) -> int:
     setting = dict(device=args.device, scale=scale, cameras=f"4x{rig.cameras[0].width}x{rig.cameras[0].height}",
                    matching=matching, candidates=args.candidates, pano=f"{pw}x{ph}", supersample=args.supersample,
                    scene="tank", rig_pose="identity",
-                   cost_precision=args.cost_precision, image_precision=chosen.image_precision, sampler=chosen.sampler,
+                   cost_precision=chosen.cost_precision, image_precision=chosen.image_precision, sampler=chosen.sampler,
                    matching_order=chosen.matching_order,
                    inpaint_blend_ratio=cfg.inpaint_blend_ratio)
     keys = ["label", "coverage", "inv_mae", "inv_rmse", "bad_0.1", "bad_0.4", "measured_coverage", "measured_inv_mae",

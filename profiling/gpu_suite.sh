@@ -166,30 +166,28 @@ part3() {
   limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
-# quick: the figures that decide the newest changes: the headline frames of fixed16 and of fixed16x4 (its
-# candidates packed four to a word) against the same-card baseline, published and full; the cost layout's
-# kernels alone (bench_costlayout); the CUDA tests of the packed storage; the per-kernel profile of both; the
-# pyramid per launch; sqrt8; the live pipeline; then the remaining CUDA tests.
+# quick: the figures that decide the newest changes: the headline frames of fixed16x4 (the default at 32
+# and 64 candidates: four candidates packed to a word) and fixed16 against the same-card baseline,
+# published and full; the per-kernel profile with the copies; the CUDA tests of the packed storage and the
+# matching; the live pipeline; the accuracy of both against the unoptimised path's; then the remaining
+# CUDA tests.
 partquick() {
-  stitch_bench published fixed16 60
   stitch_bench published fixed16x4 60
+  stitch_bench published fixed16 60
   old_bench published
-  stitch_bench full fixed16 40
   stitch_bench full fixed16x4 40
-  costlayout
-  step "CUDA tests of the packed storage"
-  limited 100 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py \
-    tests/uwkernels/test_coststore.py -k "packed or store_and_load or known_shift or stacked"
-  step "per-kernel profile, published, fixed16 and fixed16x4"
-  limited 45 python -m profiling.profile_kernels --setting published --frames tank --cost-precision fixed16 \
-    --json "$OUT_DIR/kernels-published-cuda.json"
+  stitch_bench full fixed16 40
+  step "per-kernel profile with the copies, published, fixed16x4 and fixed16"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank --cost-precision fixed16x4 \
     --json "$OUT_DIR/kernels-published-fixed16x4-cuda.json"
-  step "cost pyramid and selection, per launch"
-  limited 40 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
-  limited 40 python -m profiling.bench_pyramid --device cuda:0 --precision fixed16x4 --json "$OUT_DIR/pyramid-fixed16x4-cuda.json"
-  stitch_bench published sqrt8 40
+  limited 45 python -m profiling.profile_kernels --setting published --frames tank --cost-precision fixed16 \
+    --json "$OUT_DIR/kernels-published-cuda.json"
+  step "CUDA tests of the packed storage and the matching"
+  limited 100 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py \
+    tests/uwkernels/test_coststore.py -k "packed or store_and_load or known_shift or stacked or matching"
   pipeline_bench 100 90
+  accuracy fixed16x4
+  accuracy fixed16
   cuda_tests 240
 }
 if [ -n "${PART:-}" ]; then "part$PART"; else part1; part2; part3; fi

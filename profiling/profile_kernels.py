@@ -3,8 +3,9 @@
 The stitcher of ``profiling.bench_stitch`` at a setting, fed either its smooth random texture or rendered
 tank-scene frames (the renderer's synthetic source: real depth structure, so that rasterisation and
 inpainting see the holes and discontinuities of a real frame). Every kernel launch of the per-frame
-sequence is timed by Warp's CUDA activity timing over ``--repeats`` frames; the table lists per kernel
-the launches per frame and the median device time per frame (all its launches summed).
+sequence is timed by Warp's CUDA activity timing over ``--repeats`` frames, with the copies and fills
+between the kernels (the texture fills among them); the table lists per kernel or copy the launches per
+frame and the median device time per frame (all its launches summed).
 Run: python -m profiling.profile_kernels --setting published --frames tank --json out.json
 """
 
@@ -21,6 +22,10 @@ import warp as wp
 from pipeline.stitching.options import KERNEL_FIELDS, add_kernel_options, kernel_overrides
 from profiling.harness import launch_timings
 from uwkernels import coststore
+
+
+# The device activities timed: kernels (Warp's and the runtime's) and the copies and fills between them.
+ACTIVITIES = wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY | wp.TIMING_MEMSET
 
 
 def tank_frames(rig, device: str) -> np.ndarray:
@@ -46,13 +51,15 @@ def profile(device: str, setting_name: str, frames_kind: str, repeats: int, conf
         stitcher(frames)
     wp.synchronize_device(device)
     per_frame = []
-    for results in launch_timings(lambda: stitcher(frames), repeats):
+    copies = []  # per frame, the copies' and fills' time (the texture fills among them)
+    for results in launch_timings(lambda: stitcher(frames), repeats, ACTIVITIES):
         sums = defaultdict(float)
         counts = defaultdict(int)
         for r in results:
             sums[r.name] += r.elapsed
             counts[r.name] += 1
         per_frame.append((sums, counts))
+        copies.append(sum(r.elapsed for r in results if r.filter & (wp.TIMING_MEMCPY | wp.TIMING_MEMSET)))
     names = list(per_frame[0][0])
     rows = []
     for name in names:
@@ -62,15 +69,16 @@ def profile(device: str, setting_name: str, frames_kind: str, repeats: int, conf
     total = float(np.median([sum(s.values()) for s, _ in per_frame]))
     dist = stitcher.pano_distance.numpy()
     info = dict(setting=setting_name, frames=frames_kind, device=wp.get_device(device).name,
-                kernel_total_ms=total, pano_valid_fraction=float((dist > 0).mean()),
+                kernel_total_ms=total, copies_ms=float(np.median(copies)), pano_valid_fraction=float((dist > 0).mean()),
                 config={k: v for k, v in (config_overrides or {}).items()},
                 **{f: getattr(stitcher.config, f) for f in KERNEL_FIELDS})
     return rows, info
 
 
 def table(rows, info) -> str:
-    lines = [f"{info['setting']} / {info['frames']} on {info['device']}: kernels {info['kernel_total_ms']:.3f} ms "
-             f"per frame, panorama distance valid on {100 * info['pano_valid_fraction']:.1f} %",
+    lines = [f"{info['setting']} / {info['frames']} on {info['device']}: kernels and copies "
+             f"{info['kernel_total_ms']:.3f} ms per frame (copies and fills {info['copies_ms']:.3f}), panorama "
+             f"distance valid on {100 * info['pano_valid_fraction']:.1f} %",
              f"{'kernel':<48} {'launches':>8} {'ms/frame':>9}"]
     for r in rows:
         lines.append(f"{r['kernel'][:48]:<48} {r['launches']:>8} {r['median_ms']:>9.4f}")

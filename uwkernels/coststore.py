@@ -44,7 +44,11 @@ PRECISIONS = {"single": wp.float32, "half": wp.float16, "fixed16": wp.uint16, "s
 PACK = 4  # fixed16x4 candidates per uint64 word; every element's costs fit a wp.vec4
 # The coarse levels' storage where it differs from the matching volume's.
 _LEVEL_PRECISION = {"sqrt8": "fixed16"}  # fixed16x4's levels are packed too: elements must match
-DEFAULT_PRECISION = "fixed16"  # every stitching metric within 0.6 % of float32 (profiling/PERFORMANCE.md)
+# The default storage: fixed16's codes (every stitching metric within 0.6 % of float32,
+# profiling/PERFORMANCE.md), packed four candidates to a word where the candidates fill whole words
+# (published frame on an H200 1.78 ms packed against 2.13 ms, profiling/results/2026-12-21-h200).
+DEFAULT_PRECISION = "fixed16x4"
+UNPACKED_DEFAULT = "fixed16"  # the default where the candidates do not fill whole words
 
 
 def dtype_of(precision: str):
@@ -53,6 +57,12 @@ def dtype_of(precision: str):
         return PRECISIONS[precision]
     except KeyError:
         raise ValueError(f"cost precision must be one of {', '.join(PRECISIONS)}, got {precision!r}") from None
+
+
+def default_precision(candidates: int) -> str:
+    """The default storage of a volume of ``candidates`` candidates: DEFAULT_PRECISION where they fill whole
+    words, UNPACKED_DEFAULT (the same costs) otherwise."""
+    return DEFAULT_PRECISION if candidates % element_slices_of(dtype_of(DEFAULT_PRECISION)) == 0 else UNPACKED_DEFAULT
 
 
 def level_precision(precision: str) -> str:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..argtypes import (COST_PRECISIONS, DEFAULT_COST_PRECISION, IMAGE_PRECISIONS, MATCHING_ORDERS, SAMPLERS,
+from ..argtypes import (COST_PRECISION_DEFAULT_TEXT, COST_PRECISIONS, IMAGE_PRECISIONS, MATCHING_ORDERS, SAMPLERS,
                         positive_float, positive_int, size)
 
 # What the options fall back to; the sizes (matching grid, candidates, panorama, colour nodes) come from the
@@ -44,9 +44,9 @@ def add_stitch_options(group, defaults: dict) -> None:
     group.add_argument("--max-dist", type=positive_float, default=None, metavar="M",
                        help=f"farthest candidate in metres (default: {DEFAULT_MAX_DIST_M:g})")
     group.add_argument("--cost-precision", choices=COST_PRECISIONS, default=None,
-                       help="storage of the cost volume and its pyramid: float32, float16, 16-bit fixed point, or the "
-                            "volume in an 8-bit square-root code and the pyramid in fixed point "
-                            f"(default: {DEFAULT_COST_PRECISION})")
+                       help="storage of the cost volume and its pyramid: float32, float16, 16-bit fixed point, the "
+                            "volume in an 8-bit square-root code and the pyramid in fixed point, or 16-bit fixed "
+                            f"point packed four candidates to a word (default: {COST_PRECISION_DEFAULT_TEXT})")
     group.add_argument("--inpaint-blend-ratio", type=float, default=None, metavar="R",
                        help=f"a hole whose parallax march finds distances on both sides, the farther less than R "
                             "times the nearer, takes their interpolation; else the farther (1: the farther "
@@ -100,7 +100,7 @@ def stitch_config(base: dict, args=None):
         min_dist=get("min_dist", DEFAULT_MIN_DIST_M), max_dist=get("max_dist", DEFAULT_MAX_DIST_M),
         matching_size=get("matching_size", base["matching_size"]), pano_width=pano[0], pano_height=pano[1],
         blend_nodes=base.get("blend_nodes", StitchConfig.blend_nodes),
-        cost_precision=get("cost_precision", DEFAULT_COST_PRECISION),
+        cost_precision=get("cost_precision", None),
         inpaint_blend_ratio=get("inpaint_blend_ratio", DEFAULT_INPAINT_BLEND_RATIO))
 
 

@@ -36,8 +36,10 @@ class StitchConfig:
     # code, the coarse levels in fixed16), or "fixed16x4" (fixed16's costs, four candidates to a 64-bit
     # word: one load or store for four; candidates a multiple of 4); the 16-bit ones halve the bytes of the
     # matching and aggregation passes, sqrt8 halves the matching volume's again. fixed16 keeps every stitching metric within 0.6 % of
-    # float32, float16 moves some by up to 1.8 % (profiling/PERFORMANCE.md).
-    cost_precision: str = coststore.DEFAULT_PRECISION
+    # float32, float16 moves some by up to 1.8 % (profiling/PERFORMANCE.md). None (default): fixed16x4 where
+    # the candidates are a multiple of 4, fixed16 otherwise (coststore.default_precision; the same costs),
+    # set by ``for_device``.
+    cost_precision: str | None = None
     # The three fields below change only how the matching runs, not what it computes beyond rounding; each
     # None (default) takes the device's choice, DEVICE_KERNEL_DEFAULTS (``for_device``).
     # Storage of the prepared camera images that matching and blending sample (uwkernels.sample): "single"
@@ -69,9 +71,12 @@ class StitchConfig:
         """This configuration with every kernel field left None (image_precision, sampler, matching_order)
         set to the choice of ``device`` ("cpu", "cuda:0", a Warp device): DEVICE_KERNEL_DEFAULTS of its
         kind, except that the texture sampler is taken only where it applies (float16 images, at most
-        four cameras), the kernel sampler otherwise. Fields already set are kept as they are."""
+        four cameras), the kernel sampler otherwise; and cost_precision left None to the default storage
+        of its candidates (``coststore.default_precision``). Fields already set are kept as they are."""
         table = DEVICE_KERNEL_DEFAULTS["cuda" if wp.get_device(device).is_cuda else "cpu"]
         fields = {}
+        if self.cost_precision is None:
+            fields["cost_precision"] = coststore.default_precision(self.candidates)
         image_precision = self.image_precision or table["image_precision"]
         if self.image_precision is None:
             fields["image_precision"] = image_precision
@@ -102,12 +107,12 @@ class StitchConfig:
 
         def one_of(name: str, options) -> bool:
             value = getattr(self, name)
-            if value in options or (value is None and name in KERNEL_FIELDS):  # None: the device's choice
+            if value in options or (value is None and name in KERNEL_FIELDS + ("cost_precision",)):  # None: the default
                 return True
             problems.append(f"{name} must be one of {', '.join(map(repr, options))}, got {value!r}")
             return False
 
-        if one_of("cost_precision", coststore.PRECISIONS) and self.candidates >= 3:
+        if one_of("cost_precision", coststore.PRECISIONS) and self.cost_precision and self.candidates >= 3:
             per = coststore.element_slices_of(coststore.dtype_of(self.cost_precision))
             if self.candidates % per:
                 problems.append(f"cost precision {self.cost_precision!r} packs {per} candidates to a word: "

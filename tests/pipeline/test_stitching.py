@@ -157,7 +157,7 @@ def test_16_bit_cost_storage_keeps_the_distances(scene, stitched, stitched_singl
     and pyramid in 16 bits (arithmetic stays float32): the distances stay those of the float32 path within
     a small share of the candidate spacing."""
     rig, frames, _ = scene
-    assert stitched[0].config.cost_precision == "fixed16"
+    assert stitched[0].config.cost_precision == "fixed16x4"  # the default for 24 candidates
     st, a = stitched_single
     half = Stitcher(rig, _config(cost_precision=precision), "cpu").build()
     assert half.refs[0]["cost"].dtype == dtype and st.refs[0]["cost"].dtype == wp.float32
@@ -169,14 +169,17 @@ def test_16_bit_cost_storage_keeps_the_distances(scene, stitched, stitched_singl
 
 
 def test_packed_cost_storage_gives_the_fixed16_panorama(scene, stitched):
-    """cost_precision "fixed16x4" packs fixed16's codes four candidates to a word: the stitched frame
-    (distances, colours, points) is the fixed16 one to the bit on the CPU, in row bands too."""
+    """cost_precision "fixed16x4" (the default where the candidates are a multiple of 4) packs fixed16's
+    codes four candidates to a word: the stitched frame (distances, colours, points) is the fixed16 one to
+    the bit on the CPU, in row bands too; 22 candidates take fixed16 by default."""
     rig, frames, _ = scene
-    st, a = stitched
-    packed = Stitcher(rig, _config(cost_precision="fixed16x4"), "cpu", row_bands=2).build()
+    packed, b = stitched
+    assert packed.config.cost_precision == "fixed16x4"
     assert packed.costs.dtype == wp.uint64 and packed.costs.shape[0] == len(packed.refs) * 24 // 4
     assert packed.refs[0]["cost"].shape == (6, 96, 96)
-    b = packed.stitch_numpy(frames)
+    st = Stitcher(rig, _config(cost_precision="fixed16"), "cpu", row_bands=2).build()
+    assert st.costs.dtype == wp.uint16
+    a = st.stitch_numpy(frames)
     assert set(a) == set(b)
     for key in a:
         np.testing.assert_array_equal(b[key], a[key], err_msg=key)
@@ -239,6 +242,7 @@ def test_bad_input(scene, stitched, tmp_path):
     with pytest.raises(Uw360Error, match=r"'fixed16x4' packs 4 candidates to a word: candidates must be a multiple "
                                          r"of 4, got 22 \(fixed16 stores"):
         Stitcher(rig, _config(cost_precision="fixed16x4", candidates=22), "cpu")
+    assert StitchConfig(candidates=22).for_device("cpu", 4).cost_precision == "fixed16"
     with pytest.raises(Uw360Error, match=r"image_precision must be one of 'single', 'half', got 'fp8'"):
         Stitcher(rig, _config(image_precision="fp8"), "cpu")
     with pytest.raises(Uw360Error, match=r"texture sampler filters float16 images: it needs image_precision 'half'"):
@@ -254,8 +258,8 @@ def test_bad_input(scene, stitched, tmp_path):
 
 def test_kernel_fields_left_to_the_device(scene, monkeypatch):
     """image_precision, sampler and matching_order left None take the device's choices
-    (DEVICE_KERNEL_DEFAULTS), the texture sampler only where it applies; fields the caller set stay, and the
-    caller's configuration is not changed."""
+    (DEVICE_KERNEL_DEFAULTS), the texture sampler only where it applies, and cost_precision the default
+    storage of the candidates; fields the caller set stay, and the caller's configuration is not changed."""
     from pipeline.stitching import stitcher as stitcher_module
 
     rig, _, _ = scene
@@ -273,7 +277,9 @@ def test_kernel_fields_left_to_the_device(scene, monkeypatch):
     assert (got.image_precision, got.sampler, got.matching_order) == ("single", "kernel", "cells")
     got = cfg.for_device("cpu", 5)  # textures hold at most four cameras
     assert (got.image_precision, got.sampler) == ("half", "kernel")
-    mine = dataclasses.replace(cfg, image_precision="single", sampler="kernel", matching_order="candidates")
+    assert cfg.cost_precision is None and got.cost_precision == "fixed16x4"
+    mine = dataclasses.replace(cfg, image_precision="single", sampler="kernel", matching_order="candidates",
+                               cost_precision="half")
     assert mine.for_device("cpu", 4) is mine
     five = Rig(rig.cameras + [dataclasses.replace(rig.cameras[0], name="extra")])
     assert Stitcher(five, cfg, "cpu").config.sampler == "kernel"  # and it validates

@@ -61,6 +61,9 @@ def test_launch_plan_follows_the_launches(slice_cells, references):
     sqrt8 = bench_pyramid.launch_plan(pyr, coststore.dtype_of("sqrt8"))
     assert [b for _, b in sqrt8[1:-1]] == [b for _, b in plan[1:-1]]
     assert plan[0][1] - sqrt8[0][1] == plan[-1][1] - sqrt8[-1][1] == R * n * 16 * 16
+    # fixed16x4 moves fixed16's bytes (four 2-byte codes a word)
+    packed = aggregate.Pyramid(n, m, m, "cpu", dtype=wp.uint64, slice_cells=slice_cells, references=references)
+    assert bench_pyramid.launch_plan(packed) == plan
 
 
 def test_main_runs_on_the_cpu(tmp_path, capsys):
@@ -75,5 +78,5 @@ def test_main_runs_on_the_cpu(tmp_path, capsys):
     assert doc["launches"] == []  # timed one by one on CUDA only
     assert len(doc["stages"]) == len(bench_pyramid.THRESHOLDS)
     assert np.isfinite([s["median_ms"] for s in doc["stages"]]).all()
-    assert coststore.dtype_of(doc["setting"]["precision"]) == wp.uint16
+    assert doc["setting"]["precision"] == coststore.DEFAULT_PRECISION == "fixed16x4"
     assert doc["setting"]["references"] == 2

@@ -227,12 +227,11 @@ def colour_cost(images: Any, cam: int, uv_packed: wp.uint32, inv_scale: float, g
 def element_costs(images: Any, cam: int, sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, g: wp.vec3,
                   first: int, count: int, y: int, x: int):
     """eq. 17 for candidates first .. first + count - 1 (count <= 4) of cell (y, x) seen from camera cam
-    (< 0: none), in a vec4's first entries: their samples are all issued before the element is stored."""
-    values = wp.vec4(float(INVALID_COST))
-    if cam >= 0:
-        for j in range(PACK):
-            if j < count:
-                values[j] = colour_cost(images, cam, sweep_uv[first + j, y, x], inv_scale, g)
+    (>= 0), in a vec4's first entries: their samples are all issued before the element is stored."""
+    values = wp.vec4(0.0)
+    for j in range(PACK):
+        if j < count:
+            values[j] = colour_cost(images, cam, sweep_uv[first + j, y, x], inv_scale, g)
     return values
 
 
@@ -246,12 +245,12 @@ def matching_cost(images: Any, guide: wp.array2d(dtype=wp.vec3), selected: wp.ar
     row0: the first row of the launch (``bands.launch_rows``)."""
     k, y, x = wp.tid()
     y = y + row0
-    per = element_slices(cost)
     cam = selected[y, x]
-    g = wp.vec3(0.0)
-    if cam >= 0:
-        g = guide[y, x]
-    store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
+    if cam < 0:  # no camera sees the cell
+        store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
+        return
+    per = element_slices(cost)
+    store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, guide[y, x], k * per, per, y, x))
 
 
 @wp.kernel(enable_backward=False)
@@ -264,11 +263,13 @@ def matching_cost_cells(images: Any, guide: wp.array2d(dtype=wp.vec3), selected:
     per element. The same values. The candidates are taken an element at a time (``coststore``)."""
     y, x = wp.tid()
     y = y + row0
-    per = element_slices(cost)
     cam = selected[y, x]
-    g = wp.vec3(0.0)
-    if cam >= 0:
-        g = guide[y, x]
+    if cam < 0:  # no camera sees the cell
+        for k in range(cost.shape[0]):
+            store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
+        return
+    per = element_slices(cost)
+    g = guide[y, x]
     for k in range(cost.shape[0]):
         store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
 

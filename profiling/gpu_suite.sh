@@ -78,16 +78,15 @@ accuracy() {
   limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$precision" "$@" \
     --out "$OUT_DIR/stitch-accuracy-$precision${label:+-$label}-cuda.json"
 }
-# group_variants: the published frame and the pyramid with each compile-time group size in turn (stitch.LARGE_QUAD_PX
-# for the rasteriser in three passes (0: one); coststore.SLICE_GROUP for the per-cell slice loops,
-# stitch.MARCH_GROUP for the inpainting's march), from copies of this tree with
+# group_variants: the published frame with each compile-time group size in turn (stitch.LARGE_QUAD_PX
+# for the rasteriser in three passes (0: one); stitch.MARCH_GROUP for the inpainting's march), from copies
+# of this tree with
 # the constant replaced (files *-CONST-G-*). Arguments CONST:FILE:G name the variants
 # (default: all of them).
 group_variants() {
   local name file g copy
   [ $# -eq 0 ] && set -- LARGE_QUAD_PX:uwkernels/stitch.py:16 LARGE_QUAD_PX:uwkernels/stitch.py:8 \
-    LARGE_QUAD_PX:uwkernels/stitch.py:32 SLICE_GROUP:uwkernels/coststore.py:4 SLICE_GROUP:uwkernels/coststore.py:16 \
-    MARCH_GROUP:uwkernels/stitch.py:2 MARCH_GROUP:uwkernels/stitch.py:8
+    LARGE_QUAD_PX:uwkernels/stitch.py:32 MARCH_GROUP:uwkernels/stitch.py:2 MARCH_GROUP:uwkernels/stitch.py:8
   for name in "$@"; do
     IFS=: read -r const file g <<< "$name"
     copy=/tmp/uw360-$const-$g
@@ -97,8 +96,6 @@ group_variants() {
     grep -q "^$const = $g$" "$copy/$file" || { echo "could not set $const in $file" | tee -a "$LOG"; continue; }
     (cd "$copy" && PYTHONPATH="$copy:${PYTHONPATH:-}" limited 60 python -m profiling.bench_stitch --device cuda:0 \
       --setting published --repeats 30 --json "$OUT_DIR/stitch-published-$const-$g-cuda.json")
-    [ "$const" = SLICE_GROUP ] && (cd "$copy" && PYTHONPATH="$copy:${PYTHONPATH:-}" limited 40 python -m \
-      profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-$const-$g-cuda.json")
   done
 }
 costlayout() {
@@ -114,17 +111,17 @@ old_bench() {
     --setting "$1" --repeats 30 --json "$OUT_DIR/old-stitch-$1-cuda.json")
 }
 # The three parts, in priority order. PART=N runs only part N, so that a device machine that may be taken
-# back mid-call loses at most one part: 1 the headline figures (fixed16 at the published setting, the
+# back mid-call loses at most one part: 1 the headline figures (the default fixed16x4 at the published setting, the
 # matching variants and the CUDA tests of the newest paths first, so that a short call still decides the
 # matching and checks the new CUDA code; then the float32 kernel frame, the same-card baseline, the pyramid by
 # threshold, the live pipeline, the per-kernel profile, the full setting and the other variants), 2 the
 # accuracy on the GPU and the CUDA tests, 3 the rest.
 part1() {
-  stitch_bench published fixed16 90
+  stitch_bench published fixed16x4 90
   step "matching alone, by thread layout and sampler (graph replays)"
   limited 60 python -m profiling.bench_matching --device cuda:0 --json "$OUT_DIR/matching-cuda.json"
   new_path_tests 120
-  stitch_bench published fixed16 60 kernel $KERNEL_SINGLE
+  stitch_bench published fixed16x4 60 kernel $KERNEL_SINGLE
   old_bench published
   stitch_bench published sqrt8 40
   step "cost pyramid and selection, by slice-parallel threshold (graph replays)"
@@ -133,20 +130,20 @@ part1() {
   pipeline_bench 100 120
   step "per-kernel profile, published"
   limited 60 python -m profiling.profile_kernels --setting published --frames tank --json "$OUT_DIR/kernels-published-cuda.json"
-  stitch_bench full fixed16 90
-  stitch_bench full fixed16 60 kernel $KERNEL_SINGLE
-  stitch_bench published fixed16 60 cells --image-precision single --sampler kernel --matching-order cells
-  stitch_bench published fixed16 60 images-half --image-precision half --sampler kernel --matching-order candidates
+  stitch_bench full fixed16x4 90
+  stitch_bench full fixed16x4 60 kernel $KERNEL_SINGLE
+  stitch_bench published fixed16x4 60 cells --image-precision single --sampler kernel --matching-order cells
+  stitch_bench published fixed16x4 60 images-half --image-precision half --sampler kernel --matching-order candidates
   limited 60 python -m profiling.profile_kernels --setting published --frames tank $KERNEL_SINGLE \
     --json "$OUT_DIR/kernels-published-kernel-cuda.json"
 }
 part2() {
-  # The accuracy of the default (fixed16; on CUDA float16 images through the texture units) and of the
+  # The accuracy of the default (fixed16x4, the costs of fixed16; on CUDA float16 images through the texture units) and of the
   # float32 kernel path beside it: "metrics within 1 %" is judged against float32 storage (part 3, and the
   # earlier runs).
-  accuracy fixed16
+  accuracy fixed16x4
   accuracy sqrt8
-  accuracy fixed16 kernel $KERNEL_SINGLE
+  accuracy fixed16x4 kernel $KERNEL_SINGLE
   cuda_tests 240
 }
 part3() {
@@ -158,7 +155,7 @@ part3() {
   limited 60 python -m profiling.profile_kernels --setting full --frames tank --json "$OUT_DIR/kernels-full-cuda.json"
   accuracy half
   accuracy single
-  accuracy fixed16 images-half --image-precision half --sampler kernel --matching-order candidates
+  accuracy fixed16x4 images-half --image-precision half --sampler kernel --matching-order candidates
   stitch_bench published half 60
   stitch_bench full half 60
   old_bench full

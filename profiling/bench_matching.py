@@ -47,7 +47,8 @@ def run(device: str, setting_name: str, repeats: int, precision: str):
     if texture_error is None:
         sources["texture"] = st.match_images
     dtype = coststore.dtype_of(precision)
-    out = [coststore.empty(coststore.slice_count(ref["cost"]), *ref["cost"].shape[1:], dtype, device) for ref in st.refs]
+    out = [coststore.empty(coststore.slice_count(ref["cost"]), *ref["cost"].shape[1:], dtype, device)
+           for ref in st.refs]
     timer = StageTimer(device, warmup=3, repeats=repeats)
     is_cuda = wp.get_device(device).is_cuda
     baseline = None

@@ -233,10 +233,11 @@ class Pyramid:
     (full-resolution) upsampling, for callers that fuse it with what consumes the volume
     (``uwkernels.depth.aggregate_and_select``: no full-resolution aggregated volume is ever written).
     ``dtype`` is the storage of the coarse levels and of ``run``'s aggregated volume (a ``coststore`` dtype;
-    the input volume may have another of as many candidates an element, ``coststore.level_precision``); ``row_bands`` CPU threads run the
-    cost kernels (``bands.launch_rows``; one launch on CUDA). Levels of fewer than ``slice_cells`` cells
-    launch one thread per cell and slice (default: SLICE_PARALLEL_CELLS on CUDA, none on the CPU, whose one
-    thread per band gains nothing from it); the volumes are the same.
+    the input volume may have another that holds as many candidates an element,
+    ``coststore.level_precision``); ``row_bands`` CPU threads run the cost kernels (``bands.launch_rows``;
+    one launch on CUDA). Levels of fewer than ``slice_cells`` cells launch one thread per cell and element
+    (default: SLICE_PARALLEL_CELLS on CUDA, none on the CPU, whose one thread per band gains nothing from
+    it); the volumes are the same.
     """
 
     def __init__(self, n: int, height: int, width: int, device, sigma_i: float = SIGMA_I, sigma_s: float = SIGMA_S,

@@ -46,7 +46,7 @@ PACK = 4  # fixed16x4 candidates per uint64 word; every element's costs fit a wp
 _LEVEL_PRECISION = {"sqrt8": "fixed16"}  # fixed16x4's levels are packed too: elements must match
 # The default storage: fixed16's codes (every stitching metric within 0.6 % of float32,
 # profiling/PERFORMANCE.md), packed four candidates to a word where the candidates fill whole words
-# (published frame on an H200 1.78 ms packed against 2.13 ms, profiling/results/2026-12-21-h200).
+# (published frame on an H100 1.78 ms packed against 2.16 ms unpacked, profiling/results/2026-12-21-h100-packed).
 DEFAULT_PRECISION = "fixed16x4"
 UNPACKED_DEFAULT = "fixed16"  # the default where the candidates do not fill whole words
 

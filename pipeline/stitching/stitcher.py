@@ -35,10 +35,10 @@ class StitchConfig:
     # level), "half" (float16), "single" (float32), "sqrt8" (the matching volume in an 8-bit square-root
     # code, the coarse levels in fixed16), or "fixed16x4" (fixed16's costs, four candidates to a 64-bit
     # word: one load or store for four; candidates a multiple of 4); the 16-bit ones halve the bytes of the
-    # matching and aggregation passes, sqrt8 halves the matching volume's again. fixed16 keeps every stitching metric within 0.6 % of
-    # float32, float16 moves some by up to 1.8 % (profiling/PERFORMANCE.md). None (default): fixed16x4 where
-    # the candidates are a multiple of 4, fixed16 otherwise (coststore.default_precision; the same costs),
-    # set by ``for_device``.
+    # matching and aggregation passes, sqrt8 halves the matching volume's again. fixed16 keeps every
+    # stitching metric within 0.6 % of float32, float16 moves some by up to 1.8 % (profiling/PERFORMANCE.md).
+    # None (default): fixed16x4 where the candidates are a multiple of 4, fixed16 otherwise
+    # (coststore.default_precision; the same costs), set by ``for_device``.
     cost_precision: str | None = None
     # The three fields below change only how the matching runs, not what it computes beyond rounding; each
     # None (default) takes the device's choice, DEVICE_KERNEL_DEFAULTS (``for_device``).

@@ -115,7 +115,8 @@ def test_command_line_names_agree_with_the_storages():
     assert argtypes.DEFAULT_COST_PRECISION == coststore.DEFAULT_PRECISION
     assert coststore.default_precision(32) == coststore.default_precision(64) == "fixed16x4"
     assert coststore.default_precision(30) == coststore.UNPACKED_DEFAULT == "fixed16"
-    assert "fixed16x4" in argtypes.COST_PRECISION_DEFAULT_TEXT and "fixed16 otherwise" in argtypes.COST_PRECISION_DEFAULT_TEXT
+    text = argtypes.COST_PRECISION_DEFAULT_TEXT
+    assert "fixed16x4" in text and "fixed16 otherwise" in text
     from uwkernels import sample, sweep
 
     assert argtypes.IMAGE_PRECISIONS == tuple(sample.IMAGE_PRECISIONS)

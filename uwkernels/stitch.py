@@ -782,17 +782,13 @@ def _table_pixel(table: wp.array4d(dtype=wp.vec2), cam: int, y: int, x: int, t: 
     return _catmull_rom(p0, p1, p2, p3, f), True
 
 
-@wp.kernel(enable_backward=False)
-def accumulate_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
-                            distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=Any),
-                            mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32), row0: int,
-                            acc: wp.array2d(dtype=wp.vec4)):
-    """All cameras' colours at the panorama point, pixels interpolated (Catmull-Rom in inverse distance)
-    from the plan's blend table; one thread per panorama pixel, no housing solve per frame. row0: the
-    first row of the launch."""
-    y, x = wp.tid()
-    y = y + row0
-    d = distance[y, x]
+@wp.func
+def table_colours(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float, d: float,
+                  images: wp.array3d(dtype=Any), mask: wp.array3d(dtype=wp.uint8),
+                  weights: wp.array3d(dtype=wp.float32), y: int, x: int):
+    """All cameras' weighted colours at panorama pixel (x, y) of distance d (0: unknown, taken at the far
+    end), pixels interpolated (Catmull-Rom in inverse distance) from the plan's blend table: (sum of
+    weight x RGB, sum of weight), as the accumulator holds them."""
     t = float(1.0)
     if d > 0.0:
         t = wp.clamp((1.0 / d - inv_near) / (inv_far - inv_near), 0.0, 1.0)
@@ -805,7 +801,22 @@ def accumulate_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, i
                 c, ok = bilinear(images, cam, uv)
                 if ok:
                     total = total + wp.vec4(wgt * c[0], wgt * c[1], wgt * c[2], wgt)
-    acc[y, x] = total
+    return total
+
+
+@wp.kernel(enable_backward=False)
+def blend_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
+                       distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=Any),
+                       mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32), centre: wp.vec3,
+                       row0: int, rgb: wp.array3d(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3)):
+    """The panorama's colours and points from the blend table in one pass: ``table_colours`` of every pixel,
+    finished as ``finish_panorama`` finishes the accumulator (which this path never writes); one thread
+    per panorama pixel, no housing solve per frame. row0: the first row of the launch."""
+    y, x = wp.tid()
+    y = y + row0
+    d = distance[y, x]
+    finish_pixel(table_colours(table, inv_near, inv_far, d, images, mask, weights, y, x), d, centre, y, x, rgb,
+                 points)
 
 
 @wp.kernel(enable_backward=False)
@@ -837,6 +848,20 @@ def clear_accumulator(acc: wp.array2d(dtype=wp.vec4)):
     acc[y, x] = wp.vec4(0.0)
 
 
+@wp.func
+def finish_pixel(a: wp.vec4, d: float, centre: wp.vec3, y: int, x: int, rgb: wp.array3d(dtype=wp.uint8),
+                 points: wp.array2d(dtype=wp.vec3)):
+    """Pixel (x, y) of the 8-bit RGB panorama from its accumulated (weight x RGB, weight), and its 3-D point
+    at distance d along the panorama ray (the centre where d is 0)."""
+    c = wp.vec3(0.0)
+    if a[3] > 0.0:
+        c = wp.vec3(a[0], a[1], a[2]) / a[3]
+    for j in range(3):
+        rgb[y, x, j] = wp.uint8(int(wp.clamp(c[j] + 0.5, 0.0, 255.0)))
+    g = pixel_to_dir(float(x), float(y), points.shape[1], points.shape[0])
+    points[y, x] = centre + d * g
+
+
 @wp.kernel(enable_backward=False)
 def finish_panorama(acc: wp.array2d(dtype=wp.vec4), distance: wp.array2d(dtype=wp.float32), centre: wp.vec3,
                     row0: int, rgb: wp.array3d(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3)):
@@ -844,12 +869,4 @@ def finish_panorama(acc: wp.array2d(dtype=wp.vec4), distance: wp.array2d(dtype=w
     invalid pixels get the centre and distance 0). row0: the first row of the launch."""
     y, x = wp.tid()
     y = y + row0
-    a = acc[y, x]
-    c = wp.vec3(0.0)
-    if a[3] > 0.0:
-        c = wp.vec3(a[0], a[1], a[2]) / a[3]
-    for j in range(3):
-        rgb[y, x, j] = wp.uint8(int(wp.clamp(c[j] + 0.5, 0.0, 255.0)))
-    d = distance[y, x]
-    g = pixel_to_dir(float(x), float(y), distance.shape[1], distance.shape[0])
-    points[y, x] = centre + d * g
+    finish_pixel(acc[y, x], distance[y, x], centre, y, x, rgb, points)

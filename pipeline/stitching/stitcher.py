@@ -266,7 +266,9 @@ class Stitcher:
         self.quad_lists = wp.empty((2, M * M if stitch.LARGE_QUAD_PX > 0 else 1), dtype=wp.int32, device=dev)
         self.quad_counts = wp.zeros(2, dtype=wp.int32, device=dev)
         self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
-        self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev)
+        # The colour accumulator of the exact blend (blend_nodes 0); the table's blend finishes each pixel in
+        # its one pass.
+        self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev) if self.blend_table is None else None
         self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
         self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
         image_dtype = sample.IMAGE_PRECISIONS[cfg.image_precision]
@@ -467,12 +469,10 @@ class Stitcher:
                                self.inpaint_boxes, self.inpaint_mode, self.occupied], [self.pano_distance], dev, nb)
 
         def blend():
-            if self.blend_table is not None:
-                bands.launch_rows(stitch.accumulate_colour_table, (H, W),
+            if self.blend_table is not None:  # colours and finish in one pass, no accumulator
+                bands.launch_rows(stitch.blend_colour_table, (H, W),
                                   [self.blend_table, self.inv_near, self.inv_far, self.pano_distance, self.images,
-                                   self.masks, self.weights], [self.acc], dev, nb)
-                bands.launch_rows(stitch.finish_panorama, (H, W), [self.acc, self.pano_distance, centre],
-                                  [self.rgb, self.points], dev, nb)
+                                   self.masks, self.weights, centre], [self.rgb, self.points], dev, nb)
                 return
             wp.launch(stitch.clear_accumulator, dim=(H, W), device=dev, outputs=[self.acc])
             for c, cam in enumerate(self.rig.cameras):

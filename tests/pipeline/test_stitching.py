@@ -19,6 +19,7 @@ from pipeline.stitching import metrics
 from pipeline.stitching.stitcher import UNMEASURED
 from uwkernels import camera as kc
 from uwkernels import equirect
+from uwkernels import stitch
 
 RADIUS_M = 3.0
 SCALE = 0.1
@@ -130,6 +131,34 @@ def test_blend_table_matches_exact_projection(scene, stitched):
     assert np.array_equal(a["distance"], b["distance"])
     diff = np.abs(a["rgb"].astype(int) - b["rgb"].astype(int)).max(-1)
     assert np.mean(diff <= 2) > 0.99
+
+
+@wp.kernel
+def _table_accumulate(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
+                      distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=wp.vec3),
+                      mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32),
+                      acc: wp.array2d(dtype=wp.vec4)):
+    y, x = wp.tid()
+    acc[y, x] = stitch.table_colours(table, inv_near, inv_far, distance[y, x], images, mask, weights, y, x)
+
+
+def test_one_pass_table_blend_equals_accumulating_then_finishing(stitched):
+    """The table's blend colours and finishes each pixel in one pass (no accumulator): the panorama and
+    points that accumulating the same colours and then ``finish_panorama`` give, to the bit."""
+    st, _ = stitched
+    assert st.acc is None  # the table path allocates no accumulator
+    H, W = st.pano_distance.shape
+    acc = wp.zeros((H, W), dtype=wp.vec4, device="cpu")
+    wp.launch(_table_accumulate, dim=(H, W), device="cpu",
+              inputs=[st.blend_table, st.inv_near, st.inv_far, st.pano_distance, st.images, st.masks, st.weights],
+              outputs=[acc])
+    rgb = wp.zeros((H, W, 3), dtype=wp.uint8, device="cpu")
+    points = wp.zeros((H, W), dtype=wp.vec3, device="cpu")
+    wp.launch(stitch.finish_panorama, dim=(H, W), device="cpu",
+              inputs=[acc, st.pano_distance, wp.vec3(*st.centre.astype(np.float32)), 0], outputs=[rgb, points])
+    assert (acc.numpy()[..., 3] > 0).mean() > 0.7  # most of the panorama is seen
+    np.testing.assert_array_equal(st.rgb.numpy(), rgb.numpy())
+    np.testing.assert_array_equal(st.points.numpy(), points.numpy())
 
 
 @pytest.fixture(scope="module")

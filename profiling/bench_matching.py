@@ -81,8 +81,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cuda:0" if wp.get_cuda_device_count() else "cpu")
     p.add_argument("--setting", default=None, help="a bench_stitch setting (default: published on CUDA, tiny on the CPU)")
-    p.add_argument("--precision", default="fixed16x4", help="cost storage (default fixed16x4, the stitcher's at 32 and "
-                                                           "64 candidates)")
+    from uwkernels import coststore
+
+    p.add_argument("--precision", default=coststore.DEFAULT_PRECISION, choices=tuple(coststore.PRECISIONS),
+                   help=f"cost storage (default {coststore.DEFAULT_PRECISION}, the stitcher's at 32 and 64 candidates)")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)

@@ -88,9 +88,11 @@ def launch_plan(pyr, volume_dtype=None) -> list[tuple[str, int]]:
     the matching volume, level 0 (default: the coarse levels')."""
     from uwkernels import coststore
 
-    # bytes a candidate (a fixed16x4 word holds four)
-    size0 = wp.types.type_size_in_bytes(volume_dtype or pyr.dtype) / coststore.element_slices_of(volume_dtype or pyr.dtype)
-    size = wp.types.type_size_in_bytes(pyr.dtype) / coststore.element_slices_of(pyr.dtype)
+    def per_candidate(dtype):  # bytes a candidate (a fixed16x4 word holds four)
+        return wp.types.type_size_in_bytes(dtype) / coststore.element_slices_of(dtype)
+
+    size0 = per_candidate(volume_dtype or pyr.dtype)
+    size = per_candidate(pyr.dtype)
     texel = wp.types.type_size_in_bytes(wp.vec3)
     n, R = pyr.n, pyr.references
 

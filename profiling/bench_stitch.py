@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from pipeline.argtypes import COST_PRECISION_DEFAULT_TEXT
 from pipeline.stitching.options import add_kernel_options, kernel_overrides
 from profiling.harness import StageTimer
 from uwkernels import coststore
@@ -117,8 +118,8 @@ def main(argv=None) -> int:
     ap.add_argument("--setting", choices=sorted(SETTINGS), default=None)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=None,
-                    help="storage of the cost volume (StitchConfig.cost_precision; default: fixed16x4 where the "
-                         "candidates are a multiple of 4, fixed16 otherwise)")
+                    help=f"storage of the cost volume (StitchConfig.cost_precision; default: "
+                         f"{COST_PRECISION_DEFAULT_TEXT})")
     add_kernel_options(ap)
     ap.add_argument("--row-bands", type=int, default=None,
                     help="CPU threads for the banded per-frame kernels (default: the CPU count)")

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.argtypes import COST_PRECISION_DEFAULT_TEXT
+
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
@@ -111,8 +113,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pano", default=None, help="WxH (default 512x256 CPU, 2048x1024 CUDA)")
     ap.add_argument("--supersample", type=int, default=2)
     ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=None,
-                    help="storage of the cost volume (StitchConfig.cost_precision; default: fixed16x4 where the "
-                         "candidates are a multiple of 4, fixed16 otherwise)")
+                    help=f"storage of the cost volume (StitchConfig.cost_precision; default: "
+                         f"{COST_PRECISION_DEFAULT_TEXT})")
     add_kernel_options(ap)
     ap.add_argument("--inpaint-blend-ratio", type=float, default=None,
                     help="StitchConfig.inpaint_blend_ratio (default: StitchConfig's; 1: the farther side everywhere)")

@@ -65,10 +65,10 @@ cuda_tests() {
 }
 # new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
 new_path_tests() {
-  step "CUDA tests of the paths new since the last GPU run (slice groups, stacked references, grouped march, occupancy, sqrt8, three-pass rasteriser)"
-  limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py tests/uwkernels/test_inpaint.py \
-    tests/uwkernels/test_coststore.py tests/uwkernels/test_rasterise.py tests/pipeline/test_runtime.py \
-    -k "texture or known_shift or slice_parallel or downsample or upsample or parabola or stacked or refuses or planned or occupancy or stitch_stage or store_and_load or rasteris or deferred or nan_grids"
+  step "CUDA tests of the paths new since the last GPU run (the packed storage, the matching's early exit, the one-pass blend)"
+  limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py \
+    tests/uwkernels/test_coststore.py tests/pipeline/test_runtime.py \
+    -k "packed or store_and_load or known_shift or stacked or matching or stitch_stage"
 }
 # accuracy PRECISION [LABEL ARGS...]: as stitch_bench, ARGS to eval_stitch
 accuracy() {
@@ -99,7 +99,7 @@ group_variants() {
   done
 }
 costlayout() {
-  step "the first downsampling and a read of the volume, slice-major against four slices packed to a word"
+  step "the first downsampling and a read of the volume, fixed16 against fixed16x4"
   limited 40 python -m profiling.bench_costlayout --device cuda:0 --json "$OUT_DIR/costlayout-cuda.json"
 }
 old_bench() {
@@ -148,6 +148,7 @@ part2() {
 }
 part3() {
   group_variants
+  costlayout
   stitch_bench published single 60
   stitch_bench full single 60
   stitch_bench full sqrt8 60
@@ -165,8 +166,8 @@ part3() {
 }
 # quick: the figures that decide the newest changes: the headline frames of fixed16x4 (the default at 32
 # and 64 candidates: four candidates packed to a word) and fixed16 against the same-card baseline,
-# published and full; the per-kernel profile with the copies; the CUDA tests of the packed storage and the
-# matching; the live pipeline; the accuracy of both against the unoptimised path's; then the remaining
+# published and full; the per-kernel profile with the copies; the CUDA tests of the newest paths; the live
+# pipeline; the accuracy of both against the unoptimised path's; then the remaining
 # CUDA tests.
 partquick() {
   stitch_bench published fixed16x4 60
@@ -179,9 +180,7 @@ partquick() {
     --json "$OUT_DIR/kernels-published-fixed16x4-cuda.json"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank --cost-precision fixed16 \
     --json "$OUT_DIR/kernels-published-cuda.json"
-  step "CUDA tests of the packed storage and the matching"
-  limited 100 python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py \
-    tests/uwkernels/test_coststore.py -k "packed or store_and_load or known_shift or stacked or matching"
+  new_path_tests 100
   pipeline_bench 100 90
   accuracy fixed16x4
   accuracy fixed16

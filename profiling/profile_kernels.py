@@ -3,9 +3,10 @@
 The stitcher of ``profiling.bench_stitch`` at a setting, fed either its smooth random texture or rendered
 tank-scene frames (the renderer's synthetic source: real depth structure, so that rasterisation and
 inpainting see the holes and discontinuities of a real frame). Every kernel launch of the per-frame
-sequence is timed by Warp's CUDA activity timing over ``--repeats`` frames, with the copies and fills
-between the kernels (the texture fills among them); the table lists per kernel or copy the launches per
-frame and the median device time per frame (all its launches summed).
+sequence is timed by Warp's CUDA activity timing over ``--repeats`` frames, with any copies and fills it
+records between the kernels (on the GPU runs of 2026-12-21 it recorded none: the texture fills are not
+among them); the table lists per kernel or copy the launches per frame and the median device time per
+frame (all its launches summed).
 Run: python -m profiling.profile_kernels --setting published --frames tank --json out.json
 """
 
@@ -51,7 +52,7 @@ def profile(device: str, setting_name: str, frames_kind: str, repeats: int, conf
         stitcher(frames)
     wp.synchronize_device(device)
     per_frame = []
-    copies = []  # per frame, the copies' and fills' time (the texture fills among them)
+    copies = []  # per frame, the time of the copies and fills the timing records
     for results in launch_timings(lambda: stitcher(frames), repeats, ACTIVITIES):
         sums = defaultdict(float)
         counts = defaultdict(int)

@@ -122,11 +122,12 @@ def downsample_cost_slices(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=
     turn; the nine weights are computed once per element instead (the same functions: the same values), and
     each reference's element 0 thread writes its guide."""
     k, y, x = wp.tid()
-    r = k / (fine.shape[0] / guide.shape[0])
+    e = fine.shape[0] / guide.shape[0]
+    r = k / e
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
     wgt, inv_tau = _down_weights(guide, r, cy, cx, inv_two_sigma2)
-    if k == r * (fine.shape[0] / guide.shape[0]):
+    if k == r * e:
         coarse_guide[r, y, x] = _down_guide(guide, r, cy, cx, wgt, inv_tau)
     store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
 

@@ -135,24 +135,9 @@ def load_cost(a: wp.array3d(dtype=wp.uint64), i: int, y: int, x: int):
     return _fixed16_at(a[i / PACK, y, x], i % PACK)
 
 
-# One candidate per element: element k is candidate k.
 @wp.func
-def element_slices(a: wp.array3d(dtype=wp.float32)):
-    return 1
-
-
-@wp.func
-def element_slices(a: wp.array3d(dtype=wp.float16)):
-    return 1
-
-
-@wp.func
-def element_slices(a: wp.array3d(dtype=wp.uint16)):
-    return 1
-
-
-@wp.func
-def element_slices(a: wp.array3d(dtype=wp.uint8)):
+def element_slices(a: wp.array3d(dtype=Any)):
+    """The candidates an element holds: one (element k is candidate k), as load_element's generic overload."""
     return 1
 
 

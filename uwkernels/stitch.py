@@ -9,9 +9,10 @@
    side (``fill_hole``): where both sides found one and the farther is less than ``blend_ratio`` times the
    nearer (one surface), the inverse distances interpolated by the steps marched; else the farther
    (background into an occlusion hole). The march's path per pixel is planned once (``inpaint_path_plan``: a
-   cubic in the step where it follows the exact path within 0.1 px, with the box of panorama tiles it
-   reads), so that a frame's probe costs a few multiply-adds and a side with no distance in its tiles
-   (``mark_occupancy``) is not marched at all.
+   cubic in the step where it follows the exact path within 0.1 px, and the largest step between its
+   probes), so that a frame's probe costs a few multiply-adds; each frame maps how far every tile of the
+   panorama lies from one that holds a distance (``march_map``), and after a probe that finds nothing
+   the march skips the steps that stay inside the empty square around it (``_march_probe``).
 3. Colours from every camera: the panorama point at its distance is projected through each camera's exact
    model; the colours are blended with plan weights that prefer cameras whose pixels move least with
    distance (the smallest parallax) and feather towards the edge of each lens's field of view.
@@ -437,13 +438,10 @@ PATH_CHECK_STRIDE = wp.constant(2)
 PATH_EXACT_POS = wp.constant(wp.uint8(1))
 PATH_EXACT_NEG = wp.constant(wp.uint8(2))
 PATH_NONE = wp.constant(wp.uint8(4))
-TILE_BOX_MAX = wp.constant(64)  # largest box of occupancy tiles a side is tested on (else it is marched)
-# Steps of a side the planned march probes at once (``inpaint_parallax_planned``): a hole's march is a chain
-# of dependent probes, and the group keeps this many loads in flight. A module-level int: its loops unroll.
-# Measured on an H100 (published frame, captured graph; profiling/results/2026-12-21-h100): 1 2.13 ms, 4
-# 2.40 ms (the inpainting kernel 0.32 against 0.46 ms; the probes beyond a side's first distance are
-# probably what it loses), so the default is 1 (one probe at a time).
-MARCH_GROUP = 1
+# Added to a side's largest step (``inpaint_path_plan``'s speeds) so that the bound also holds for the
+# frame's own evaluation of the same path (another kernel, whose float32 results may differ in the last
+# bits): a skip of i steps keeps 0.01 i px to spare (``_march_probe``).
+SPEED_MARGIN_PX = wp.constant(0.01)
 
 
 @wp.func
@@ -470,34 +468,6 @@ def _unwrap(p: wp.vec2, ref: wp.vec2, width: int):
 
 
 @wp.func
-def _col_offset(col: int, x: int, width: int):
-    """col - x taken in [-width/2, width/2)."""
-    off = (col - x + width + width / 2) % width
-    return off - width / 2
-
-
-@wp.func
-def _tile_box(x: int, lo: wp.vec2i, hi: wp.vec2i, width: int, tile: int):
-    """The tiles (first col tile wrapped, col tiles, first row tile, row tiles) holding the pixels x + lo[0]
-    .. x + hi[0] (wrapping) by rows lo[1] .. hi[1]; zero tiles (never skip) when that is more than
-    TILE_BOX_MAX tiles or wraps around the panorama."""
-    tiles_x = width / tile
-    if hi[0] - lo[0] >= width / 2:
-        return wp.vec4us(wp.uint16(0), wp.uint16(0), wp.uint16(0), wp.uint16(0))
-    c0 = x + lo[0]
-    c1 = x + hi[0]
-    t0 = (c0 + width) / tile - tiles_x  # floor division for c0 >= -width
-    t1 = (c1 + width) / tile - tiles_x
-    r0 = lo[1] / tile
-    r1 = hi[1] / tile
-    nx = t1 - t0 + 1
-    ny = r1 - r0 + 1
-    if nx * ny > TILE_BOX_MAX:
-        return wp.vec4us(wp.uint16(0), wp.uint16(0), wp.uint16(0), wp.uint16(0))
-    return wp.vec4us(wp.uint16((t0 + tiles_x) % tiles_x), wp.uint16(nx), wp.uint16(r0), wp.uint16(ny))
-
-
-@wp.func
 def _side_pixel(exact: bool, g: wp.vec3, t: wp.vec3, cx: wp.vec3, cy: wp.vec3, p0: wp.vec2, sgn: float, k: int,
                 width: int, height: int):
     """The pixel (not wrapped) of step k of one side (sgn +-1) of the march: the exact path, or the side's
@@ -508,29 +478,35 @@ def _side_pixel(exact: bool, g: wp.vec3, t: wp.vec3, cx: wp.vec3, cy: wp.vec3, p
 
 
 @wp.func
-def _march_box(g: wp.vec3, t: wp.vec3, cx: wp.vec3, cy: wp.vec3, exact: bool, sgn: float, x: int, y: int,
-               max_steps: int, width: int, height: int, tile: int):
-    """The occupancy-tile box of every pixel one side of the march reads (cubic or exact path)."""
+def _side_speed(g: wp.vec3, t: wp.vec3, cx: wp.vec3, cy: wp.vec3, exact: bool, sgn: float, x: int, y: int,
+                max_steps: int, width: int, height: int):
+    """The largest step of one side's march, in pixels (Chebyshev: the larger of the row and the column
+    move, columns taken across the seam the short way), over its probes 1 .. max_steps and the pixel itself
+    before them, plus SPEED_MARGIN_PX; 3e38 (never skip) where the path is not finite."""
     p0 = wp.vec2(float(x), float(y))
-    lo = wp.vec2i(1073741824, 1073741824)
-    hi = wp.vec2i(-1073741824, -1073741824)
+    prev = p0
+    fastest = float(0.0)
+    w = float(width)
     for k in range(1, max_steps + 1):
-        c = _probe_cell(_side_pixel(exact, g, t, cx, cy, p0, sgn, k, width, height), width, height)
-        off = _col_offset(c[0], x, width)
-        lo = wp.vec2i(wp.min(lo[0], off), wp.min(lo[1], c[1]))
-        hi = wp.vec2i(wp.max(hi[0], off), wp.max(hi[1], c[1]))
-    return _tile_box(x, lo, hi, width, tile)
+        p = _side_pixel(exact, g, t, cx, cy, p0, sgn, k, width, height)
+        dx = wp.abs(p[0] - prev[0])
+        dx = dx - w * wp.floor(dx / w)  # the exact path's columns jump by the width at the seam
+        fastest = wp.max(fastest, wp.max(wp.min(dx, w - dx), wp.abs(p[1] - prev[1])))
+        prev = p
+    if not wp.isfinite(fastest):
+        return 3.0e38
+    return fastest + SPEED_MARGIN_PX
 
 
 @wp.kernel(enable_backward=False)
 def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.vec3), max_steps: int,
-                      tile: int, row0: int, coeffs: wp.array3d(dtype=wp.vec3), boxes: wp.array3d(dtype=wp.vec4us),
+                      row0: int, coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
                       mode: wp.array2d(dtype=wp.uint8)):
     """Per panorama pixel: the cubic path of each side (coeffs[2 side + coordinate], side 0 the + side,
     coordinate 0 the column), the mode (0: both sides cubic; bit PATH_EXACT_POS / PATH_EXACT_NEG: that
-    side marches the exact path; PATH_NONE: no parallax direction), and per side the box of occupancy
-    tiles (``tile`` pixels a side) that holds every pixel the march of that side reads (boxes[side]; see
-    _tile_box). row0: the first row of the launch (``bands.launch_rows``)."""
+    side marches the exact path; PATH_NONE: no parallax direction), and each side's largest step between
+    its probes (speed[y, x][side], ``_side_speed``), with which the march skips the steps that stay in
+    pixels the frame's march map shows empty. row0: the first row of the launch (``bands.launch_rows``)."""
     y, x = wp.tid()
     y = y + row0
     height = mode.shape[0]
@@ -539,10 +515,12 @@ def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=w
     t = _parallax_tangent(g, baselines, axes)
     if wp.length(t) == 0.0:
         mode[y, x] = PATH_NONE
+        speed[y, x] = wp.vec2(3.0e38, 3.0e38)
         return
     p0 = wp.vec2(float(x), float(y))
     h = float(max_steps) / 3.0
     m = wp.uint8(0)
+    fastest = wp.vec2(0.0)
     for side in range(2):
         sgn = 1.0 - 2.0 * float(side)
         p1 = _unwrap(_path_pixel(g, t, sgn * h, width, height), p0, width) - p0
@@ -565,8 +543,35 @@ def inpaint_path_plan(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=w
                 m = m | PATH_EXACT_POS
             else:
                 m = m | PATH_EXACT_NEG
-        boxes[side, y, x] = _march_box(g, t, cx, cy, use_exact, sgn, x, y, max_steps, width, height, tile)
+        fastest[side] = _side_speed(g, t, cx, cy, use_exact, sgn, x, y, max_steps, width, height)
+    speed[y, x] = fastest
     mode[y, x] = m
+
+
+# The march map of a frame (``mark_occupancy``, ``empty_rows``, ``march_map``): the panorama in tiles of at
+# most OCCUPANCY_TILE pixels a side (``occupancy_tile``), per tile the Chebyshev distance in tiles (columns
+# wrapping) to the nearest tile that holds a distance, up to a cap (``skip_cap``), and per pixel its
+# distance where it holds one, else minus one minus its empty reach (``tile_reach``): the radius of the
+# empty square around it. One load per probe gives the march both: after a probe that finds nothing, the
+# steps that stay inside the square are skipped (``_march_probe``), which gives the march's result exactly.
+# Counted on the CPU setting's noise frames (1024x512; 64 steps): 507 K warp iterations of the march without
+# skipping, 237 K with 4-pixel tiles, 287 K with 8-pixel ones, 185 K with a per-pixel distance map.
+OCCUPANCY_TILE = 4
+
+
+def occupancy_tile(width: int) -> int:
+    """The march map's tile size for a panorama width: the largest power of two up to OCCUPANCY_TILE that
+    divides it."""
+    t = OCCUPANCY_TILE
+    while width % t:
+        t //= 2
+    return t
+
+
+def skip_cap(max_steps: int, tile: int) -> int:
+    """The largest distance (in tiles) the march map records: far enough that a march of ``max_steps``
+    one-pixel steps inside the empty square needs no second skip; at most 255."""
+    return int(min(255, max_steps // tile + 2))
 
 
 @wp.kernel(enable_backward=False)
@@ -579,32 +584,103 @@ def mark_occupancy(depth: wp.array2d(dtype=wp.float32), tile: int, occupied: wp.
         occupied[y / tile, x / tile] = wp.uint8(1)
 
 
-@wp.func
-def _box_occupied(occupied: wp.array2d(dtype=wp.uint8), box: wp.vec4us):
-    """Whether any tile of the box holds a distance (True for the empty box: never skip)."""
-    nx = int(box[1])
-    if nx == 0:
-        return True
+@wp.kernel(enable_backward=False)
+def empty_rows(occupied: wp.array2d(dtype=wp.uint8), cap: int, run: wp.array2d(dtype=wp.uint8)):
+    """run[ty, tx]: the distance in tiles along the row, wrapping, to the nearest occupied tile (0 for an
+    occupied one), ``cap`` where there is none nearer (the first pass of ``march_map``)."""
+    ty, tx = wp.tid()
     tiles_x = occupied.shape[1]
-    tx0 = int(box[0])
-    ty0 = int(box[2])
-    ty1 = wp.min(ty0 + int(box[3]), occupied.shape[0])
-    for ty in range(ty0, ty1):
-        for i in range(nx):
-            if occupied[ty, (tx0 + i) % tiles_x] != wp.uint8(0):
-                return True
-    return False
+    d = cap
+    if occupied[ty, tx] != wp.uint8(0):
+        d = 0
+    else:
+        for dx in range(1, cap):
+            left = (tx - dx) % tiles_x
+            if left < 0:
+                left = left + tiles_x
+            if occupied[ty, (tx + dx) % tiles_x] != wp.uint8(0) or occupied[ty, left] != wp.uint8(0):
+                d = dx
+                break
+    run[ty, tx] = wp.uint8(d)
+
+
+@wp.func
+def tile_reach(d: int, tile: int, col: int, row: int, height: int):
+    """The empty reach of pixel (col, row) whose tile lies d >= 1 tiles (Chebyshev) from the nearest tile
+    that holds a distance: every tile nearer than d to it is empty, so no pixel q with max(|q_col - col|
+    (wrapping), |q_row - row|) below the reach holds one, nor does a row beyond the panorama that clamps
+    into that square."""
+    tx = col / tile
+    ty = row / tile
+    m = wp.min(col - (tx - d + 1) * tile, (tx + d) * tile - 1 - col)
+    y_lo = (ty - d + 1) * tile
+    y_hi = (ty + d) * tile - 1
+    if y_lo > 0:
+        m = wp.min(m, row - y_lo)
+    if y_hi < height - 1:
+        m = wp.min(m, y_hi - row)
+    return m + 1
+
+
+@wp.kernel(enable_backward=False)
+def march_map(run: wp.array2d(dtype=wp.uint8), cap: int, depth: wp.array2d(dtype=wp.float32), tile: int,
+              march: wp.array2d(dtype=wp.float32)):
+    """One thread per tile: its Chebyshev distance in tiles (columns wrapping) to the nearest occupied
+    tile, at most ``cap`` (the minimum over the rows within it of max(run, the row distance); ``empty_rows``),
+    then each of its pixels' march value: the distance where the depth buffer holds one the march takes
+    (positive, below FAR_SENTINEL), else -1 - its ``tile_reach`` (0 on an occupied tile)."""
+    ty, tx = wp.tid()
+    tiles_y = run.shape[0]
+    d = int(run[ty, tx])
+    for dy in range(1, cap):
+        if dy >= d:
+            break
+        if ty - dy >= 0:
+            d = wp.min(d, wp.max(int(run[ty - dy, tx]), dy))
+        if ty + dy < tiles_y:
+            d = wp.min(d, wp.max(int(run[ty + dy, tx]), dy))
+    height = depth.shape[0]
+    for i in range(tile):
+        row = ty * tile + i
+        if row < height:
+            for j in range(tile):
+                col = tx * tile + j
+                v = depth[row, col]
+                if v > 0.0 and v < FAR_SENTINEL:
+                    march[row, col] = v
+                else:
+                    reach = int(0)
+                    if d > 0:
+                        reach = tile_reach(d, tile, col, row, height)
+                    march[row, col] = -1.0 - float(reach)
+
+
+@wp.func
+def _march_probe(march: wp.array2d(dtype=wp.float32), c: wp.vec2i, inv_speed: float):
+    """The probe of cell c = (col, row) of the march map (``march_map``): (the distance found, 0: none; the
+    steps after it that need no probe). A side's i next steps move its probe by less than i * speed px
+    (``inpaint_path_plan``), and a rounded probe then lies within floor(that) + 1 cells of c, which must
+    stay below the reach."""
+    v = march[c[1], c[0]]
+    if v > 0.0:
+        return v, 0
+    reach = -1.0 - v
+    if reach < 2.0:
+        return 0.0, 0
+    return 0.0, int(wp.min((reach - 1.001) * inv_speed, 1.0e6))
 
 
 @wp.kernel(enable_backward=False)
 def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
                              axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
-                             coeffs: wp.array3d(dtype=wp.vec3), boxes: wp.array3d(dtype=wp.vec4us),
-                             mode: wp.array2d(dtype=wp.uint8), occupied: wp.array2d(dtype=wp.uint8), row0: int,
+                             coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
+                             mode: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32), row0: int,
                              out: wp.array2d(dtype=wp.float32)):
-    """``inpaint_parallax`` with the path plan (``inpaint_path_plan``): the probes of a cubic path cost a
-    few multiply-adds, and a side whose tiles hold no distance (``mark_occupancy``) is not marched.
-    row0: the first row of the launch (``bands.launch_rows``)."""
+    """``inpaint_parallax`` with the path plan (``inpaint_path_plan``) and the frame's march map
+    (``march_map``): the probes of a cubic path cost a few multiply-adds, and after a probe that finds
+    nothing the steps that stay in its empty square are not probed (``_march_probe``), so that each side
+    finds the distance the march step by step finds. row0: the first row of the launch
+    (``bands.launch_rows``)."""
     y, x = wp.tid()
     y = y + row0
     d0 = depth[y, x]
@@ -613,11 +689,6 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
         return
     m = mode[y, x]
     if m == PATH_NONE:
-        out[y, x] = 0.0
-        return
-    todo_pos = bool(_box_occupied(occupied, boxes[0, y, x]))
-    todo_neg = bool(_box_occupied(occupied, boxes[1, y, x]))
-    if not todo_pos and not todo_neg:
         out[y, x] = 0.0
         return
     height = depth.shape[0]
@@ -634,42 +705,35 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
     cpy = coeffs[1, y, x]
     cnx = coeffs[2, y, x]
     cny = coeffs[3, y, x]
+    v = speed[y, x]
+    inv_pos = 1.0 / v[0]
+    inv_neg = 1.0 / v[1]
     found_pos = float(0.0)
     found_neg = float(0.0)
     k_pos = int(0)
     k_neg = int(0)
-    k0 = int(1)
-    while k0 <= max_steps and (todo_pos or todo_neg):
-        # MARCH_GROUP steps of each side still marching probed at once (their loads in flight together),
-        # then the first that found a distance taken: the result of probing one step at a time.
-        pos = wp.vector(dtype=wp.float32, length=MARCH_GROUP)
-        neg = wp.vector(dtype=wp.float32, length=MARCH_GROUP)
-        for j in range(MARCH_GROUP):
-            k = wp.min(k0 + j, max_steps)
-            if todo_pos:
-                pos[j] = _depth_at_pixel(depth, _side_pixel(exact_pos, g, t, cpx, cpy, p0, 1.0, k, width, height))
-            if todo_neg:
-                neg[j] = _depth_at_pixel(depth, _side_pixel(exact_neg, g, t, cnx, cny, p0, -1.0, k, width, height))
-        for j in range(MARCH_GROUP):
-            if k0 + j <= max_steps:
-                if todo_pos and pos[j] > 0.0:
-                    found_pos = pos[j]
-                    k_pos = k0 + j
-                    todo_pos = False
-                if todo_neg and neg[j] > 0.0:
-                    found_neg = neg[j]
-                    k_neg = k0 + j
-                    todo_neg = False
-        k0 = k0 + MARCH_GROUP
+    next_pos = int(1)
+    next_neg = int(1)
+    while next_pos <= max_steps or next_neg <= max_steps:
+        if next_pos <= max_steps:
+            c = _probe_cell(_side_pixel(exact_pos, g, t, cpx, cpy, p0, 1.0, next_pos, width, height), width, height)
+            found, skip = _march_probe(march, c, inv_pos)
+            if found > 0.0:
+                found_pos = found
+                k_pos = next_pos
+                next_pos = max_steps + 1
+            else:
+                next_pos = next_pos + 1 + skip
+        if next_neg <= max_steps:
+            c = _probe_cell(_side_pixel(exact_neg, g, t, cnx, cny, p0, -1.0, next_neg, width, height), width, height)
+            found, skip = _march_probe(march, c, inv_neg)
+            if found > 0.0:
+                found_neg = found
+                k_neg = next_neg
+                next_neg = max_steps + 1
+            else:
+                next_neg = next_neg + 1 + skip
     out[y, x] = fill_hole(found_pos, k_pos, found_neg, k_neg, blend_ratio)
-
-
-def occupancy_tile(width: int) -> int:
-    """The occupancy tile size for a panorama width: the largest of 16, 8, 4, 2, 1 that divides it."""
-    for t in (16, 8, 4, 2, 1):
-        if width % t == 0:
-            return t
-    return 1
 
 
 def _make_blend_kernels(lens: str, shape: str) -> dict:

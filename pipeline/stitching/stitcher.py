@@ -225,6 +225,7 @@ class Stitcher:
         self.baselines = wp.array(baselines.astype(np.float32), dtype=wp.vec3, device=dev)
         self.axes = wp.array(axes.astype(np.float32), dtype=wp.vec3, device=dev)
         self.tile = stitch.occupancy_tile(cfg.pano_width)
+        self.skip_cap = stitch.skip_cap(cfg.inpaint_steps, self.tile)
         path = None
         if cache_dir is not None:
             path = Path(cache_dir) / f"plan-{self._plan_key(masks)}.npz"
@@ -257,8 +258,12 @@ class Stitcher:
         self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size,
                                          coststore.dtype_of(coststore.level_precision(cfg.cost_precision)),
                                          self.row_bands, references=R)
-        # Each frame marks the panorama tiles that hold a distance (the inpainting plan's boxes refer to them).
-        self.occupied = wp.empty(((H + self.tile - 1) // self.tile, W // self.tile), dtype=wp.uint8, device=dev)
+        # Each frame's march map for the inpainting: the panorama tiles that hold a distance, how far along
+        # its row the nearest such tile lies, and per pixel its distance or its empty reach (stitch.march_map).
+        tiles = ((H + self.tile - 1) // self.tile, W // self.tile)
+        self.occupied = wp.empty(tiles, dtype=wp.uint8, device=dev)
+        self.empty_run = wp.empty(tiles, dtype=wp.uint8, device=dev)
+        self.march = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.vertices = wp.empty((M, M), dtype=wp.vec3, device=dev)  # a reference's cells in the panorama
         self.depth_bits = self.depth_buffer.view(wp.int32)  # the rasteriser's depth test (stitch.depth_min)
@@ -349,13 +354,13 @@ class Stitcher:
                               _vec3(self.centre), cfg.min_dist, cfg.max_dist, cfg.motion_px, math.radians(cfg.feather_deg),
                               self.masks], outputs=[self.weights])
         # The inpainting's march, per panorama pixel: its path as cubics in the step (or the exact path
-        # where they stray) and the box of tiles each side reads; a side whose box holds no distance in a
-        # frame is not marched.
+        # where they stray) and each side's largest step, with which a frame's march skips the steps that
+        # stay in tiles its skip map shows empty.
         self.inpaint_coeffs = wp.zeros((4, H, W), dtype=wp.vec3, device=dev)  # zeros where no path: files repeat
-        self.inpaint_boxes = wp.zeros((2, H, W), dtype=wp.vec4us, device=dev)
+        self.inpaint_speed = wp.empty((H, W), dtype=wp.vec2, device=dev)
         self.inpaint_mode = wp.empty((H, W), dtype=wp.uint8, device=dev)
-        bands.launch_rows(stitch.inpaint_path_plan, (H, W), [self.baselines, self.axes, cfg.inpaint_steps, self.tile],
-                          [self.inpaint_coeffs, self.inpaint_boxes, self.inpaint_mode], dev, self.row_bands)
+        bands.launch_rows(stitch.inpaint_path_plan, (H, W), [self.baselines, self.axes, cfg.inpaint_steps],
+                          [self.inpaint_coeffs, self.inpaint_speed, self.inpaint_mode], dev, self.row_bands)
         self.blend_table = None
         if cfg.blend_nodes:
             self.blend_table = wp.full((ncam, cfg.blend_nodes, H, W), wp.vec2(-1.0e9, -1.0e9), dtype=wp.vec2, device=dev)
@@ -370,8 +375,9 @@ class Stitcher:
 
     _PLAN_REF = {"grid_uv": wp.vec2, "origin": wp.vec3, "direction": wp.vec3, "valid": wp.uint8, "selected": wp.int32,
                  "sweep_uv": wp.uint32}
-    _PLAN_VERSION = 4  # 2: packed sweep grid; 3: with the inpainting plan; 4: its exact march per side
-    _PLAN_INPAINT = {"inpaint_coeffs": wp.vec3, "inpaint_boxes": wp.vec4us, "inpaint_mode": wp.uint8}
+    # 2: packed sweep grid; 3: with the inpainting plan; 4: its exact march per side; 5: its speeds, not boxes
+    _PLAN_VERSION = 5
+    _PLAN_INPAINT = {"inpaint_coeffs": wp.vec3, "inpaint_speed": wp.vec2, "inpaint_mode": wp.uint8}
 
     def _plan_key(self, masks) -> str:
         import hashlib
@@ -463,10 +469,14 @@ class Stitcher:
                                         self.quad_lists, self.quad_counts, dev)
             wp.launch(stitch.mark_occupancy, dim=(H, W), device=dev, inputs=[self.depth_buffer, self.tile],
                       outputs=[self.occupied])
+            wp.launch(stitch.empty_rows, dim=self.occupied.shape, device=dev, inputs=[self.occupied, self.skip_cap],
+                      outputs=[self.empty_run])
+            wp.launch(stitch.march_map, dim=self.occupied.shape, device=dev,
+                      inputs=[self.empty_run, self.skip_cap, self.depth_buffer, self.tile], outputs=[self.march])
             bands.launch_rows(stitch.inpaint_parallax_planned, (H, W),
                               [self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps,
-                               float(cfg.inpaint_blend_ratio), self.inpaint_coeffs,
-                               self.inpaint_boxes, self.inpaint_mode, self.occupied], [self.pano_distance], dev, nb)
+                               float(cfg.inpaint_blend_ratio), self.inpaint_coeffs, self.inpaint_speed,
+                               self.inpaint_mode, self.march], [self.pano_distance], dev, nb)
 
         def blend():
             if self.blend_table is not None:  # colours and finish in one pass, no accumulator

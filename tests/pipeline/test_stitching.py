@@ -389,7 +389,7 @@ def test_plan_cache_round_trip(scene, stitched, tmp_path, monkeypatch):
     with monkeypatch.context() as m:  # read back, not recomputed (the inpainting plan included)
         m.setattr(Stitcher, "_compute_plan", lambda self, T: pytest.fail("plan recomputed"))
         b = Stitcher(rig, _config(), "cpu").build(cache_dir=tmp_path)
-    for k in ("inpaint_coeffs", "inpaint_boxes", "inpaint_mode"):
+    for k in ("inpaint_coeffs", "inpaint_speed", "inpaint_mode"):
         assert np.array_equal(getattr(b, k).numpy(), getattr(a, k).numpy(), equal_nan=k == "inpaint_coeffs")
     out = b.stitch_numpy(frames)
     assert np.array_equal(out["distance"], ref["distance"]) and np.array_equal(out["rgb"], ref["rgb"])

@@ -29,36 +29,45 @@ def _depth(rng, fill=0.3, block=8):
 
 
 TILE = stitch.occupancy_tile(W)
+CAP = stitch.skip_cap(STEPS, TILE)
+TILES = ((H + TILE - 1) // TILE, W // TILE)
 SIDES = ((1.0, stitch.PATH_EXACT_POS), (-1.0, stitch.PATH_EXACT_NEG))  # (sign of the step, mode bit) per side
 
 
 def _plan(baselines, axes, device):
-    """(coeffs, boxes, mode) of inpaint_path_plan."""
+    """(coeffs, speed, mode) of inpaint_path_plan."""
     coeffs = wp.empty((4, H, W), dtype=wp.vec3, device=device)
-    boxes = wp.empty((2, H, W), dtype=wp.vec4us, device=device)
+    speed = wp.empty((H, W), dtype=wp.vec2, device=device)
     mode = wp.empty((H, W), dtype=wp.uint8, device=device)
     # in three row bands (threads on the CPU, one launch on CUDA), as the stitcher plans it
     bands.launch_rows(stitch.inpaint_path_plan, (H, W),
                       [wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device),
-                       STEPS, TILE], [coeffs, boxes, mode], device, 3)
-    return coeffs, boxes, mode
+                       STEPS], [coeffs, speed, mode], device, 3)
+    return coeffs, speed, mode
 
 
-def _occupancy(dep, device):
-    """The occupancy tiles of ``dep`` as the stitcher makes them: cleared with the depth buffer (here a
-    scratch one, over stale marks), marked after the rasterisation."""
-    occ = wp.full(((H + TILE - 1) // TILE, W // TILE), 1, dtype=wp.uint8, device=device)
+def _march_map(dep, device):
+    """(occupied, march) of the depth buffer ``dep`` as the stitcher makes them: the occupancy cleared with
+    the depth buffer (here a scratch one, over stale marks) and marked after the rasterisation, then the
+    rows' distances and the march map (over stale values)."""
+    occ = wp.full(TILES, 1, dtype=wp.uint8, device=device)
     scratch = wp.empty((H, W), dtype=wp.float32, device=device)
     wp.launch(stitch.clear_depth, dim=(H, W), device=device, inputs=[TILE], outputs=[scratch, occ])
     assert (occ.numpy() == 0).all() and (scratch.numpy() == np.float32(stitch.FAR_SENTINEL)).all()
     wp.launch(stitch.mark_occupancy, dim=(H, W), device=device, inputs=[dep, TILE], outputs=[occ])
-    return occ
+    run = wp.full(TILES, 77, dtype=wp.uint8, device=device)
+    march = wp.full((H, W), 77.0, dtype=wp.float32, device=device)
+    wp.launch(stitch.empty_rows, dim=TILES, device=device, inputs=[occ, CAP], outputs=[run])
+    wp.launch(stitch.march_map, dim=TILES, device=device, inputs=[run, CAP, dep, TILE], outputs=[march])
+    return occ, march
 
 
 BLENDS = (1.0, 2.0)  # the farther side everywhere; the default blend of one surface's two sides
 
 
-def _inpaint(kernel, depth_np, baselines, axes, device, plan=None, blend=1.0):
+def _inpaint(kernel, depth_np, baselines, axes, device, plan=None, blend=1.0, skip=True):
+    """The inpainting of ``depth_np``; the planned march with the buffer's march map, or (skip False) with
+    one that gives every hole a reach of 0, so that it probes every step."""
     dep = wp.array(depth_np, dtype=wp.float32, device=device)
     out = wp.empty((H, W), dtype=wp.float32, device=device)
     inputs = [dep, wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device), STEPS,
@@ -66,7 +75,13 @@ def _inpaint(kernel, depth_np, baselines, axes, device, plan=None, blend=1.0):
     if plan is None:
         wp.launch(kernel, dim=(H, W), device=device, inputs=inputs, outputs=[out])
     else:  # in three row bands, as the stitcher launches it on the CPU
-        bands.launch_rows(kernel, (H, W), [*inputs, *plan, _occupancy(dep, device)], [out], device, 3)
+        if skip:
+            march = _march_map(dep, device)[1]
+        else:
+            with np.errstate(invalid="ignore"):
+                march = wp.array(np.where((depth_np > 0) & (depth_np < 3.0e38), depth_np, -1.0).astype(np.float32),
+                                 device=device)
+        bands.launch_rows(kernel, (H, W), [*inputs, *plan, march], [out], device, 3)
     return out.numpy()
 
 
@@ -227,33 +242,115 @@ def test_measured_mask_marks_the_distances_the_references_measured(device, rng):
     np.testing.assert_array_equal(got.astype(bool), want)
 
 
-def test_tile_occupancy_and_march_boxes(device, rng):
-    """Occupancy marks exactly the tiles that hold a distance (NaN is none); every pixel a side's march
-    reads lies in that side's box of tiles (so a side whose tiles are empty can be skipped exactly)."""
-    dep = _depth(rng, 0.2, block=4)
-    dep[rng.random((H, W)) < 0.05] = np.nan
-    occ = _occupancy(wp.array(dep, dtype=wp.float32, device=device), device).numpy()
-    filled = dep < 3.0e38
+def _chebyshev_tiles(occ):
+    """Reference of march_map's tile distances: per tile the Chebyshev distance in tiles (columns wrapping)
+    to the nearest occupied tile, capped at CAP."""
+    ty, tx = np.nonzero(occ)
+    gy, gx = np.mgrid[0:occ.shape[0], 0:occ.shape[1]]
+    if len(ty) == 0:
+        return np.full(occ.shape, CAP)
+    dx = np.abs(gx[..., None] - tx)
+    dx = np.minimum(dx, occ.shape[1] - dx)
+    return np.minimum(np.maximum(dx, np.abs(gy[..., None] - ty)).min(-1), CAP)
+
+
+def _check_march_map(dep, occ, march, rng):
+    """The march map of ``dep`` against its definition: occupancy exactly the tiles that hold a distance
+    (NaN is none); the distance itself where the march takes one; elsewhere -1 - the reach, which is 0 on
+    an occupied tile, leaves no distance nearer (Chebyshev, columns wrapping, rows clamped into the panorama
+    as the probes are) and is as large as the reference tile distances allow."""
+    with np.errstate(invalid="ignore"):
+        filled = dep < 3.0e38
+        found = (dep > 0) & filled
     want = filled.reshape(H // TILE, TILE, W // TILE, TILE).any(axis=(1, 3))
-    assert np.array_equal(occ.astype(bool), want) and 0 < want.mean() < 1
+    assert np.array_equal(occ.astype(bool), want)
+    assert np.array_equal(march[found], dep[found])
+    reach = -1.0 - march[~found]
+    assert np.all(reach >= 0) and np.all(reach == np.round(reach))
+    reach_px = np.full((H, W), -1)
+    reach_px[~found] = reach.astype(int)
+    dist = np.kron(_chebyshev_tiles(want), np.ones((TILE, TILE), int))
+    holes = ~found
+    assert np.all(reach_px[holes & (dist == 0)] == 0)
+    empty = holes & (dist > 0)
+    assert np.all(reach_px[empty] >= (dist[empty] - 1) * TILE + 1)
+    assert np.all(reach_px[empty] <= dist[empty] * TILE)
+    rows, cols = np.nonzero(empty)
+    polar = np.isin(rows, (0, 1, H - 2, H - 1))  # the rows where the clamp applies
+    pick = np.concatenate([rng.choice(len(rows), min(len(rows), 1500), replace=False),
+                           rng.permutation(np.nonzero(polar)[0])[:300]])
+    for r, c in zip(rows[pick], cols[pick]):
+        m = reach_px[r, c]
+        ys = np.clip(np.arange(r - m + 1, r + m), 0, H - 1)
+        xs = np.mod(np.arange(c - m + 1, c + m), W)
+        assert not found[np.ix_(ys, xs)].any(), (r, c, m)
+
+
+@pytest.mark.parametrize("fill", (0.0, 0.02, 0.2, 1.0))
+def test_march_map_against_reference(device, rng, fill):
+    """The march map (``_check_march_map``) of random blocks with NaN; an empty buffer (every reach from
+    the cap) and a full one."""
+    dep = _depth(rng, fill, block=4)
+    dep[rng.random((H, W)) < 0.05] = np.nan
+    dep[rng.random((H, W)) < 0.01] = 0.0  # below the sentinel, but no distance the march takes
+    occ, march = (a.numpy() for a in _march_map(wp.array(dep, dtype=wp.float32, device=device), device))
+    _check_march_map(dep, occ, march, rng)
+    if 0 < fill < 1:
+        assert len(np.unique(march[march < 0])) > 4
+
+
+def test_march_map_across_the_seam_and_at_the_poles(device, rng):
+    """Distances only at the first and the last columns, and near the poles: reaches are measured across
+    the seam and clamp at the polar rows."""
+    dep = np.full((H, W), 3.0e38, np.float32)
+    rows = rng.integers(0, H, 6)
+    dep[rows[:3], 0] = 2.0
+    dep[rows[3:], W - 1] = 3.0
+    dep[0, rng.integers(0, W, 2)] = 4.0
+    dep[H - 1, rng.integers(0, W, 2)] = 5.0
+    occ, march = (a.numpy() for a in _march_map(wp.array(dep, dtype=wp.float32, device=device), device))
+    _check_march_map(dep, occ, march, rng)
+    near_seam = -1.0 - march[rows[0], [1, 2, W - 2, W - 3]]
+    assert np.all(near_seam <= 2 * TILE)
+
+
+def test_path_speeds_bound_the_probes(device, rng):
+    """Each side's planned speed bounds every step of its probes (the cubic, or the float64 exact path
+    where the side marches it), with SPEED_MARGIN_PX to spare and no more than a rounding beyond it."""
     baselines, axes = _rig(rng)
-    coeffs, boxes, mode = _plan(baselines, axes, device)
-    c, b, m = coeffs.numpy().astype(np.float64), boxes.numpy().astype(int), mode.numpy()
-    rows, cols, g, t, p0 = _sample_pixels(rng, m != int(stitch.PATH_NONE), 500, baselines, axes)
-    boxed = 0
+    coeffs, speed, mode = (a.numpy() for a in _plan(baselines, axes, device))
+    c = coeffs.astype(np.float64)
+    assert np.all(speed[mode == int(stitch.PATH_NONE)] >= 1e38)
+    rows, cols, g, t, p0 = _sample_pixels(rng, mode != int(stitch.PATH_NONE), 800, baselines, axes)
     for side, (sgn, bit) in enumerate(SIDES):
-        box = b[side, rows, cols]
-        has = box[:, 1] > 0
-        boxed += has.sum()
+        exact_side = (mode[rows, cols] & int(bit)) != 0
+        assert 0 < exact_side.mean() < 1
+        fastest = np.zeros(len(rows))
+        prev = p0
         for k in range(1, STEPS + 1):
-            cubic = _cubic_pixels(c, side, rows, cols, p0, k)
             exact = stitch_ref.march_pixels(g, t, np.full(len(rows), sgn * k), W, H)
-            p = np.where((m[rows, cols] & int(bit) != 0)[:, None], exact, cubic)
-            col = np.mod(stitch_ref.round_half_away(p[:, 0]), W)
-            row = np.clip(stitch_ref.round_half_away(p[:, 1]), 0, H - 1)
-            tx, ty = col // TILE, row // TILE
-            inside_x = np.mod(tx - box[:, 0], W // TILE) < box[:, 1]
-            inside_y = (ty >= box[:, 2]) & (ty < box[:, 2] + box[:, 3])
-            ok = (inside_x & inside_y) | ~has
-            assert np.mean(ok) > 0.995, (side, k, np.mean(ok))
-    assert boxed > 0.8 * 2 * len(rows)  # most sides have a box to test
+            p = np.where(exact_side[:, None], exact, _cubic_pixels(c, side, rows, cols, p0, k))
+            dx = np.abs(p[:, 0] - prev[:, 0]) % W
+            fastest = np.maximum(fastest, np.maximum(np.minimum(dx, W - dx), np.abs(p[:, 1] - prev[:, 1])))
+            prev = p
+        got = speed[rows, cols, side].astype(np.float64)
+        margin = float(stitch.SPEED_MARGIN_PX)
+        assert np.all(got >= fastest + margin - 2e-3), (got - fastest).min()
+        assert np.all(got <= fastest + margin + 2e-3), (got - fastest).max()
+        assert 0.5 < np.median(fastest) < 2.0
+
+
+@pytest.mark.parametrize("blend", BLENDS)
+def test_skipping_gives_the_march_step_by_step(device, rng, blend):
+    """The planned march with the frame's skip map finds, on every pixel, the distance it finds probing
+    every step (to the bit): dense and sparse buffers, small blocks, NaN, and an empty buffer."""
+    baselines, axes = _rig(rng)
+    plan = _plan(baselines, axes, device)
+    for fill, block in ((0.3, 8), (0.05, 8), (0.01, 4), (0.1, 2), (0.0, 4)):
+        dep = _depth(rng, fill, block)
+        dep[rng.random((H, W)) < 0.02] = np.nan
+        got = _inpaint(stitch.inpaint_parallax_planned, dep, baselines, axes, device, plan, blend)
+        every = _inpaint(stitch.inpaint_parallax_planned, dep, baselines, axes, device, plan, blend, skip=False)
+        np.testing.assert_array_equal(got, every)
+        if fill > 0:
+            assert (got[dep >= 3.0e38] > 0).mean() > 0.05

@@ -49,7 +49,9 @@ stitch_bench() {
   local setting=$1 precision=$2 lim=$3 label=${4:-}
   shift 3; [ $# -gt 0 ] && shift
   step "stitch $setting $precision${label:+ $label}"
-  limited "$lim" python -m profiling.bench_stitch --device cuda:0 --setting "$setting" --cost-precision "$precision" \
+  local flag=(--cost-precision "$precision")
+  [ "$precision" = default ] && flag=()  # the configuration's own default storage
+  limited "$lim" python -m profiling.bench_stitch --device cuda:0 --setting "$setting" "${flag[@]}" \
     --repeats 30 "$@" --json "$OUT_DIR/stitch-$setting-$precision${label:+-$label}-cuda.json"
 }
 pipeline_bench() {
@@ -65,28 +67,35 @@ cuda_tests() {
 }
 # new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
 new_path_tests() {
-  step "CUDA tests of the paths new since the last GPU run (the packed storage, the matching's early exit, the one-pass blend)"
-  limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py \
-    tests/uwkernels/test_coststore.py tests/pipeline/test_runtime.py \
-    -k "packed or store_and_load or known_shift or stacked or matching or stitch_stage"
+  step "CUDA tests of the paths new since the last GPU run (the inpainting's skip map and speeds, the stitch stage)"
+  limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_inpaint.py \
+    tests/pipeline/test_runtime.py -k "inpaint or skip or reach or speed or march or stitch_stage"
+}
+# old_profile SETTING: the per-kernel profile of the baseline tree, on the same card
+old_profile() {
+  [ -z "$OLD" ] && return 0
+  step "baseline per-kernel profile: $OLD, $1"
+  (cd "$OLD" && PYTHONPATH="$OLD:${PYTHONPATH:-}" limited 45 python -m profiling.profile_kernels --setting "$1" \
+    --frames tank --json "$OUT_DIR/old-kernels-$1-cuda.json")
 }
 # accuracy PRECISION [LABEL ARGS...]: as stitch_bench, ARGS to eval_stitch
 accuracy() {
   local precision=$1 label=${2:-}
   shift; [ $# -gt 0 ] && shift
   step "stitching accuracy on the GPU, $precision${label:+ $label}"
-  limited 150 python -m profiling.eval_stitch --device cuda:0 --cost-precision "$precision" "$@" \
+  local flag=(--cost-precision "$precision")
+  [ "$precision" = default ] && flag=()
+  limited 150 python -m profiling.eval_stitch --device cuda:0 "${flag[@]}" "$@" \
     --out "$OUT_DIR/stitch-accuracy-$precision${label:+-$label}-cuda.json"
 }
-# group_variants: the published frame with each compile-time group size in turn (stitch.LARGE_QUAD_PX
-# for the rasteriser in three passes (0: one); stitch.MARCH_GROUP for the inpainting's march), from copies
-# of this tree with
-# the constant replaced (files *-CONST-G-*). Arguments CONST:FILE:G name the variants
+# group_variants: the published frame with each compile-time size in turn (stitch.LARGE_QUAD_PX for the
+# rasteriser in three passes (0: one); stitch.OCCUPANCY_TILE for the inpainting's skip map), from copies of
+# this tree with the constant replaced (files *-CONST-G-*). Arguments CONST:FILE:G name the variants
 # (default: all of them).
 group_variants() {
   local name file g copy
   [ $# -eq 0 ] && set -- LARGE_QUAD_PX:uwkernels/stitch.py:16 LARGE_QUAD_PX:uwkernels/stitch.py:8 \
-    LARGE_QUAD_PX:uwkernels/stitch.py:32 MARCH_GROUP:uwkernels/stitch.py:2 MARCH_GROUP:uwkernels/stitch.py:8
+    LARGE_QUAD_PX:uwkernels/stitch.py:32 OCCUPANCY_TILE:uwkernels/stitch.py:2 OCCUPANCY_TILE:uwkernels/stitch.py:8
   for name in "$@"; do
     IFS=: read -r const file g <<< "$name"
     copy=/tmp/uw360-$const-$g
@@ -164,27 +173,26 @@ part3() {
   limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
-# quick: the figures that decide the newest changes: the headline frames of fixed16x4 (the default at 32
-# and 64 candidates: four candidates packed to a word) and fixed16 against the same-card baseline,
-# published and full; the per-kernel profile with the copies; the CUDA tests of the newest paths; the live
-# pipeline; the accuracy of both against the unoptimised path's; then the remaining
-# CUDA tests.
+# quick: the figures that decide the newest changes: the headline frames of the default against the
+# same-card baseline, published and full; the skip map's tile size around its default; the time outside
+# the kernels (launches, texture fills); the per-kernel profiles of both trees; the CUDA tests of the newest
+# paths; then the remaining CUDA tests, the live pipeline and the accuracy.
 partquick() {
-  stitch_bench published fixed16x4 60
-  stitch_bench published fixed16 60
+  stitch_bench published default 60
   old_bench published
-  stitch_bench full fixed16x4 40
-  stitch_bench full fixed16 40
-  step "per-kernel profile with the copies, published, fixed16x4 and fixed16"
-  limited 45 python -m profiling.profile_kernels --setting published --frames tank --cost-precision fixed16x4 \
-    --json "$OUT_DIR/kernels-published-fixed16x4-cuda.json"
-  limited 45 python -m profiling.profile_kernels --setting published --frames tank --cost-precision fixed16 \
+  stitch_bench full default 40
+  old_bench full
+  group_variants OCCUPANCY_TILE:uwkernels/stitch.py:2 OCCUPANCY_TILE:uwkernels/stitch.py:8
+  step "the frame outside its kernels: launches and texture fills"
+  limited 45 python -m profiling.bench_overhead --setting published --json "$OUT_DIR/overhead-published-cuda.json"
+  step "per-kernel profile with the copies, published"
+  limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"
+  old_profile published
   new_path_tests 100
+  cuda_tests 300
   pipeline_bench 100 90
-  accuracy fixed16x4
-  accuracy fixed16
-  cuda_tests 240
+  accuracy default
 }
 if [ -n "${PART:-}" ]; then "part$PART"; else part1; part2; part3; fi
 step done

@@ -1,0 +1,105 @@
+"""The frame's time outside its kernels: what a captured graph spends on launches and on the texture fills.
+
+The per-kernel profile (``profile_kernels``) sums the kernels' device time; a frame replayed as a graph
+takes longer. This benchmark times, each as its own captured graph replayed (median after warm-up, inputs
+on the device), at a ``bench_stitch`` setting:
+- ``frame``: the stitcher's whole per-frame sequence;
+- ``kernels``: the sum of its kernels' device time (Warp's CUDA activity timing, one frame);
+- ``empty_launches``: as many launches of an empty one-thread kernel as the frame makes, in sequence
+  (the graph's cost per dependent launch, which no kernel fusion below that count can avoid);
+- ``texture_fills``: the copies of the prepared images into the matching's textures (``sample.fill_textures``;
+  the activity timing records none of them);
+- ``prepare``: the preparation kernel and the fills together.
+Run: python -m profiling.bench_overhead --setting published
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+import warp as wp
+
+from profiling.harness import StageTimer, launch_timings
+
+
+@wp.kernel(enable_backward=False)
+def _empty(out: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if i < 0:
+        out[0] = 1
+
+
+def _graph(device, fn):
+    fn()  # compile and allocate outside the capture
+    with wp.ScopedCapture(device=device) as capture:
+        fn()
+    return capture.graph
+
+
+def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "textured") -> dict:
+    from pipeline.stitching import StitchConfig, Stitcher
+    from profiling.bench_stitch import SETTINGS, rig_for, textured_frames
+    from profiling.profile_kernels import tank_frames
+    from uwkernels import sample
+
+    if not wp.get_device(device).is_cuda:
+        raise SystemExit("bench_overhead times CUDA graphs: it needs a CUDA device")
+    setting = SETTINGS[setting_name]
+    rig = rig_for(setting)
+    cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
+                       pano_width=setting["pano"][0], pano_height=setting["pano"][1])
+    stitcher = Stitcher(rig, cfg, device).build()
+    host = tank_frames(rig, device) if frames_kind == "tank" else textured_frames(rig)
+    wp.copy(stitcher.frame_buffer, wp.array(host, dtype=wp.uint8, device=device))
+    stages = dict(stitcher.stages(stitcher.frame_buffer))
+    stitcher.run_graph()
+    kernels = launch_timings(lambda: stitcher(stitcher.frame_buffer), 3)
+    launches = len(kernels[-1])
+    kernel_ms = float(np.median([sum(r.elapsed for r in run) for run in kernels]))
+    flag = wp.zeros(1, dtype=wp.int32, device=device)
+
+    def empties():
+        for _ in range(launches):
+            wp.launch(_empty, dim=1, inputs=[flag], device=device)
+
+    graphs = {
+        "frame": stitcher._graph,
+        "empty_launches": _graph(device, empties),
+        "texture_fills": _graph(device, lambda: sample.fill_textures(stitcher.textures, stitcher.images)),
+        "prepare": _graph(device, stages["prepare"]),
+    }
+    timer = StageTimer(device, warmup=5, repeats=repeats)
+    for name, graph in graphs.items():
+        timer.time(name, lambda g=graph: wp.capture_launch(g))
+    medians = {r["stage"]: r["median_ms"] for r in timer.results()}
+    info = dict(setting=setting_name, frames=frames_kind, sampler=stitcher.config.sampler, launches=launches,
+                kernels_ms=round(kernel_ms, 4), frame_ms=medians["frame"],
+                outside_kernels_ms=round(medians["frame"] - kernel_ms, 4),
+                per_empty_launch_us=round(1e3 * medians["empty_launches"] / launches, 3),
+                texture_fills_ms=medians["texture_fills"], prepare_ms=medians["prepare"],
+                texture_bytes=int(sum(t.width * t.height * 8 for t in stitcher.textures)))
+    return timer, info
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda:0")
+    ap.add_argument("--setting", default="published")
+    ap.add_argument("--frames", choices=("textured", "tank"), default="textured")
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    timer, info = run(args.device, args.setting, args.repeats, args.frames)
+    print(timer.table())
+    print(json.dumps(info))
+    if args.json:
+        timer.to_json(args.json, info)
+        print(f"wrote {args.json}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

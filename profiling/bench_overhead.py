@@ -7,9 +7,10 @@ on the device), at a ``bench_stitch`` setting:
 - ``kernels``: the sum of its kernels' device time (Warp's CUDA activity timing, one frame);
 - ``empty_launches``: as many launches of an empty one-thread kernel as the frame makes, in sequence
   (the graph's cost per dependent launch, which no kernel fusion below that count can avoid);
-- ``texture_fills``: the copies of the prepared images into the matching's textures (``sample.fill_textures``;
-  the activity timing records none of them);
-- ``prepare``: the preparation kernel and the fills together.
+- ``texture_fills``: copies of the prepared images into the matching's textures (``sample.fill_textures``),
+  which the frame no longer makes on CUDA: its preparation writes the textures through their surfaces
+  (``sample.prepare_images_to_textures``); timed as what that saves;
+- ``prepare``: the frame's preparation stage.
 Run: python -m profiling.bench_overhead --setting published
 """
 

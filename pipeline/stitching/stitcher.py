@@ -278,11 +278,14 @@ class Stitcher:
         self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
         image_dtype = sample.IMAGE_PRECISIONS[cfg.image_precision]
         self.images = wp.empty((ncam, self.height, self.width), dtype=image_dtype, device=dev)
-        # What the matching samples: the images, or textures filled from them every frame.
+        # What the matching samples: the images, or textures written with them every frame (through their
+        # surfaces on CUDA, copied from them on the CPU: ``self.surfaces`` is empty there).
         self.textures = []
+        self.surfaces = None
         self.match_images = self.images
         if cfg.sampler == "texture":
             self.match_images, self.textures = sample.camera_textures(ncam, self.width, self.height, dev)
+            self.surfaces = sample.texture_surfaces(self.textures)
         # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
         self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
         self._graph = None
@@ -441,10 +444,15 @@ class Stitcher:
         nb = self.row_bands
 
         def prepare():
-            wp.launch(sample.prepare_images, dim=self.images.shape, device=dev,
-                      inputs=[frames, self.gains, self.vignetting, 1 if cfg.vignetting is not None else 0],
-                      outputs=[self.images])
-            sample.fill_textures(self.textures, self.images)
+            inputs = [frames, self.gains, self.vignetting, 1 if cfg.vignetting is not None else 0]
+            if self.surfaces is None:
+                wp.launch(sample.prepare_images, dim=self.images.shape, device=dev, inputs=inputs,
+                          outputs=[self.images])
+                return
+            wp.launch(sample.prepare_images_to_textures, dim=self.images.shape, device=dev,
+                      inputs=[*inputs, self.surfaces], outputs=[self.images])
+            if self.surfaces.shape[0] == 0:  # the CPU: no surfaces, the textures are copied
+                sample.fill_textures(self.textures, self.images)
 
         def match():
             for ref in self.refs:

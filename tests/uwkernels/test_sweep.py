@@ -108,6 +108,41 @@ def test_texture_sampler_matches_the_float16_bilinear(device, rng):
         sample.camera_textures(5, w, h, device)
 
 
+def test_prepare_writes_the_textures_through_their_surfaces(device, rng):
+    """``prepare_images_to_textures`` gives the float16 images of ``prepare_images`` to the bit (gains and
+    vignetting applied) and, on CUDA, writes the same texels into each camera's texture through its surface
+    (no copy after it); on the CPU there are no surfaces, the kernel leaves the textures alone and
+    ``fill_textures`` copies the same texels in."""
+    ncam, h, w = 3, 23, 37
+    raw = wp.array(rng.integers(0, 256, (ncam, h, w, 3)).astype(np.uint8), dtype=wp.uint8, device=device)
+    gain = wp.array(rng.uniform(0.7, 1.3, (ncam, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+    vig = np.zeros((ncam, 5), np.float32)
+    vig[:, :3] = rng.uniform(-0.3, 0.1, (ncam, 3))
+    vig[:, 3:] = [(w - 1) / 2.0, (h - 1) / 2.0]
+    vig = wp.array(vig, dtype=wp.float32, device=device)
+    want = wp.zeros((ncam, h, w), dtype=wp.vec4h, device=device)
+    wp.launch(sample.prepare_images, dim=want.shape, inputs=[raw, gain, vig, 1], outputs=[want], device=device)
+    _, textures = sample.camera_textures(ncam, w, h, device)
+    sample.fill_textures(textures, wp.zeros((ncam, h, w), dtype=wp.vec4h, device=device))
+    surfaces = sample.texture_surfaces(textures)
+    assert surfaces.shape == ((ncam,) if device != "cpu" else (0,))
+    got = wp.zeros((ncam, h, w), dtype=wp.vec4h, device=device)
+    wp.launch(sample.prepare_images_to_textures, dim=got.shape, inputs=[raw, gain, vig, 1, surfaces], outputs=[got],
+              device=device)
+    texels = want.numpy()
+    assert np.array_equal(got.numpy().view(np.uint16), texels.view(np.uint16)) and np.abs(texels).max() > 100
+    back = wp.zeros((h, w, 4), dtype=wp.float16, device=device)
+    for c, tex in enumerate(textures):
+        tex.copy_to(back)
+        if device == "cpu":
+            assert not back.numpy().any()  # still the zeros: the CPU's textures are copied
+    if device == "cpu":
+        sample.fill_textures(textures, got)
+    for c, tex in enumerate(textures):
+        tex.copy_to(back)
+        assert np.array_equal(back.numpy().view(np.uint16), texels[c].view(np.uint16)), c
+
+
 def test_matching_cost_of_a_known_shift(device, rng):
     """A second camera that sees the reference shifted by 3 px: the candidate whose sweep pixel carries that
     shift has zero cost, the others the reference's mean absolute difference (eq. 17)."""

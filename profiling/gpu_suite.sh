@@ -67,16 +67,19 @@ cuda_tests() {
 }
 # new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
 new_path_tests() {
-  step "CUDA tests of the paths new since the last GPU run (the inpainting's skip map and speeds, the stitch stage)"
+  step "CUDA tests of the paths new since the last GPU run (the inpainting's march map, the textures' surfaces)"
   limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_inpaint.py \
-    tests/pipeline/test_runtime.py -k "inpaint or skip or reach or speed or march or stitch_stage"
+    tests/uwkernels/test_sweep.py tests/pipeline/test_runtime.py \
+    -k "inpaint or skip or march or speed or surfaces or texture or stitch_stage"
 }
-# old_profile SETTING: the per-kernel profile of the baseline tree, on the same card
+# old_profile SETTING [FRAMES]: the per-kernel profile of the baseline tree, on the same card (FRAMES tank or
+# textured, default tank)
 old_profile() {
   [ -z "$OLD" ] && return 0
-  step "baseline per-kernel profile: $OLD, $1"
+  local frames=${2:-tank}
+  step "baseline per-kernel profile: $OLD, $1, $frames frames"
   (cd "$OLD" && PYTHONPATH="$OLD:${PYTHONPATH:-}" limited 45 python -m profiling.profile_kernels --setting "$1" \
-    --frames tank --json "$OUT_DIR/old-kernels-$1-cuda.json")
+    --frames "$frames" --json "$OUT_DIR/old-kernels-$1${2:+-$frames}-cuda.json")
 }
 # accuracy PRECISION [LABEL ARGS...]: as stitch_bench, ARGS to eval_stitch
 accuracy() {
@@ -185,10 +188,13 @@ partquick() {
   group_variants OCCUPANCY_TILE:uwkernels/stitch.py:2 OCCUPANCY_TILE:uwkernels/stitch.py:8
   step "the frame outside its kernels: launches and texture fills"
   limited 45 python -m profiling.bench_overhead --setting published --json "$OUT_DIR/overhead-published-cuda.json"
-  step "per-kernel profile with the copies, published"
+  step "per-kernel profiles with the copies, published, tank and textured frames"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"
   old_profile published
+  limited 45 python -m profiling.profile_kernels --setting published --frames textured \
+    --json "$OUT_DIR/kernels-published-textured-cuda.json"
+  old_profile published textured
   new_path_tests 100
   cuda_tests 300
   pipeline_bench 100 90

@@ -92,7 +92,7 @@ accuracy() {
     --out "$OUT_DIR/stitch-accuracy-$precision${label:+-$label}-cuda.json"
 }
 # group_variants: the published frame with each compile-time size in turn (stitch.LARGE_QUAD_PX for the
-# rasteriser in three passes (0: one); stitch.OCCUPANCY_TILE for the inpainting's skip map), from copies of
+# rasteriser in three passes (0: one); stitch.OCCUPANCY_TILE for the inpainting's march map), from copies of
 # this tree with the constant replaced (files *-CONST-G-*). Arguments CONST:FILE:G name the variants
 # (default: all of them).
 group_variants() {
@@ -177,7 +177,7 @@ part3() {
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
 # quick: the figures that decide the newest changes: the headline frames of the default against the
-# same-card baseline, published and full; the skip map's tile size around its default; the time outside
+# same-card baseline, published and full; the march map's tile size around its default; the time outside
 # the kernels (launches, texture fills); the per-kernel profiles of both trees; the CUDA tests of the newest
 # paths; then the remaining CUDA tests, the live pipeline and the accuracy.
 partquick() {

@@ -358,7 +358,7 @@ class Stitcher:
                               self.masks], outputs=[self.weights])
         # The inpainting's march, per panorama pixel: its path as cubics in the step (or the exact path
         # where they stray) and each side's largest step, with which a frame's march skips the steps that
-        # stay in tiles its skip map shows empty.
+        # stay in tiles its march map shows empty.
         self.inpaint_coeffs = wp.zeros((4, H, W), dtype=wp.vec3, device=dev)  # zeros where no path: files repeat
         self.inpaint_speed = wp.empty((H, W), dtype=wp.vec2, device=dev)
         self.inpaint_mode = wp.empty((H, W), dtype=wp.uint8, device=dev)

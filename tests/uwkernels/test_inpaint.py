@@ -342,7 +342,7 @@ def test_path_speeds_bound_the_probes(device, rng):
 
 @pytest.mark.parametrize("blend", BLENDS)
 def test_skipping_gives_the_march_step_by_step(device, rng, blend):
-    """The planned march with the frame's skip map finds, on every pixel, the distance it finds probing
+    """The planned march with the frame's march map finds, on every pixel, the distance it finds probing
     every step (to the bit): dense and sparse buffers, small blocks, NaN, and an empty buffer."""
     baselines, axes = _rig(rng)
     plan = _plan(baselines, axes, device)

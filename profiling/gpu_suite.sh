@@ -179,7 +179,7 @@ part3() {
 # quick: the figures that decide the newest changes: the headline frames of the default against the
 # same-card baseline, published and full; the march map's tile size around its default; the time outside
 # the kernels (launches, texture fills); the per-kernel profiles of both trees; the CUDA tests of the newest
-# paths; then the remaining CUDA tests, the live pipeline and the accuracy.
+# paths; then the live pipeline, the remaining CUDA tests and the accuracy.
 partquick() {
   stitch_bench published default 60
   old_bench published
@@ -196,8 +196,9 @@ partquick() {
     --json "$OUT_DIR/kernels-published-textured-cuda.json"
   old_profile published textured
   new_path_tests 100
-  cuda_tests 300
-  pipeline_bench 100 90
+  pipeline_bench 100 60
+  # The whole CUDA run took 211 to 359 s on H200s (the longer ones compiling changed modules first).
+  cuda_tests 420
   accuracy default
 }
 if [ -n "${PART:-}" ]; then "part$PART"; else part1; part2; part3; fi

@@ -113,11 +113,10 @@ class StitchConfig:
             return False
 
         if one_of("cost_precision", coststore.PRECISIONS) and self.cost_precision and self.candidates >= 3:
-            per = coststore.element_slices_of(coststore.dtype_of(self.cost_precision))
-            if self.candidates % per:
-                problems.append(f"cost precision {self.cost_precision!r} packs {per} candidates to a word: "
-                                f"candidates must be a multiple of {per}, got {self.candidates} "
-                                f"(fixed16 stores the same costs for any number)")
+            try:  # the storage's own rule (a packed one holds whole words of candidates)
+                coststore.elements(self.candidates, coststore.dtype_of(self.cost_precision))
+            except ValueError as exc:
+                problems.append(f"cost_precision {self.cost_precision!r} with candidates {self.candidates}: {exc}")
         one_of("image_precision", sample.IMAGE_PRECISIONS)
         if one_of("sampler", sample.SAMPLERS) and self.sampler == "texture":
             if self.image_precision != "half":

@@ -268,8 +268,8 @@ def test_bad_input(scene, stitched, tmp_path):
     for ratio in (0.5, float("nan")):
         with pytest.raises(Uw360Error, match=r"inpaint_blend_ratio must be >= 1 .*got"):
             Stitcher(rig, _config(inpaint_blend_ratio=ratio), "cpu")
-    with pytest.raises(Uw360Error, match=r"'fixed16x4' packs 4 candidates to a word: candidates must be a multiple "
-                                         r"of 4, got 22 \(fixed16 stores"):
+    with pytest.raises(Uw360Error, match=r"cost_precision 'fixed16x4' with candidates 22: fixed16x4 packs 4 "
+                                         r"candidates to a word: .* multiple of 4, got 22 \(fixed16 stores"):
         Stitcher(rig, _config(cost_precision="fixed16x4", candidates=22), "cpu")
     assert StitchConfig(candidates=22).for_device("cpu", 4).cost_precision == "fixed16"
     with pytest.raises(Uw360Error, match=r"image_precision must be one of 'single', 'half', got 'fp8'"):

@@ -19,16 +19,12 @@ import warp as wp
 
 
 def run(device: str, setting_name: str, repeats: int, precision: str):
-    from pipeline.stitching import StitchConfig, Stitcher
-    from profiling.bench_stitch import SETTINGS, rig_for, textured_frames
+    from pipeline.stitching import Stitcher
+    from profiling.bench_stitch import setting_config, textured_frames
     from profiling.harness import StageTimer
     from uwkernels import coststore, sample, sweep
 
-    setting = SETTINGS[setting_name]
-    rig = rig_for(setting)
-    cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
-                       pano_width=setting["pano"][0], pano_height=setting["pano"][1], cost_precision=precision,
-                       image_precision="half", sampler="texture")
+    rig, cfg = setting_config(setting_name, cost_precision=precision, image_precision="half", sampler="texture")
     frames = wp.array(textured_frames(rig), dtype=wp.uint8, device=device)
     texture_error = None
     try:

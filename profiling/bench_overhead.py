@@ -41,17 +41,14 @@ def _graph(device, fn):
 
 
 def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "textured") -> dict:
-    from pipeline.stitching import StitchConfig, Stitcher
-    from profiling.bench_stitch import SETTINGS, rig_for, textured_frames
+    from pipeline.stitching import Stitcher
+    from profiling.bench_stitch import setting_config, textured_frames
     from profiling.profile_kernels import tank_frames
     from uwkernels import sample
 
     if not wp.get_device(device).is_cuda:
         raise SystemExit("bench_overhead times CUDA graphs: it needs a CUDA device")
-    setting = SETTINGS[setting_name]
-    rig = rig_for(setting)
-    cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
-                       pano_width=setting["pano"][0], pano_height=setting["pano"][1])
+    rig, cfg = setting_config(setting_name)
     stitcher = Stitcher(rig, cfg, device).build()
     host = tank_frames(rig, device) if frames_kind == "tank" else textured_frames(rig)
     wp.copy(stitcher.frame_buffer, wp.array(host, dtype=wp.uint8, device=device))

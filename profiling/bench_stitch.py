@@ -53,6 +53,17 @@ def rig_for(setting: dict):
     return Rig(cams, name=f"uwa360-{w}x{h}")
 
 
+def setting_config(setting_name: str, **fields):
+    """(rig, StitchConfig) of a setting: its rig, matching grid, candidates and panorama, with ``fields``
+    (other StitchConfig fields) set."""
+    from pipeline.stitching import StitchConfig
+
+    setting = SETTINGS[setting_name]
+    cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
+                       pano_width=setting["pano"][0], pano_height=setting["pano"][1], **fields)
+    return rig_for(setting), cfg
+
+
 def textured_frames(rig, seed: int = 0) -> np.ndarray:
     """Smooth random texture per camera (uint8 BGR), so that sampling and aggregation see real variation."""
     import cv2
@@ -68,14 +79,9 @@ def textured_frames(rig, seed: int = 0) -> np.ndarray:
 def run(device: str, setting_name: str, repeats: int = 20, warmup: int = 3,
         cost_precision: str | None = None, row_bands: int | None = None, **kernel_fields):
     """kernel_fields: StitchConfig's fields of ``stitching.options.KERNEL_FIELDS`` (None: the device's choice)."""
-    from pipeline.stitching import StitchConfig, Stitcher
+    from pipeline.stitching import Stitcher
 
-    setting = SETTINGS[setting_name]
-    rig = rig_for(setting)
-    cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
-                       pano_width=setting["pano"][0], pano_height=setting["pano"][1],
-                       cost_precision=cost_precision)
-    cfg = dataclasses.replace(cfg, **kernel_fields)
+    rig, cfg = setting_config(setting_name, cost_precision=cost_precision, **kernel_fields)
     timer = StageTimer(device, warmup=warmup, repeats=repeats)
     stitcher = Stitcher(rig, cfg, device, row_bands=row_bands)
     cfg = stitcher.config  # with the device's kernel choices

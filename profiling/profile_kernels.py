@@ -38,13 +38,10 @@ def tank_frames(rig, device: str) -> np.ndarray:
 
 
 def profile(device: str, setting_name: str, frames_kind: str, repeats: int, config_overrides: dict | None = None):
-    from pipeline.stitching import StitchConfig, Stitcher
-    from profiling.bench_stitch import SETTINGS, rig_for, textured_frames
+    from pipeline.stitching import Stitcher
+    from profiling.bench_stitch import setting_config, textured_frames
 
-    setting = SETTINGS[setting_name]
-    rig = rig_for(setting)
-    cfg = StitchConfig(candidates=setting["candidates"], matching_size=setting["matching"],
-                       pano_width=setting["pano"][0], pano_height=setting["pano"][1], **(config_overrides or {}))
+    rig, cfg = setting_config(setting_name, **(config_overrides or {}))
     stitcher = Stitcher(rig, cfg, device).build()
     host = tank_frames(rig, device) if frames_kind == "tank" else textured_frames(rig)
     frames = wp.array(host, dtype=wp.uint8, device=device)

@@ -40,7 +40,8 @@ def _graph(device, fn):
     return capture.graph
 
 
-def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "textured") -> dict:
+def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "textured"):
+    """(StageTimer of the four graphs, info dict with the frame's split)."""
     from pipeline.stitching import Stitcher
     from profiling.bench_stitch import setting_config, textured_frames
     from profiling.profile_kernels import tank_frames
@@ -53,7 +54,7 @@ def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "t
     host = tank_frames(rig, device) if frames_kind == "tank" else textured_frames(rig)
     wp.copy(stitcher.frame_buffer, wp.array(host, dtype=wp.uint8, device=device))
     stages = dict(stitcher.stages(stitcher.frame_buffer))
-    stitcher.run_graph()
+    stitcher.run_graph()  # compiles and captures the frame's graph
     kernels = launch_timings(lambda: stitcher(stitcher.frame_buffer), 3)
     launches = len(kernels[-1])
     kernel_ms = float(np.median([sum(r.elapsed for r in run) for run in kernels]))
@@ -64,12 +65,12 @@ def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "t
             wp.launch(_empty, dim=1, inputs=[flag], device=device)
 
     graphs = {
-        "frame": stitcher._graph,
         "empty_launches": _graph(device, empties),
         "texture_fills": _graph(device, lambda: sample.fill_textures(stitcher.textures, stitcher.images)),
         "prepare": _graph(device, stages["prepare"]),
     }
     timer = StageTimer(device, warmup=5, repeats=repeats)
+    timer.time("frame", stitcher.run_graph)  # replays the stitcher's own graph
     for name, graph in graphs.items():
         timer.time(name, lambda g=graph: wp.capture_launch(g))
     medians = {r["stage"]: r["median_ms"] for r in timer.results()}

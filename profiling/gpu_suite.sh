@@ -9,13 +9,13 @@
 # same rig as this tree's (trees before the end caps moved to 65 mm: set UWA360_TUBE_HALF_LENGTH_M = 0.065
 # in OLD_TREE/pipeline/presets.py), or the log says that the two stitch different rigs. PART=1, 2 or 3 runs one part
 # (see part1 to part3 below) for a call of a few minutes, PART=quick the figures that decide the newest changes
-# (about five minutes); without it parts 1 to 3 run in turn. A part writes
+# (about five minutes), PART=ncu the frame's kernels under Nsight Compute; without it parts 1 to 3 run in turn. A part writes
 # up to ten files: where a device call brings back only a few, write DIR outside its output folder and
 # bring back one archive (e.g. `... gpu_suite.sh /tmp/r ...; tar -czf $OUT/r.tgz -C /tmp r`).
 set -u
 case "${PART:-}" in
-  ""|1|2|3|quick) ;;
-  *) echo "PART must be 1, 2, 3 or quick, not ${PART}" >&2; exit 2 ;;
+  ""|1|2|3|quick|ncu) ;;
+  *) echo "PART must be 1, 2, 3, quick or ncu, not ${PART}" >&2; exit 2 ;;
 esac
 OUT_DIR="${1:-profiling/results}"
 DEADLINE="${2:-3600}"
@@ -200,6 +200,22 @@ partquick() {
   # The whole CUDA run took 211 to 359 s on H200s (the longer ones compiling changed modules first).
   cuda_tests 420
   accuracy default
+}
+# ncu_profile SETTING FRAMES: one frame's kernels under Nsight Compute (profiling/ncu_frame.py): the report
+# (ncu-SETTING-FRAMES.ncu-rep) and its details page as text
+ncu_profile() {
+  local ncu name=ncu-$1-$2
+  ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | tail -1)
+  [ -z "$ncu" ] && { echo "no Nsight Compute (ncu) on this machine" | tee -a "$LOG"; return 0; }
+  step "Nsight Compute: one $1 frame, $2 frames ($ncu)"
+  limited 240 "$ncu" --profile-from-start off --clock-control none --section SpeedOfLight --section LaunchStats \
+    --section Occupancy --section WarpStateStats --section SchedulerStats --section MemoryWorkloadAnalysis \
+    --section ComputeWorkloadAnalysis -f -o "$OUT_DIR/$name" python -m profiling.ncu_frame --setting "$1" --frames "$2"
+  [ -f "$OUT_DIR/$name.ncu-rep" ] && "$ncu" --import "$OUT_DIR/$name.ncu-rep" --page details > "$OUT_DIR/$name.txt" 2>&1
+}
+partncu() {
+  ncu_profile published tank
+  ncu_profile full tank
 }
 if [ -n "${PART:-}" ]; then "part$PART"; else part1; part2; part3; fi
 step done

@@ -1,0 +1,63 @@
+"""One stitched frame's kernels, for Nsight Compute: what limits each kernel (throughput against the card's
+peaks, occupancy, registers, where the warps stall), which the per-kernel times of ``profile_kernels`` do not
+say.
+
+The stitcher of ``profiling.bench_stitch`` at a setting, fed ``profile_kernels``' frames (tank or textured),
+runs a few frames to compile and warm up, then one frame with the profiler started (``cuProfilerStart``) and
+stopped around it, so that ``ncu --profile-from-start off`` measures that frame's launches only. The frame is
+launched kernel by kernel (``Stitcher.__call__``), not replayed as a graph: Nsight Compute replays every
+kernel many times to read its counters, which a graph's replay would not allow for a single node.
+Run (CUDA device, Nsight Compute on the PATH):
+    ncu --profile-from-start off --clock-control none --section SpeedOfLight --section Occupancy \
+        --section LaunchStats --section WarpStateStats -o frame python -m profiling.ncu_frame --setting published
+    ncu --import frame.ncu-rep --page details
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import sys
+
+import warp as wp
+
+
+def _profiler(start: bool) -> None:
+    cuda = ctypes.CDLL("libcuda.so.1")
+    status = cuda.cuProfilerStart() if start else cuda.cuProfilerStop()
+    if status != 0:
+        raise RuntimeError(f"cuProfiler{'Start' if start else 'Stop'} returned CUDA error {status}")
+
+
+def main(argv=None) -> int:
+    from pipeline.stitching import Stitcher
+    from profiling.bench_stitch import setting_config, textured_frames
+    from profiling.profile_kernels import tank_frames
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda:0")
+    ap.add_argument("--setting", default="published")
+    ap.add_argument("--frames", choices=("textured", "tank"), default="tank")
+    ap.add_argument("--warmup", type=int, default=3)
+    args = ap.parse_args(argv)
+    if not wp.get_device(args.device).is_cuda:
+        print("ncu_frame profiles CUDA kernels: it needs a CUDA device", file=sys.stderr)
+        return 2
+    rig, cfg = setting_config(args.setting)
+    stitcher = Stitcher(rig, cfg, args.device).build()
+    host = tank_frames(rig, args.device) if args.frames == "tank" else textured_frames(rig)
+    frames = wp.array(host, dtype=wp.uint8, device=args.device)
+    for _ in range(args.warmup):
+        stitcher(frames)
+    wp.synchronize_device(args.device)
+    with wp.ScopedDevice(args.device):
+        _profiler(True)
+        stitcher(frames)
+        wp.synchronize_device(args.device)
+        _profiler(False)
+    print(f"profiled one {args.setting} frame ({args.frames}) on {wp.get_device(args.device).name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

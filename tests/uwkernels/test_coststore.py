@@ -81,6 +81,23 @@ def test_store_and_load_match_numpy(device, rng, precision):
         assert err[big].mean() < 0.5 * half_err.mean()
 
 
+def test_every_fixed16_code_decodes_exactly(device, rng):
+    """All 65536 fixed16 codes, alone (uint16) and in each of a fixed16x4 word's four places (shuffled, so
+    that every place holds every code once), load as code / 256 exactly (float64 reference): the decoding
+    through the float's bits (``coststore._fixed16_from_bits``) is exact over the whole range."""
+    codes = np.arange(1 << 16, dtype=np.uint16)
+    exact = codes.astype(np.float64) / 256.0
+    single = wp.array(codes.reshape(1, 256, 256), dtype=wp.uint16, device=device)
+    each = wp.zeros((1, 256, 256), dtype=wp.float32, device=device)
+    wp.launch(_load_each, dim=each.shape, inputs=[single], outputs=[each], device=device)
+    np.testing.assert_array_equal(each.numpy().reshape(-1).astype(np.float64), exact)
+    places = np.stack([rng.permutation(codes) for _ in range(coststore.PACK)])  # (4, 65536)
+    words = wp.array(coststore.pack(places.reshape(4, 256, 256)), dtype=wp.uint64, device=device)
+    back = wp.zeros((4, 256, 256), dtype=wp.float32, device=device)
+    wp.launch(_load_each, dim=back.shape, inputs=[words], outputs=[back], device=device)
+    np.testing.assert_array_equal(back.numpy().reshape(4, -1).astype(np.float64), places.astype(np.float64) / 256.0)
+
+
 def test_pack_round_trip_and_bit_order(rng):
     """Candidate 4k + j of a fixed16x4 volume sits in bits 16j of word k; ``unpack`` inverts ``pack``; a
     volume, a view of a reference's candidates and a stacked volume count their candidates; a number of

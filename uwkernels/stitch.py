@@ -83,33 +83,73 @@ def _triangle_box(a: wp.vec2, b: wp.vec2, c: wp.vec2, height: int):
 
 
 @wp.func
-def _raster_pixel(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2, da: float, db: float,
-                  dc: float, area: float, xx: int, yy: int, width: int):
-    """The depth test of the triangle abc (corner distances da, db, dc; signed area ``area``) at the
-    panorama pixel (xx, yy), xx not wrapped: written where the pixel is inside (or on an edge)."""
-    p = wp.vec2(float(xx), float(yy))
-    w0 = _edge(b, c, p) / area
-    w1 = _edge(c, a, p) / area
-    w2 = _edge(a, b, p) / area
-    if w0 >= -1.0e-6 and w1 >= -1.0e-6 and w2 >= -1.0e-6:
-        # Interpolate inverse distance (perspective-correct along the surface) and wrap longitude.
-        inv = w0 / da + w1 / db + w2 / dc
-        col = xx % width
-        if col < 0:
-            col = col + width
-        depth_min(depth, yy, col, 1.0 / inv)
+def _triangle_plane(a: wp.vec2, b: wp.vec2, c: wp.vec2, x0: int, y0: int):
+    """The barycentric weights (of a, b, c) of the triangle abc as an affine function of the pixel, set up
+    once per triangle so that a pixel costs three multiply-adds: (valid, w, wx, wy), the weights at pixel
+    (x0, y0) and their steps per column and per row, each a vec3; valid is False for a degenerate triangle
+    (|signed area| < 1e-12), which is not drawn. The weights at (x0 + i, y0 + j) are
+    ``_triangle_weights(w + j wy, wx, i)``."""
+    area = _edge(a, b, c)
+    if wp.abs(area) < 1.0e-12:
+        return False, wp.vec3(0.0), wp.vec3(0.0), wp.vec3(0.0)
+    s = 1.0 / area
+    p = wp.vec2(float(x0), float(y0))
+    w = wp.vec3(_edge(b, c, p), _edge(c, a, p), _edge(a, b, p)) * s
+    wx = wp.vec3(b[1] - c[1], c[1] - a[1], a[1] - b[1]) * s
+    wy = wp.vec3(c[0] - b[0], a[0] - c[0], b[0] - a[0]) * s
+    return True, w, wx, wy
 
 
 @wp.func
-def _raster_triangle(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2,
-                     da: float, db: float, dc: float, width: int, height: int):
-    area = _edge(a, b, c)
-    if wp.abs(area) < 1.0e-12:
-        return
+def _triangle_weights(row: wp.vec3, wx: wp.vec3, i: float):
+    """The barycentric weights i columns along a row whose first pixel's weights are ``row``."""
+    return row + i * wx
+
+
+@wp.func
+def _raster_weights_at(depth: wp.array2d(dtype=wp.int32), w: wp.vec3, inv_dist: wp.vec3, yy: int, col: int):
+    """The depth test at panorama pixel (col, yy) of a triangle whose barycentric weights there are w
+    (corner inverse distances inv_dist): written where the pixel is inside (or on an edge, weights >= -1e-6),
+    the inverse distance interpolated (perspective-correct along the surface)."""
+    if w[0] >= -1.0e-6 and w[1] >= -1.0e-6 and w[2] >= -1.0e-6:
+        depth_min(depth, yy, col, 1.0 / wp.dot(w, inv_dist))
+
+
+@wp.func
+def _wrap_col(xx: int, width: int):
+    """Column xx of a quad moved to one side of the longitude seam (within a width of the panorama) wrapped
+    into [0, width)."""
+    if xx >= width:
+        return xx - width
+    if xx < 0:
+        return xx + width
+    return xx
+
+
+@wp.func
+def _raster_triangle(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2, inv_dist: wp.vec3,
+                     width: int, height: int):
+    """The triangle abc (corner inverse distances inv_dist) drawn by one thread over its pixel box
+    (``_triangle_box``), row by row."""
     x0, x1, y0, y1 = _triangle_box(a, b, c, height)
+    if x1 < x0 or y1 < y0:
+        return
+    valid, w, wx, wy = _triangle_plane(a, b, c, x0, y0)
+    if not valid:
+        return
+    col0 = _wrap_col(x0, width)
+    j = float(0.0)
     for yy in range(y0, y1 + 1):
+        row = w + j * wy
+        col = col0
+        i = float(0.0)
         for xx in range(x0, x1 + 1):
-            _raster_pixel(depth, a, b, c, da, db, dc, area, xx, yy, width)
+            _raster_weights_at(depth, _triangle_weights(row, wx, i), inv_dist, yy, col)
+            i = i + 1.0
+            col = col + 1
+            if col == width:
+                col = 0
+        j = j + 1.0
 
 
 @wp.func
@@ -117,8 +157,10 @@ def _raster_quad(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: w
                  r01: float, r10: float, r11: float, width: int, height: int):
     """A grid quad (corners a = 00, b = 01, c = 10, d = 11 and their distances) drawn by one thread as the
     triangles (a, b, d) and (a, d, c)."""
-    _raster_triangle(depth, a, b, d, r00, r01, r11, width, height)
-    _raster_triangle(depth, a, d, c, r00, r11, r10, width, height)
+    q00 = 1.0 / r00
+    q11 = 1.0 / r11
+    _raster_triangle(depth, a, b, d, wp.vec3(q00, 1.0 / r01, q11), width, height)
+    _raster_triangle(depth, a, d, c, wp.vec3(q00, q11, 1.0 / r10), width, height)
 
 
 @wp.kernel(enable_backward=False)
@@ -229,15 +271,14 @@ def rasterise_classify(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
 
 
 @wp.func
-def _raster_quad_pixel(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2,
-                       r00: float, r01: float, r10: float, r11: float, area1: float, area2: float,
-                       box1: wp.vec4i, box2: wp.vec4i, xx: int, yy: int, width: int):
-    """The depth tests of a quad's two triangles (a, b, d) and (a, d, c) (signed areas area1, area2) at pixel
-    (xx, yy), each where the pixel is in the triangle's box: the same writes as ``_raster_quad``."""
-    if wp.abs(area1) >= 1.0e-12 and xx >= box1[0] and xx <= box1[1] and yy >= box1[2] and yy <= box1[3]:
-        _raster_pixel(depth, a, b, d, r00, r01, r11, area1, xx, yy, width)
-    if wp.abs(area2) >= 1.0e-12 and xx >= box2[0] and xx <= box2[1] and yy >= box2[2] and yy <= box2[3]:
-        _raster_pixel(depth, a, d, c, r00, r11, r10, area2, xx, yy, width)
+def _raster_box_pixel(depth: wp.array2d(dtype=wp.int32), box: wp.vec4i, valid: bool, w: wp.vec3, wx: wp.vec3,
+                      wy: wp.vec3, inv_dist: wp.vec3, xx: int, yy: int, width: int):
+    """The depth test of a triangle (``_triangle_plane`` set up at its box's first pixel) at pixel (xx, yy),
+    xx not wrapped, where the pixel is in its box: the same weights, to the bit, and the same write as
+    ``_raster_triangle`` gives there."""
+    if valid and xx >= box[0] and xx <= box[1] and yy >= box[2] and yy <= box[3]:
+        row = w + float(yy - box[2]) * wy
+        _raster_weights_at(depth, _triangle_weights(row, wx, float(xx - box[0])), inv_dist, yy, _wrap_col(xx, width))
 
 
 @wp.kernel(enable_backward=False)
@@ -279,14 +320,20 @@ def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
         drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, q - y * columns, max_ratio, max_span,
                                                               width)
         box1, box2, n = _quad_boxes(a, b, c, d, height)
-        area1 = _edge(a, b, d)
-        area2 = _edge(a, d, c)
+        valid1, w1, wx1, wy1 = _triangle_plane(a, b, d, box1[0], box1[2])
+        valid2, w2, wx2, wy2 = _triangle_plane(a, d, c, box2[0], box2[2])
+        q00 = 1.0 / r00
+        q11 = 1.0 / r11
+        inv1 = wp.vec3(q00, 1.0 / r01, q11)
+        inv2 = wp.vec3(q00, q11, 1.0 / r10)
         bx = wp.min(box1[0], box2[0])
         by = wp.min(box1[2], box2[2])
         bw = wp.max(box1[1], box2[1]) - bx + 1
         for p in range(lane, n, RASTER_LANES):
-            _raster_quad_pixel(depth, a, b, c, d, r00, r01, r10, r11, area1, area2, box1, box2, bx + p % bw,
-                               by + p / bw, width)
+            xx = bx + p % bw
+            yy = by + p / bw
+            _raster_box_pixel(depth, box1, valid1, w1, wx1, wy1, inv1, xx, yy, width)
+            _raster_box_pixel(depth, box2, valid2, w2, wx2, wy2, inv2, xx, yy, width)
 
 
 # The rasteriser's passes (``launch_rasterise``): 0 draws every quad by its own thread in one pass

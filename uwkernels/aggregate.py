@@ -35,6 +35,10 @@ SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
 # H200 (profiling/bench_pyramid, 1024^2 x 32): pyramid and selection 0.56 ms with none, 0.46 ms from 64^2
 # cells down (this), 0.47 ms from 128^2 down, 0.55 ms from 256^2 down, 0.90 ms at every level.
 SLICE_PARALLEL_CELLS = 1 << 14
+# On CUDA, the larger levels' kernels take this many elements of a cell per thread (the largest divisor of a
+# reference's elements up to it; 0: all of them, one thread per cell), so that a level has more threads,
+# each with fewer loads in turn, at the price of the cell's weights computed once per group.
+ELEMENT_GROUP = 0
 
 
 @wp.func
@@ -96,21 +100,25 @@ def _down_guide(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int,
 
 @wp.kernel(enable_backward=False)
 def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
-                    row0: int, coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3)):
+                    group: int, row0: int, coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3)):
     """eq. 19 on every cost slice: (R * E, h, w) -> (R * E, ceil(h/2), ceil(w/2)), and on the guidance
-    images (R, h, w) (the next level's guides, with the same weights). One thread per reference and coarse
-    cell, launched (R, ceil(h/2), ceil(w/2)), computes the nine weights once and applies them to the guide
-    and to the reference's E elements in turn. Cost arrays in any ``coststore`` storage, the same number of
-    candidates an element (accumulation in float32 either way). row0: the first row of the launch
-    (``bands.launch_rows``, rows on axis 1)."""
-    r, y, x = wp.tid()
+    images (R, h, w) (the next level's guides, with the same weights). One thread per coarse cell and
+    ``group`` consecutive elements of a reference (``group`` divides E), launched (R * E / group,
+    ceil(h/2), ceil(w/2)), computes the nine weights once and applies them to its elements in turn; the
+    thread of a reference's first group also to the guide. group = E: one thread per reference and cell.
+    Cost arrays in any ``coststore`` storage, the same number of candidates an element (accumulation in
+    float32 either way). row0: the first row of the launch (``bands.launch_rows``, rows on axis 1)."""
+    g, y, x = wp.tid()
     y = y + row0
+    e = fine.shape[0] / guide.shape[0]
+    k0 = g * group
+    r = k0 / e
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
     wgt, inv_tau = _down_weights(guide, r, cy, cx, inv_two_sigma2)
-    coarse_guide[r, y, x] = _down_guide(guide, r, cy, cx, wgt, inv_tau)
-    e = fine.shape[0] / guide.shape[0]
-    for k in range(r * e, (r + 1) * e):
+    if k0 == r * e:
+        coarse_guide[r, y, x] = _down_guide(guide, r, cy, cx, wgt, inv_tau)
+    for k in range(k0, k0 + group):
         store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
 
 
@@ -192,16 +200,19 @@ def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), k: in
 @wp.kernel(enable_backward=False)
 def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
                  coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
-                 inv_two_sigma_i2: float, inv_two_sigma_s2: float, row0: int, out: wp.array3d(dtype=Any)):
+                 inv_two_sigma_i2: float, inv_two_sigma_s2: float, group: int, row0: int,
+                 out: wp.array3d(dtype=Any)):
     """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
-    One thread per reference and fine cell (launched (R, h, w)): the four guidance weights and the scale
-    weight once, then the reference's E elements in turn. row0: the first row of the launch (rows on
-    axis 1)."""
-    r, y, x = wp.tid()
+    One thread per fine cell and ``group`` consecutive elements of a reference (launched
+    (R * E / group, h, w), as ``downsample_cost``): the four guidance weights and the scale weight once,
+    then its elements in turn. row0: the first row of the launch (rows on axis 1)."""
+    g, y, x = wp.tid()
     y = y + row0
-    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
     e = fine.shape[0] / fine_guide.shape[0]
-    for k in range(r * e, (r + 1) * e):
+    k0 = g * group
+    r = k0 / e
+    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
+    for k in range(k0, k0 + group):
         store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))
 
 
@@ -238,19 +249,24 @@ class Pyramid:
     ``coststore.level_precision``); ``row_bands`` CPU threads run the cost kernels (``bands.launch_rows``;
     one launch on CUDA). Levels of fewer than ``slice_cells`` cells launch one thread per cell and element
     (default: SLICE_PARALLEL_CELLS on CUDA, none on the CPU, whose one thread per band gains nothing from
-    it); the volumes are the same.
+    it), the others one thread per cell and ``element_group`` elements (default: ELEMENT_GROUP on CUDA, all
+    of a reference's on the CPU; the largest divisor of a reference's elements up to it, 0 all); the volumes
+    are the same.
     """
 
     def __init__(self, n: int, height: int, width: int, device, sigma_i: float = SIGMA_I, sigma_s: float = SIGMA_S,
                  min_size: int = 4, dtype=wp.float32, row_bands: int = 1, slice_cells: int | None = None,
-                 references: int = 1):
+                 references: int = 1, element_group: int | None = None):
         if references < 1:
             raise ValueError(f"a pyramid aggregates at least one reference, got {references}")
         self.device = device
         self.row_bands = row_bands
+        cuda = wp.get_device(device).is_cuda
         if slice_cells is None:
-            slice_cells = SLICE_PARALLEL_CELLS if wp.get_device(device).is_cuda else 0
+            slice_cells = SLICE_PARALLEL_CELLS if cuda else 0
         self.slice_cells = int(slice_cells)
+        if element_group is None:
+            element_group = ELEMENT_GROUP if cuda else 0
         self.inv_i = 1.0 / (2.0 * sigma_i * sigma_i)
         self.inv_s = 1.0 / (2.0 * sigma_s * sigma_s)
         self.shapes = [(height, width)]
@@ -262,6 +278,9 @@ class Pyramid:
         self.dtype = dtype
         slices = references * n
         coststore.elements(slices, dtype)  # raises where a packed storage cannot hold n candidates
+        per_reference = coststore.elements(n, dtype)
+        cap = per_reference if element_group <= 0 else min(int(element_group), per_reference)
+        self.group = max(d for d in range(1, cap + 1) if per_reference % d == 0)
         self.guides = [None] + [wp.empty((references,) + s, dtype=wp.vec3, device=device) for s in self.shapes[1:]]
         self.costs = [None] + [coststore.empty(slices, *s, dtype, device) for s in self.shapes[1:]]
         # Level 0's mixed volume only exists for ``run`` (allocated on first use).
@@ -293,7 +312,6 @@ class Pyramid:
         (the guides of every level are in ``guides``, level 0's as planes). Needs at least two levels."""
         self.guides[0] = self.check_inputs(cost, guide)
         self.costs[0] = cost
-        refs = self.references
         for l in range(1, len(self.shapes)):
             inputs = [self.costs[l - 1], self.guides[l - 1], self.inv_i]
             outputs = [self.costs[l], self.guides[l]]
@@ -301,8 +319,8 @@ class Pyramid:
                 wp.launch(downsample_cost_slices, dim=self.costs[l].shape, inputs=inputs, outputs=outputs,
                           device=self.device)
             else:
-                launch_rows(downsample_cost, (refs, *self.shapes[l]), inputs, outputs, self.device, self.row_bands,
-                            row_axis=1)
+                launch_rows(downsample_cost, self._grouped(l), inputs + [self.group], outputs, self.device,
+                            self.row_bands, row_axis=1)
         upper = self.costs[-1]
         for l in range(len(self.shapes) - 2, 0, -1):
             inputs = [self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s]
@@ -310,10 +328,14 @@ class Pyramid:
                 wp.launch(upsample_mix_slices, dim=self.mixed[l].shape, inputs=inputs, outputs=[self.mixed[l]],
                           device=self.device)
             else:
-                launch_rows(upsample_mix, (refs, *self.shapes[l]), inputs, [self.mixed[l]], self.device,
+                launch_rows(upsample_mix, self._grouped(l), inputs + [self.group], [self.mixed[l]], self.device,
                             self.row_bands, row_axis=1)
             upper = self.mixed[l]
         return upper
+
+    def _grouped(self, level: int) -> tuple:
+        """The launch of a level's cell kernels: (R * E / group, h, w)."""
+        return (self.references * coststore.elements(self.n, self.dtype) // self.group, *self.shapes[level])
 
     def _per_slice(self, level: int) -> bool:
         h, w = self.shapes[level]
@@ -326,7 +348,7 @@ class Pyramid:
         upper = self.run_to_level1(cost, guide)
         if self.mixed[0] is None:
             self.mixed[0] = wp.empty(cost.shape, dtype=self.dtype, device=self.device)  # as many elements
-        launch_rows(upsample_mix, (self.references, *self.shapes[0]),
-                    [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s], [self.mixed[0]],
+        launch_rows(upsample_mix, self._grouped(0),
+                    [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s, self.group], [self.mixed[0]],
                     self.device, self.row_bands, row_axis=1)
         return self.mixed[0]

@@ -272,13 +272,14 @@ def test_pyramid_downsample_matches_reference(device, rng, precision):
     inputs = [wp.array(stored, dtype=dtype, device=device),
               wp.array(guides.astype(np.float32), dtype=wp.vec3, device=device), inv]
     hc, wc = (h + 1) // 2, (w + 1) // 2
-    for per_slice in (False, True):
+    for group in (n, 1, 0):  # a thread per cell and all its elements, one element, or the slices kernel
         out = wp.zeros((R * n, hc, wc), dtype=level_dtype, device=device)
         g = wp.zeros((R, hc, wc), dtype=wp.vec3, device=device)
-        if per_slice:
+        if group == 0:
             wp.launch(aggregate.downsample_cost_slices, dim=out.shape, inputs=inputs, outputs=[out, g], device=device)
         else:
-            bands.launch_rows(aggregate.downsample_cost, (R, hc, wc), inputs, [out, g], device, 2, row_axis=1)
+            bands.launch_rows(aggregate.downsample_cost, (R * n // group, hc, wc), inputs + [group], [out, g], device,
+                              2, row_axis=1)
         for r in range(R):
             part = slice(r * n, (r + 1) * n)
             np.testing.assert_allclose(coststore.decode(out.numpy()[part]),
@@ -398,12 +399,13 @@ def test_pyramid_upsample_matches_reference(device, rng, precision):
               wp.array(fine_guide.astype(np.float32), dtype=wp.vec3, device=device),
               wp.array(coarse_s, dtype=level_dtype, device=device),
               wp.array(coarse_guide.astype(np.float32), dtype=wp.vec3, device=device), 1 / (2 * si**2), 1 / (2 * ss**2)]
-    for per_slice in (False, True):
+    for group in (n, 1, 0):  # as in test_pyramid_downsample_matches_reference
         out = wp.zeros((R * n, h, w), dtype=level_dtype, device=device)
-        if per_slice:
+        if group == 0:
             wp.launch(aggregate.upsample_mix_slices, dim=out.shape, device=device, inputs=inputs, outputs=[out])
         else:
-            bands.launch_rows(aggregate.upsample_mix, (R, h, w), inputs, [out], device, 2, row_axis=1)
+            bands.launch_rows(aggregate.upsample_mix, (R * n // group, h, w), inputs + [group], [out], device, 2,
+                              row_axis=1)
         for r in range(R):
             part = slice(r * n, (r + 1) * n)
             ref = stitch_ref.upsample_mix(coststore.decode(fine_s[part]).astype(np.float64), fine_guide[r],
@@ -476,9 +478,12 @@ def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, p
     per_cell = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=0)
     per_slice = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=m * m)  # every level below 0
     mixed = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=100)  # the small levels only
+    # one element a thread at every level, through the per-cell kernels
+    grouped = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=0, element_group=1)
     assert per_slice._per_slice(1) and not mixed._per_slice(1) and mixed._per_slice(mixed.levels - 1)
+    assert per_cell.group == n and grouped.group == 1
     ref = per_cell.run(cost, guide).numpy()
-    for pyr in (per_slice, mixed):
+    for pyr in (per_slice, mixed, grouped):
         out = pyr.run(cost, guide).numpy()
         if device == "cpu":
             np.testing.assert_array_equal(out, ref)
@@ -489,6 +494,18 @@ def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, p
                 np.testing.assert_array_equal(pyr.guides[l].numpy(), per_cell.guides[l].numpy())
             else:
                 np.testing.assert_allclose(pyr.guides[l].numpy(), per_cell.guides[l].numpy(), rtol=1e-5, atol=1e-3)
+
+
+def test_pyramid_element_group_divides_the_elements():
+    """A reference's elements split into groups of the largest divisor up to ``element_group`` (0: one
+    group), counted in words for fixed16x4; the CPU's default is one group."""
+    for dtype, n, asked, group in ((wp.uint64, 32, 0, 8), (wp.uint64, 32, 4, 4), (wp.uint64, 32, 3, 2),
+                                   (wp.uint64, 32, 12, 8), (wp.uint16, 32, 6, 4), (wp.uint16, 30, 4, 3),
+                                   (wp.uint16, 30, 100, 30), (wp.uint16, 7, 6, 1)):
+        pyr = aggregate.Pyramid(n, 16, 16, "cpu", dtype=dtype, element_group=asked, references=2)
+        assert pyr.group == group, (dtype, n, asked)
+        assert pyr._grouped(1) == (2 * coststore.elements(n, dtype) // group, 8, 8)
+    assert aggregate.Pyramid(32, 16, 16, "cpu", dtype=wp.uint64).group == 8
 
 
 @pytest.mark.parametrize("slice_cells", [0, 100, 1 << 30])

@@ -31,7 +31,7 @@ from .coststore import load_element, store_element
 
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
 SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
-# On CUDA, levels of fewer cells than this run one thread per cell and slice (``*_slices`` kernels). On the
+# On CUDA, levels of fewer cells than this run one thread per cell and element (group 1). On the
 # H200 (profiling/bench_pyramid, 1024^2 x 32): pyramid and selection 0.56 ms with none, 0.46 ms from 64^2
 # cells down (this), 0.47 ms from 128^2 down, 0.55 ms from 256^2 down, 0.90 ms at every level.
 SLICE_PARALLEL_CELLS = 1 << 14
@@ -122,24 +122,6 @@ def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3
         store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
 
 
-@wp.kernel(enable_backward=False)
-def downsample_cost_slices(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
-                           coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3)):
-    """``downsample_cost`` with one thread per coarse cell and element (launched (R * E, ...)), for the small
-    levels: there one thread per cell leaves the device mostly idle and each thread waits on E loads in
-    turn; the nine weights are computed once per element instead (the same functions: the same values), and
-    each reference's element 0 thread writes its guide."""
-    k, y, x = wp.tid()
-    e = fine.shape[0] / guide.shape[0]
-    r = k / e
-    cy = wp.min(2 * y, fine.shape[1] - 1)
-    cx = wp.min(2 * x, fine.shape[2] - 1)
-    wgt, inv_tau = _down_weights(guide, r, cy, cx, inv_two_sigma2)
-    if k == r * e:
-        coarse_guide[r, y, x] = _down_guide(guide, r, cy, cx, wgt, inv_tau)
-    store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
-
-
 @wp.func
 def upsample_stencil(fine_guide: wp.array3d(dtype=wp.vec3), coarse_guide: wp.array3d(dtype=wp.vec3), r: int, y: int,
                      x: int, inv_two_sigma_i2: float, inv_two_sigma_s2: float):
@@ -214,18 +196,6 @@ def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.ve
     cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
     for k in range(k0, k0 + group):
         store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))
-
-
-@wp.kernel(enable_backward=False)
-def upsample_mix_slices(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
-                        coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
-                        inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=Any)):
-    """``upsample_mix`` with one thread per fine cell and element (launched (R * E, h, w)), for the small
-    levels (see ``downsample_cost_slices``)."""
-    k, y, x = wp.tid()
-    r = k / (fine.shape[0] / fine_guide.shape[0])
-    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
-    store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))
 
 
 def as_planes(a: wp.array) -> wp.array:
@@ -315,27 +285,26 @@ class Pyramid:
         for l in range(1, len(self.shapes)):
             inputs = [self.costs[l - 1], self.guides[l - 1], self.inv_i]
             outputs = [self.costs[l], self.guides[l]]
-            if self._per_slice(l):
-                wp.launch(downsample_cost_slices, dim=self.costs[l].shape, inputs=inputs, outputs=outputs,
-                          device=self.device)
-            else:
-                launch_rows(downsample_cost, self._grouped(l), inputs + [self.group], outputs, self.device,
-                            self.row_bands, row_axis=1)
+            group = self._group(l)
+            launch_rows(downsample_cost, self._grouped(l, group), inputs + [group], outputs, self.device,
+                        self.row_bands, row_axis=1)
         upper = self.costs[-1]
         for l in range(len(self.shapes) - 2, 0, -1):
             inputs = [self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s]
-            if self._per_slice(l):
-                wp.launch(upsample_mix_slices, dim=self.mixed[l].shape, inputs=inputs, outputs=[self.mixed[l]],
-                          device=self.device)
-            else:
-                launch_rows(upsample_mix, self._grouped(l), inputs + [self.group], [self.mixed[l]], self.device,
-                            self.row_bands, row_axis=1)
+            group = self._group(l)
+            launch_rows(upsample_mix, self._grouped(l, group), inputs + [group], [self.mixed[l]], self.device,
+                        self.row_bands, row_axis=1)
             upper = self.mixed[l]
         return upper
 
-    def _grouped(self, level: int) -> tuple:
-        """The launch of a level's cell kernels: (R * E / group, h, w)."""
-        return (self.references * coststore.elements(self.n, self.dtype) // self.group, *self.shapes[level])
+    def _group(self, level: int) -> int:
+        """The elements a thread of the level's kernels takes: one at the levels run by slice, else
+        ``group``."""
+        return 1 if self._per_slice(level) else self.group
+
+    def _grouped(self, level: int, group: int) -> tuple:
+        """The launch of a level's kernels at ``group`` elements a thread: (R * E / group, h, w)."""
+        return (self.references * coststore.elements(self.n, self.dtype) // group, *self.shapes[level])
 
     def _per_slice(self, level: int) -> bool:
         h, w = self.shapes[level]
@@ -348,7 +317,7 @@ class Pyramid:
         upper = self.run_to_level1(cost, guide)
         if self.mixed[0] is None:
             self.mixed[0] = wp.empty(cost.shape, dtype=self.dtype, device=self.device)  # as many elements
-        launch_rows(upsample_mix, self._grouped(0),
+        launch_rows(upsample_mix, self._grouped(0, self.group),
                     [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s, self.group], [self.mixed[0]],
                     self.device, self.row_bands, row_axis=1)
         return self.mixed[0]

@@ -12,7 +12,8 @@ from uwkernels import aggregate, coststore, depth
 
 
 def _launched(pyr, n, m):
-    """The kernels ``aggregate_and_select`` launches, in order (``wp.launch`` watched)."""
+    """The kernels ``aggregate_and_select`` launches, in order, each with its launch's first dimension
+    (``wp.launch`` watched)."""
     dev = pyr.device
     R = pyr.references
     c = wp.zeros((R * n, m, m), dtype=pyr.costs[1].dtype, device=dev)
@@ -24,7 +25,8 @@ def _launched(pyr, n, m):
     launch = wp.launch
 
     def watch(kernel, *args, **kwargs):
-        names.append(kernel.key)
+        dim = kwargs.get("dim", args[0] if args else None)
+        names.append((kernel.key, dim[0]))
         return launch(kernel, *args, **kwargs)
 
     mp = pytest.MonkeyPatch()
@@ -45,11 +47,10 @@ def test_launch_plan_follows_the_launches(slice_cells, references):
     launched = _launched(pyr, n, m)
     assert len(plan) == len(launched) == 2 * (pyr.levels - 1)
     expected = {"down": "downsample_cost", "up to": "upsample_mix", "up and": "upsample_winner_takes_all"}
-    for (label, _), kernel in zip(plan, launched):
-        base = next(v for k, v in expected.items() if label.startswith(k))
-        if "(slices)" in label:
-            base += "_slices"
-        assert kernel == base, (label, kernel)
+    for (label, _), (kernel, first) in zip(plan, launched):
+        assert kernel == next(v for k, v in expected.items() if label.startswith(k)), (label, kernel)
+        # a level run by slice: a thread per cell and element; else per cell (the CPU's one group)
+        assert first == (references * n if "(slices)" in label else references), (label, first)
     # 8x8 has 64 cells: below 65 it runs by slice, and 4x4 too
     assert ("(slices)" in plan[0][0]) == (slice_cells == 65)
     # bytes, counted by hand for fixed16 (2 bytes a cost, 12 a guide texel, 9 per cell for the selection)

@@ -272,14 +272,11 @@ def test_pyramid_downsample_matches_reference(device, rng, precision):
     inputs = [wp.array(stored, dtype=dtype, device=device),
               wp.array(guides.astype(np.float32), dtype=wp.vec3, device=device), inv]
     hc, wc = (h + 1) // 2, (w + 1) // 2
-    for group in (n, 1, 0):  # a thread per cell and all its elements, one element, or the slices kernel
+    for group in (n, 1):  # a thread per cell and all its elements, or one element
         out = wp.zeros((R * n, hc, wc), dtype=level_dtype, device=device)
         g = wp.zeros((R, hc, wc), dtype=wp.vec3, device=device)
-        if group == 0:
-            wp.launch(aggregate.downsample_cost_slices, dim=out.shape, inputs=inputs, outputs=[out, g], device=device)
-        else:
-            bands.launch_rows(aggregate.downsample_cost, (R * n // group, hc, wc), inputs + [group], [out, g], device,
-                              2, row_axis=1)
+        bands.launch_rows(aggregate.downsample_cost, (R * n // group, hc, wc), inputs + [group], [out, g], device,
+                          2, row_axis=1)
         for r in range(R):
             part = slice(r * n, (r + 1) * n)
             np.testing.assert_allclose(coststore.decode(out.numpy()[part]),
@@ -399,13 +396,10 @@ def test_pyramid_upsample_matches_reference(device, rng, precision):
               wp.array(fine_guide.astype(np.float32), dtype=wp.vec3, device=device),
               wp.array(coarse_s, dtype=level_dtype, device=device),
               wp.array(coarse_guide.astype(np.float32), dtype=wp.vec3, device=device), 1 / (2 * si**2), 1 / (2 * ss**2)]
-    for group in (n, 1, 0):  # as in test_pyramid_downsample_matches_reference
+    for group in (n, 1):  # as in test_pyramid_downsample_matches_reference
         out = wp.zeros((R * n, h, w), dtype=level_dtype, device=device)
-        if group == 0:
-            wp.launch(aggregate.upsample_mix_slices, dim=out.shape, device=device, inputs=inputs, outputs=[out])
-        else:
-            bands.launch_rows(aggregate.upsample_mix, (R * n // group, h, w), inputs + [group], [out], device, 2,
-                              row_axis=1)
+        bands.launch_rows(aggregate.upsample_mix, (R * n // group, h, w), inputs + [group], [out], device, 2,
+                          row_axis=1)
         for r in range(R):
             part = slice(r * n, (r + 1) * n)
             ref = stitch_ref.upsample_mix(coststore.decode(fine_s[part]).astype(np.float64), fine_guide[r],
@@ -504,7 +498,7 @@ def test_pyramid_element_group_divides_the_elements():
                                    (wp.uint16, 30, 100, 30), (wp.uint16, 7, 6, 1)):
         pyr = aggregate.Pyramid(n, 16, 16, "cpu", dtype=dtype, element_group=asked, references=2)
         assert pyr.group == group, (dtype, n, asked)
-        assert pyr._grouped(1) == (2 * coststore.elements(n, dtype) // group, 8, 8)
+        assert pyr._grouped(1, pyr._group(1)) == (2 * coststore.elements(n, dtype) // group, 8, 8)
     assert aggregate.Pyramid(32, 16, 16, "cpu", dtype=wp.uint64).group == 8
 
 

@@ -39,6 +39,9 @@ SLICE_PARALLEL_CELLS = 1 << 14
 # reference's elements up to it; 0: all of them, one thread per cell), so that a level has more threads,
 # each with fewer loads in turn, at the price of the cell's weights computed once per group.
 ELEMENT_GROUP = 0
+# Register cap of ``downsample_cost`` and ``upsample_mix`` on CUDA (``__maxnreg__``; 0: the compiler's
+# choice; Nsight Compute, published frame, H200: 69 and 48 registers, 37.5 % and 62.5 % occupancy).
+PYRAMID_REGISTERS = 0
 
 
 @wp.func
@@ -98,7 +101,7 @@ def _down_guide(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int,
     return acc * inv_tau
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None)
 def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
                     group: int, row0: int, coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3)):
     """eq. 19 on every cost slice: (R * E, h, w) -> (R * E, ceil(h/2), ceil(w/2)), and on the guidance
@@ -179,7 +182,7 @@ def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), k: in
     return mix_with_coarse(load_element(fine, k, y, x), coarse, k, cells, w, lam, use_up)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None)
 def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
                  coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
                  inv_two_sigma_i2: float, inv_two_sigma_s2: float, group: int, row0: int,

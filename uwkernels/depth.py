@@ -20,6 +20,11 @@ from .coststore import PACK, element_slices, load_cost, load_element
 from .sweep import INVALID_COST
 
 
+# Register cap of ``upsample_winner_takes_all`` on CUDA (``__maxnreg__``; 0: the compiler's choice; Nsight
+# Compute, published frame, H200: 56 registers, 50 % occupancy).
+SELECT_REGISTERS = 0
+
+
 @wp.func
 def parabola_offset(c_minus: float, c0: float, c_plus: float):
     """Vertex of the parabola through (-1, c_minus), (0, c0), (1, c_plus), clamped to [-0.5, 0.5]."""
@@ -90,7 +95,7 @@ def winner_takes_all(cost: wp.array3d(dtype=Any), raw: wp.array3d(dtype=Any), se
     distance[r, y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, cuda_max_registers=SELECT_REGISTERS or None)
 def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
                               coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
                               inv_two_sigma_i2: float, inv_two_sigma_s2: float, selected: wp.array3d(dtype=wp.int32),

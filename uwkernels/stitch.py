@@ -29,6 +29,11 @@ from .sample import bilinear
 from .sweep import in_image_mask
 
 FAR_SENTINEL = wp.constant(3.0e38)  # "no distance yet" in the depth buffer (atomic min)
+# Register caps of the rasteriser's and the inpainting's kernels on CUDA (``__maxnreg__``; 0: the compiler's
+# choice). Their registers limit how many warps an SM holds (Nsight Compute, published frame, H200: 56 and 68
+# registers, 50 % and 37.5 % occupancy), and both wait on memory.
+RASTER_REGISTERS = 0
+INPAINT_REGISTERS = 0
 
 
 @wp.kernel(enable_backward=False)
@@ -219,7 +224,7 @@ def _quad_corners(vertex: wp.array2d(dtype=wp.vec3), y: int, x: int, max_ratio: 
     return span <= max_span and span <= half, a, b, c, d, r00, r01, r10, r11
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, cuda_max_registers=RASTER_REGISTERS or None)
 def rasterise_reference(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float,
                         depth: wp.array2d(dtype=wp.int32)):
     """Draw the reference's grid quads (corners from ``reference_vertices``, see ``_quad_corners``) into the
@@ -717,7 +722,7 @@ def _march_probe(march: wp.array2d(dtype=wp.float32), c: wp.vec2i, inv_speed: fl
     return 0.0, int(wp.min((reach - 1.001) * inv_speed, 1.0e6))
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, cuda_max_registers=INPAINT_REGISTERS or None)
 def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
                              axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
                              coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),

@@ -67,10 +67,10 @@ cuda_tests() {
 }
 # new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
 new_path_tests() {
-  step "CUDA tests of the paths new since the last GPU run (the inpainting's march map, the textures' surfaces)"
-  limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_inpaint.py \
-    tests/uwkernels/test_sweep.py tests/pipeline/test_runtime.py \
-    -k "inpaint or skip or march or speed or surfaces or texture or stitch_stage"
+  step "CUDA tests of the paths new since the last GPU run (the rasteriser's triangle planes, fixed16 decoding, the pyramid's element groups)"
+  limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_rasterise.py \
+    tests/uwkernels/test_coststore.py tests/uwkernels/test_sweep.py tests/pipeline/test_runtime.py \
+    -k "rasteris or deferred or empty_and_nan or store or fixed16 or pyramid or downsample or upsample or group or stitch_stage"
 }
 # old_profile SETTING [FRAMES]: the per-kernel profile of the baseline tree, on the same card (FRAMES tank or
 # textured, default tank)
@@ -92,9 +92,10 @@ accuracy() {
     --out "$OUT_DIR/stitch-accuracy-$precision${label:+-$label}-cuda.json"
 }
 # group_variants: the published frame with each compile-time size in turn (stitch.LARGE_QUAD_PX for the
-# rasteriser in three passes (0: one); stitch.OCCUPANCY_TILE for the inpainting's march map), from copies of
-# this tree with the constant replaced (files *-CONST-G-*). Arguments CONST:FILE:G name the variants
-# (default: all of them).
+# rasteriser in three passes (0: one); stitch.OCCUPANCY_TILE for the inpainting's march map;
+# aggregate.ELEMENT_GROUP; the register caps *_REGISTERS), from copies of this tree with the constant
+# replaced (files *-CONST-G-*). Arguments CONST:FILE:G name the variants (default: the rasteriser's and the
+# march map's sizes).
 group_variants() {
   local name file g copy
   [ $# -eq 0 ] && set -- LARGE_QUAD_PX:uwkernels/stitch.py:16 LARGE_QUAD_PX:uwkernels/stitch.py:8 \
@@ -177,29 +178,30 @@ part3() {
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
 # quick: the figures that decide the newest changes: the headline frames of the default against the
-# same-card baseline, published and full; the march map's tile size around its default; the time outside
-# the kernels (launches, texture fills); the per-kernel profiles of both trees; the CUDA tests of the newest
-# paths; then the live pipeline, the remaining CUDA tests and the accuracy.
+# same-card baseline, published and full; the compile-time choices around their defaults (the pyramid's
+# element groups, register caps, the rasteriser in three passes); the per-kernel profiles of both trees and
+# Nsight Compute's view of this one; the CUDA tests of the newest paths and the accuracy; then the live
+# pipeline and the remaining CUDA tests.
 partquick() {
   stitch_bench published default 60
   old_bench published
   stitch_bench full default 40
   old_bench full
-  group_variants OCCUPANCY_TILE:uwkernels/stitch.py:2 OCCUPANCY_TILE:uwkernels/stitch.py:8
-  step "the frame outside its kernels: launches and texture fills"
-  limited 45 python -m profiling.bench_overhead --setting published --json "$OUT_DIR/overhead-published-cuda.json"
-  step "per-kernel profiles with the copies, published, tank and textured frames"
+  group_variants ELEMENT_GROUP:uwkernels/aggregate.py:1 ELEMENT_GROUP:uwkernels/aggregate.py:2 \
+    ELEMENT_GROUP:uwkernels/aggregate.py:4 PYRAMID_REGISTERS:uwkernels/aggregate.py:64 \
+    SELECT_REGISTERS:uwkernels/depth.py:48 INPAINT_REGISTERS:uwkernels/stitch.py:64 \
+    INPAINT_REGISTERS:uwkernels/stitch.py:56 RASTER_REGISTERS:uwkernels/stitch.py:48 \
+    RASTER_REGISTERS:uwkernels/stitch.py:40 LARGE_QUAD_PX:uwkernels/stitch.py:16
+  step "per-kernel profiles with the copies, published, tank frames"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"
   old_profile published
-  limited 45 python -m profiling.profile_kernels --setting published --frames textured \
-    --json "$OUT_DIR/kernels-published-textured-cuda.json"
-  old_profile published textured
+  ncu_profile published tank
   new_path_tests 100
+  accuracy default
   pipeline_bench 100 60
   # The whole CUDA run took 211 to 359 s on H200s (the longer ones compiling changed modules first).
   cuda_tests 420
-  accuracy default
 }
 # ncu_profile SETTING FRAMES: one frame's kernels under Nsight Compute (profiling/ncu_frame.py): the report
 # (ncu-SETTING-FRAMES.ncu-rep) and its details page as text

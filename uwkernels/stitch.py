@@ -722,6 +722,19 @@ def _march_probe(march: wp.array2d(dtype=wp.float32), c: wp.vec2i, inv_speed: fl
     return 0.0, int(wp.min((reach - 1.001) * inv_speed, 1.0e6))
 
 
+@wp.func
+def _march_step(march: wp.array2d(dtype=wp.float32), exact: bool, g: wp.vec3, t: wp.vec3, cx: wp.vec3, cy: wp.vec3,
+                p0: wp.vec2, sgn: float, inv_speed: float, k: int, found: float, k_found: int, max_steps: int,
+                width: int, height: int):
+    """One side's probe at its step k (``_side_pixel``, ``_march_probe``): (its next step to probe, the
+    distance found and its step); a side that finds one is done (next step past max_steps)."""
+    c = _probe_cell(_side_pixel(exact, g, t, cx, cy, p0, sgn, k, width, height), width, height)
+    v, skip = _march_probe(march, c, inv_speed)
+    if v > 0.0:
+        return max_steps + 1, v, k
+    return k + 1 + skip, found, k_found
+
+
 @wp.kernel(enable_backward=False, cuda_max_registers=INPAINT_REGISTERS or None)
 def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
                              axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
@@ -768,23 +781,11 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
     next_neg = int(1)
     while next_pos <= max_steps or next_neg <= max_steps:
         if next_pos <= max_steps:
-            c = _probe_cell(_side_pixel(exact_pos, g, t, cpx, cpy, p0, 1.0, next_pos, width, height), width, height)
-            found, skip = _march_probe(march, c, inv_pos)
-            if found > 0.0:
-                found_pos = found
-                k_pos = next_pos
-                next_pos = max_steps + 1
-            else:
-                next_pos = next_pos + 1 + skip
+            next_pos, found_pos, k_pos = _march_step(march, exact_pos, g, t, cpx, cpy, p0, 1.0, inv_pos, next_pos,
+                                                     found_pos, k_pos, max_steps, width, height)
         if next_neg <= max_steps:
-            c = _probe_cell(_side_pixel(exact_neg, g, t, cnx, cny, p0, -1.0, next_neg, width, height), width, height)
-            found, skip = _march_probe(march, c, inv_neg)
-            if found > 0.0:
-                found_neg = found
-                k_neg = next_neg
-                next_neg = max_steps + 1
-            else:
-                next_neg = next_neg + 1 + skip
+            next_neg, found_neg, k_neg = _march_step(march, exact_neg, g, t, cnx, cny, p0, -1.0, inv_neg, next_neg,
+                                                     found_neg, k_neg, max_steps, width, height)
     out[y, x] = fill_hole(found_pos, k_pos, found_neg, k_neg, blend_ratio)
 
 

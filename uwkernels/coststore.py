@@ -81,24 +81,10 @@ def load_cost(a: wp.array3d(dtype=wp.float16), i: int, y: int, x: int):
     return float(a[i, y, x])
 
 
-# fixed16 decoding without an integer-to-float conversion (a quarter-rate instruction on CUDA, and the
-# pyramid's kernels decode 4 to 9 codes per cost they write): the float32 2^15 = 32768 has a unit in the last
-# place of 2^-8, so its bits with a code c in their lowest 16 bits are 32768 + c / 256, exactly, and
-# subtracting 32768 leaves c / 256, exactly: the value float(c) / FIXED_STEPS, bit for bit.
-_FIXED_BIAS = wp.constant(float(2 ** 23) / FIXED_STEPS)  # FIXED_STEPS a power of two
-_FIXED_BIAS_BITS = wp.constant(wp.uint32(int(np.float32(_FIXED_BIAS).view(np.uint32))))
-
-
-@wp.func
-def _fixed16_from_bits(code: wp.uint32):
-    """The cost of the fixed16 code in the lowest 16 bits of ``code`` (the rest zero)."""
-    return wp.cast(code | _FIXED_BIAS_BITS, wp.float32) - _FIXED_BIAS
-
-
 @wp.func
 def fixed16_value(code: wp.uint16):
-    """The cost a fixed16 code stands for: code / FIXED_STEPS."""
-    return _fixed16_from_bits(wp.uint32(code))
+    """The cost a fixed16 code stands for."""
+    return float(code) * (1.0 / FIXED_STEPS)
 
 
 @wp.func
@@ -141,7 +127,7 @@ def store_cost(a: wp.array3d(dtype=wp.uint8), i: int, y: int, x: int, v: float):
 @wp.func
 def _fixed16_at(word: wp.uint64, j: int):
     """Candidate j (0..3) of a fixed16x4 word, decoded."""
-    return _fixed16_from_bits(wp.uint32((word >> wp.uint64(16 * j)) & wp.uint64(0xFFFF)))
+    return fixed16_value(wp.uint16((word >> wp.uint64(16 * j)) & wp.uint64(0xFFFF)))
 
 
 @wp.func

@@ -83,8 +83,8 @@ def test_store_and_load_match_numpy(device, rng, precision):
 
 def test_every_fixed16_code_decodes_exactly(device, rng):
     """All 65536 fixed16 codes, alone (uint16) and in each of a fixed16x4 word's four places (shuffled, so
-    that every place holds every code once), load as code / 256 exactly (float64 reference): the decoding
-    through the float's bits (``coststore._fixed16_from_bits``) is exact over the whole range."""
+    that every place holds every code once), load as code / 256 exactly (float64 reference), over the whole
+    range of the codes."""
     codes = np.arange(1 << 16, dtype=np.uint16)
     exact = codes.astype(np.float64) / 256.0
     single = wp.array(codes.reshape(1, 256, 256), dtype=wp.uint16, device=device)

@@ -67,10 +67,11 @@ cuda_tests() {
 }
 # new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
 new_path_tests() {
-  step "CUDA tests of the paths new since the last GPU run (the rasteriser's triangle planes, fixed16 decoding, the pyramid's element groups)"
+  step "CUDA tests of the paths new since the last GPU run (the rasteriser's triangle planes, the pyramid's element groups, the inpainting's march steps, register caps)"
   limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_rasterise.py \
-    tests/uwkernels/test_coststore.py tests/uwkernels/test_sweep.py tests/pipeline/test_runtime.py \
-    -k "rasteris or deferred or empty_and_nan or store or fixed16 or pyramid or downsample or upsample or group or stitch_stage"
+    tests/uwkernels/test_coststore.py tests/uwkernels/test_sweep.py tests/uwkernels/test_inpaint.py \
+    tests/uwkernels/test_remap_blend.py tests/pipeline/test_runtime.py \
+    -k "rasteris or deferred or empty_and_nan or store or fixed16 or pyramid or downsample or upsample or group or inpaint or skip or march or speed or blend or stitch_stage"
 }
 # old_profile SETTING [FRAMES]: the per-kernel profile of the baseline tree, on the same card (FRAMES tank or
 # textured, default tank)
@@ -187,11 +188,10 @@ partquick() {
   old_bench published
   stitch_bench full default 40
   old_bench full
-  group_variants ELEMENT_GROUP:uwkernels/aggregate.py:1 ELEMENT_GROUP:uwkernels/aggregate.py:2 \
-    ELEMENT_GROUP:uwkernels/aggregate.py:4 PYRAMID_REGISTERS:uwkernels/aggregate.py:64 \
-    SELECT_REGISTERS:uwkernels/depth.py:48 INPAINT_REGISTERS:uwkernels/stitch.py:64 \
-    INPAINT_REGISTERS:uwkernels/stitch.py:56 RASTER_REGISTERS:uwkernels/stitch.py:48 \
-    RASTER_REGISTERS:uwkernels/stitch.py:40 LARGE_QUAD_PX:uwkernels/stitch.py:16
+  group_variants INPAINT_REGISTERS:uwkernels/stitch.py:0 INPAINT_REGISTERS:uwkernels/stitch.py:48 \
+    INPAINT_REGISTERS:uwkernels/stitch.py:64 PYRAMID_REGISTERS:uwkernels/aggregate.py:0 \
+    PYRAMID_REGISTERS:uwkernels/aggregate.py:56 BLEND_REGISTERS:uwkernels/stitch.py:40 \
+    SELECT_REGISTERS:uwkernels/depth.py:40
   step "per-kernel profiles with the copies, published, tank frames"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"

@@ -37,11 +37,14 @@ SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
 SLICE_PARALLEL_CELLS = 1 << 14
 # On CUDA, the larger levels' kernels take this many elements of a cell per thread (the largest divisor of a
 # reference's elements up to it; 0: all of them, one thread per cell), so that a level has more threads,
-# each with fewer loads in turn, at the price of the cell's weights computed once per group.
+# each with fewer loads in turn, at the price of the cell's weights computed once per group. On the H200
+# (published frame, graph replay, profiling/results/2026-12-22-h200-planes): all (8 words) 1.365 ms, groups
+# of 4 1.380, of 2 1.445, of 1 1.581: the weights cost more than the extra threads gain.
 ELEMENT_GROUP = 0
 # Register cap of ``downsample_cost`` and ``upsample_mix`` on CUDA (``__maxnreg__``; 0: the compiler's
-# choice; Nsight Compute, published frame, H200: 69 and 48 registers, 37.5 % and 62.5 % occupancy).
-PYRAMID_REGISTERS = 0
+# choice). Nsight Compute, published frame, H200: 69 to 72 and 48 registers, 37.5 % and 62.5 % occupancy; the
+# frame capped at 64 (50 % for downsample_cost) 1.343 ms against 1.365 uncapped (same card).
+PYRAMID_REGISTERS = 64
 
 
 @wp.func

@@ -29,11 +29,14 @@ from .sample import bilinear
 from .sweep import in_image_mask
 
 FAR_SENTINEL = wp.constant(3.0e38)  # "no distance yet" in the depth buffer (atomic min)
-# Register caps of the rasteriser's and the inpainting's kernels on CUDA (``__maxnreg__``; 0: the compiler's
-# choice). Their registers limit how many warps an SM holds (Nsight Compute, published frame, H200: 56 and 68
-# registers, 50 % and 37.5 % occupancy), and both wait on memory.
+# Register caps of the rasteriser's, the inpainting's and the blend's kernels on CUDA (``__maxnreg__``; 0: the
+# compiler's choice). Registers limit how many warps an SM holds, and these kernels wait on memory. Nsight
+# Compute, published frame, H200 (profiling/results/2026-12-22-h200-planes): the rasteriser 64 registers (50 %
+# occupancy), the inpainting 68 (37.5 %), the blend 48 (62.5 %). The frame (graph replay, same card): the
+# inpainting capped at 56 1.316 ms, at 64 1.328, uncapped 1.365; the rasteriser at 48 1.365, at 40 1.387.
 RASTER_REGISTERS = 0
-INPAINT_REGISTERS = 0
+INPAINT_REGISTERS = 56
+BLEND_REGISTERS = 0
 
 
 @wp.kernel(enable_backward=False)
@@ -921,7 +924,7 @@ def table_colours(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: fl
     return total
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel(enable_backward=False, cuda_max_registers=BLEND_REGISTERS or None)
 def blend_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
                        distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=Any),
                        mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32), centre: wp.vec3,

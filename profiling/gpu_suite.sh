@@ -204,7 +204,7 @@ partquick() {
   cuda_tests 420
 }
 # ncu_profile SETTING FRAMES: one frame's kernels under Nsight Compute (profiling/ncu_frame.py): the report
-# (ncu-SETTING-FRAMES.ncu-rep) and its details page as text
+# (ncu-SETTING-FRAMES.ncu-rep), its details page as text and one line per launch (.md)
 ncu_profile() {
   local ncu name=ncu-$1-$2
   ncu=$(command -v ncu || ls /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | tail -1)
@@ -214,6 +214,7 @@ ncu_profile() {
     --section Occupancy --section WarpStateStats --section SchedulerStats --section MemoryWorkloadAnalysis \
     --section ComputeWorkloadAnalysis -f -o "$OUT_DIR/$name" python -m profiling.ncu_frame --setting "$1" --frames "$2"
   [ -f "$OUT_DIR/$name.ncu-rep" ] && "$ncu" --import "$OUT_DIR/$name.ncu-rep" --page details > "$OUT_DIR/$name.txt" 2>&1
+  [ -f "$OUT_DIR/$name.txt" ] && python -m profiling.ncu_frame --summarise "$OUT_DIR/$name.txt" > "$OUT_DIR/$name.md"
 }
 partncu() {
   ncu_profile published tank

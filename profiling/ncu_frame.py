@@ -10,13 +10,15 @@ kernel many times to read its counters, which a graph's replay would not allow f
 Run (CUDA device, Nsight Compute on the PATH):
     ncu --profile-from-start off --clock-control none --section SpeedOfLight --section Occupancy \
         --section LaunchStats --section WarpStateStats -o frame python -m profiling.ncu_frame --setting published
-    ncu --import frame.ncu-rep --page details
+    ncu --import frame.ncu-rep --page details > frame.txt
+    python -m profiling.ncu_frame --summarise frame.txt     # one line per launch (any machine)
 """
 
 from __future__ import annotations
 
 import argparse
 import ctypes
+import re
 import sys
 
 import warp as wp
@@ -29,7 +31,57 @@ def _profiler(start: bool) -> None:
         raise RuntimeError(f"cuProfiler{'Start' if start else 'Stop'} returned CUDA error {status}")
 
 
+# The summary's columns: (heading, the metric's name on the details page).
+SUMMARY_METRICS = (
+    ("us", "Duration"), ("SM %", "Compute (SM) Throughput"), ("mem %", "Memory Throughput"),
+    ("DRAM %", "DRAM Throughput"), ("L2 %", "L2 Cache Throughput"), ("regs", "Registers Per Thread"),
+    ("occ %", "Achieved Occupancy"), ("theor %", "Theoretical Occupancy"), ("IPC", "Executed Ipc Active"),
+    ("threads/warp", "Avg. Active Threads Per Warp"), ("blocks", "Grid Size"),
+)
+
+
+def summarise(details: str) -> list[dict]:
+    """The launches of an ``ncu --page details`` text, in order: kernel name (Warp's hash and suffix dropped)
+    and the SUMMARY_METRICS found (None where a section was not collected)."""
+    rows = []
+    for block in re.split(r"\n  (?=\S+_cuda_kernel_forward)", details)[1:]:
+        name = re.sub(r"_[0-9a-f]{8}$", "", block.split()[0].replace("_cuda_kernel_forward", ""))
+        row = {"kernel": name}
+        for heading, metric in SUMMARY_METRICS:
+            m = re.search(re.escape(metric) + r"[ \t]+(?:\S+[ \t]+)?([\d,.]+)[ \t]*\n", block)
+            row[heading] = float(m.group(1).replace(",", "")) if m else None
+        rows.append(row)
+    return rows
+
+
+def summary_table(rows: list[dict]) -> str:
+    """``summarise``'s rows as a Markdown table."""
+    heads = ["kernel"] + [h for h, _ in SUMMARY_METRICS]
+    lines = ["| " + " | ".join(heads) + " |", "|" + " --- |" * len(heads)]
+    for r in rows:
+        cells = [r["kernel"]] + ["-" if r[h] is None else f"{r[h]:g}" for h, _ in SUMMARY_METRICS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv[:1] == ["--summarise"]:
+        if len(argv) != 2:
+            print("usage: python -m profiling.ncu_frame --summarise DETAILS.txt", file=sys.stderr)
+            return 2
+        try:
+            with open(argv[1]) as f:
+                rows = summarise(f.read())
+        except OSError as e:
+            print(f"cannot read the Nsight Compute details {argv[1]}: {e.strerror}", file=sys.stderr)
+            return 2
+        if not rows:
+            print(f"{argv[1]} holds no kernel launch of an 'ncu --page details' report", file=sys.stderr)
+            return 2
+        print(summary_table(rows))
+        return 0
     from pipeline.stitching import Stitcher
     from profiling.bench_stitch import setting_config, textured_frames
     from profiling.profile_kernels import tank_frames

@@ -179,10 +179,8 @@ part3() {
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
 # quick: the figures that decide the newest changes: the headline frames of the default against the
-# same-card baseline, published and full; the compile-time choices around their defaults (the pyramid's
-# element groups, register caps, the rasteriser in three passes); the per-kernel profiles of both trees and
-# Nsight Compute's view of this one; the CUDA tests of the newest paths and the accuracy; then the live
-# pipeline and the remaining CUDA tests.
+# same-card baseline, published and full; the register caps around their defaults; the per-kernel profile; the CUDA tests of the newest paths and the accuracy; then the live
+# pipeline, Nsight Compute's view of the frame and the remaining CUDA tests.
 partquick() {
   stitch_bench published default 60
   old_bench published
@@ -192,14 +190,13 @@ partquick() {
     INPAINT_REGISTERS:uwkernels/stitch.py:64 PYRAMID_REGISTERS:uwkernels/aggregate.py:0 \
     PYRAMID_REGISTERS:uwkernels/aggregate.py:56 BLEND_REGISTERS:uwkernels/stitch.py:40 \
     SELECT_REGISTERS:uwkernels/depth.py:40
-  step "per-kernel profiles with the copies, published, tank frames"
+  step "per-kernel profile with the copies, published, tank frames"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"
-  old_profile published
-  ncu_profile published tank
   new_path_tests 100
   accuracy default
   pipeline_bench 100 60
+  ncu_profile published tank
   # The whole CUDA run took 211 to 359 s on H200s (the longer ones compiling changed modules first).
   cuda_tests 420
 }

@@ -34,8 +34,10 @@ FAR_SENTINEL = wp.constant(3.0e38)  # "no distance yet" in the depth buffer (ato
 # Compute, published frame, H200 (profiling/results/2026-12-22-h200-planes): the rasteriser 64 registers (50 %
 # occupancy), the inpainting 68 (37.5 %), the blend 48 (62.5 %). The frame (graph replay, same card): the
 # inpainting capped at 56 1.316 ms, at 64 1.328, uncapped 1.365; the rasteriser at 48 1.365, at 40 1.387.
+# Written as one step function for both sides (``_march_step``), the uncapped inpainting alone made the frame
+# 1.323 ms; the cap was not timed on that kernel, so it stays uncapped.
 RASTER_REGISTERS = 0
-INPAINT_REGISTERS = 56
+INPAINT_REGISTERS = 0
 BLEND_REGISTERS = 0
 
 

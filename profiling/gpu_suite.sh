@@ -179,26 +179,25 @@ part3() {
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
 # quick: the figures that decide the newest changes: the headline frames of the default against the
-# same-card baseline, published and full; the register caps around their defaults; the per-kernel profile; the CUDA tests of the newest paths and the accuracy; then the live
-# pipeline, Nsight Compute's view of the frame and the remaining CUDA tests.
+# same-card baseline, published and full; the register caps around their defaults; the per-kernel profile;
+# the CUDA tests of the newest paths and the accuracy; then the remaining CUDA tests, the live pipeline and
+# Nsight Compute's view of the frame.
 partquick() {
   stitch_bench published default 60
   old_bench published
   stitch_bench full default 40
   old_bench full
-  group_variants INPAINT_REGISTERS:uwkernels/stitch.py:0 INPAINT_REGISTERS:uwkernels/stitch.py:48 \
-    INPAINT_REGISTERS:uwkernels/stitch.py:64 PYRAMID_REGISTERS:uwkernels/aggregate.py:0 \
-    PYRAMID_REGISTERS:uwkernels/aggregate.py:56 BLEND_REGISTERS:uwkernels/stitch.py:40 \
-    SELECT_REGISTERS:uwkernels/depth.py:40
+  group_variants INPAINT_REGISTERS:uwkernels/stitch.py:56 PYRAMID_REGISTERS:uwkernels/aggregate.py:0 \
+    BLEND_REGISTERS:uwkernels/stitch.py:40
   step "per-kernel profile with the copies, published, tank frames"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"
   new_path_tests 100
   accuracy default
+  # The whole CUDA run took 117 to 359 s on H200s (the longer ones compiling changed modules first).
+  cuda_tests 420
   pipeline_bench 100 60
   ncu_profile published tank
-  # The whole CUDA run took 211 to 359 s on H200s (the longer ones compiling changed modules first).
-  cuda_tests 420
 }
 # ncu_profile SETTING FRAMES: one frame's kernels under Nsight Compute (profiling/ncu_frame.py): the report
 # (ncu-SETTING-FRAMES.ncu-rep), its details page as text and one line per launch (.md)

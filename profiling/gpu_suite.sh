@@ -43,15 +43,16 @@ python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | t
 # textures, one thread per cell: the default frames already time that). KERNEL_SINGLE is the path before it:
 # float32 images, bilinear in the kernel, one thread per candidate.
 KERNEL_SINGLE="--image-precision single --sampler kernel --matching-order candidates"
+# precision_option PRECISION: the option selecting a cost storage (a name without spaces), none for default
+# (the configuration's own storage)
+precision_option() { [ "$1" = default ] || echo "--cost-precision $1"; }
 # stitch_bench SETTING PRECISION LIMIT_S [LABEL ARGS...]: LABEL names the json, ARGS go to bench_stitch (e.g.
 # images-half --image-precision half --sampler kernel --matching-order candidates); pipeline_bench FRAMES LIMIT_S; cuda_tests LIMIT_S
 stitch_bench() {
   local setting=$1 precision=$2 lim=$3 label=${4:-}
   shift 3; [ $# -gt 0 ] && shift
   step "stitch $setting $precision${label:+ $label}"
-  local flag=(--cost-precision "$precision")
-  [ "$precision" = default ] && flag=()  # the configuration's own default storage
-  limited "$lim" python -m profiling.bench_stitch --device cuda:0 --setting "$setting" "${flag[@]}" \
+  limited "$lim" python -m profiling.bench_stitch --device cuda:0 --setting "$setting" $(precision_option "$precision") \
     --repeats 30 "$@" --json "$OUT_DIR/stitch-$setting-$precision${label:+-$label}-cuda.json"
 }
 pipeline_bench() {
@@ -87,9 +88,7 @@ accuracy() {
   local precision=$1 label=${2:-}
   shift; [ $# -gt 0 ] && shift
   step "stitching accuracy on the GPU, $precision${label:+ $label}"
-  local flag=(--cost-precision "$precision")
-  [ "$precision" = default ] && flag=()
-  limited 150 python -m profiling.eval_stitch --device cuda:0 "${flag[@]}" "$@" \
+  limited 150 python -m profiling.eval_stitch --device cuda:0 $(precision_option "$precision") "$@" \
     --out "$OUT_DIR/stitch-accuracy-$precision${label:+-$label}-cuda.json"
 }
 # group_variants: the published frame with each compile-time size in turn (stitch.LARGE_QUAD_PX for the

@@ -352,7 +352,8 @@ def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
 # for one large box. Counted on a published tank frame, that cuts the warps' pixel steps by 14 % (N = 16),
 # on bench_stitch's noise frames by 63 %; on the CPU (one thread) the two extra passes over the quads make
 # it 2.7x slower. On an H100 (published frame, captured graph, profiling/results/2026-12-21-h100) N = 16
-# made the frame slower, 3.15 against 3.01 ms (rasterise + inpaint 1.19 against 1.06 ms): one pass.
+# made the frame slower, 3.15 against 3.01 ms (rasterise + inpaint 1.19 against 1.06 ms); on an H200 with the
+# triangles set up once (profiling/results/2026-12-22-h200-planes) still, 1.571 against 1.365 ms: one pass.
 LARGE_QUAD_PX = 0
 # The number of rasterise_deferred's groups of RASTER_LANES threads by device kind (on the CPU the launch is
 # one serial loop: a few suffice).

@@ -21,7 +21,8 @@ from .sweep import INVALID_COST
 
 
 # Register cap of ``upsample_winner_takes_all`` on CUDA (``__maxnreg__``; 0: the compiler's choice; Nsight
-# Compute, published frame, H200: 56 registers, 50 % occupancy).
+# Compute, published frame, H200: 56 registers, 50 % occupancy). Capped at 48 (62.5 %) the frame took the
+# same 1.365 ms (profiling/results/2026-12-22-h200-planes).
 SELECT_REGISTERS = 0
 
 

@@ -163,14 +163,21 @@ def _raster_triangle(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, 
 
 
 @wp.func
+def _quad_inverse_distances(r00: float, r01: float, r10: float, r11: float):
+    """The corner inverse distances of a quad's triangles (a, b, d) and (a, d, c): four reciprocals."""
+    q00 = 1.0 / r00
+    q11 = 1.0 / r11
+    return wp.vec3(q00, 1.0 / r01, q11), wp.vec3(q00, q11, 1.0 / r10)
+
+
+@wp.func
 def _raster_quad(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2, r00: float,
                  r01: float, r10: float, r11: float, width: int, height: int):
     """A grid quad (corners a = 00, b = 01, c = 10, d = 11 and their distances) drawn by one thread as the
     triangles (a, b, d) and (a, d, c)."""
-    q00 = 1.0 / r00
-    q11 = 1.0 / r11
-    _raster_triangle(depth, a, b, d, wp.vec3(q00, 1.0 / r01, q11), width, height)
-    _raster_triangle(depth, a, d, c, wp.vec3(q00, q11, 1.0 / r10), width, height)
+    inv1, inv2 = _quad_inverse_distances(r00, r01, r10, r11)
+    _raster_triangle(depth, a, b, d, inv1, width, height)
+    _raster_triangle(depth, a, d, c, inv2, width, height)
 
 
 @wp.kernel(enable_backward=False)
@@ -332,10 +339,7 @@ def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
         box1, box2, n = _quad_boxes(a, b, c, d, height)
         valid1, w1, wx1, wy1 = _triangle_plane(a, b, d, box1[0], box1[2])
         valid2, w2, wx2, wy2 = _triangle_plane(a, d, c, box2[0], box2[2])
-        q00 = 1.0 / r00
-        q11 = 1.0 / r11
-        inv1 = wp.vec3(q00, 1.0 / r01, q11)
-        inv2 = wp.vec3(q00, q11, 1.0 / r10)
+        inv1, inv2 = _quad_inverse_distances(r00, r01, r10, r11)
         bx = wp.min(box1[0], box2[0])
         by = wp.min(box1[2], box2[2])
         bw = wp.max(box1[1], box2[1]) - bx + 1

@@ -24,6 +24,7 @@ import numpy as np
 import warp as wp
 
 from profiling.harness import StageTimer, launch_timings
+from profiling.profile_kernels import FRAME_KINDS, frames_of
 
 
 @wp.kernel(enable_backward=False)
@@ -43,16 +44,14 @@ def _graph(device, fn):
 def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "textured"):
     """(StageTimer of the four graphs, info dict with the frame's split)."""
     from pipeline.stitching import Stitcher
-    from profiling.bench_stitch import setting_config, textured_frames
-    from profiling.profile_kernels import tank_frames
+    from profiling.bench_stitch import setting_config
     from uwkernels import sample
 
     if not wp.get_device(device).is_cuda:
         raise SystemExit("bench_overhead times CUDA graphs: it needs a CUDA device")
     rig, cfg = setting_config(setting_name)
     stitcher = Stitcher(rig, cfg, device).build()
-    host = tank_frames(rig, device) if frames_kind == "tank" else textured_frames(rig)
-    wp.copy(stitcher.frame_buffer, wp.array(host, dtype=wp.uint8, device=device))
+    wp.copy(stitcher.frame_buffer, wp.array(frames_of(frames_kind, rig, device), dtype=wp.uint8, device=device))
     stages = dict(stitcher.stages(stitcher.frame_buffer))
     stitcher.run_graph()  # compiles and captures the frame's graph
     kernels = launch_timings(lambda: stitcher(stitcher.frame_buffer), 3)
@@ -87,7 +86,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--setting", default="published")
-    ap.add_argument("--frames", choices=("textured", "tank"), default="textured")
+    ap.add_argument("--frames", choices=FRAME_KINDS, default="textured")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)

@@ -83,13 +83,13 @@ def main(argv=None) -> int:
         print(summary_table(rows))
         return 0
     from pipeline.stitching import Stitcher
-    from profiling.bench_stitch import setting_config, textured_frames
-    from profiling.profile_kernels import tank_frames
+    from profiling.bench_stitch import setting_config
+    from profiling.profile_kernels import FRAME_KINDS, frames_of
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--setting", default="published")
-    ap.add_argument("--frames", choices=("textured", "tank"), default="tank")
+    ap.add_argument("--frames", choices=FRAME_KINDS, default="tank")
     ap.add_argument("--warmup", type=int, default=3)
     args = ap.parse_args(argv)
     if not wp.get_device(args.device).is_cuda:
@@ -97,8 +97,7 @@ def main(argv=None) -> int:
         return 2
     rig, cfg = setting_config(args.setting)
     stitcher = Stitcher(rig, cfg, args.device).build()
-    host = tank_frames(rig, args.device) if args.frames == "tank" else textured_frames(rig)
-    frames = wp.array(host, dtype=wp.uint8, device=args.device)
+    frames = wp.array(frames_of(args.frames, rig, args.device), dtype=wp.uint8, device=args.device)
     for _ in range(args.warmup):
         stitcher(frames)
     wp.synchronize_device(args.device)

@@ -37,14 +37,24 @@ def tank_frames(rig, device: str) -> np.ndarray:
     return np.stack(s.read().images)
 
 
+FRAME_KINDS = ("textured", "tank")  # the frames a profile can stitch (``frames_of``)
+
+
+def frames_of(kind: str, rig, device: str) -> np.ndarray:
+    """The host frames (ncam, H, W, 3) uint8 of a FRAME_KINDS kind: ``bench_stitch``'s smooth random texture
+    or the renderer's tank scene (``tank_frames``)."""
+    from profiling.bench_stitch import textured_frames
+
+    return tank_frames(rig, device) if kind == "tank" else textured_frames(rig)
+
+
 def profile(device: str, setting_name: str, frames_kind: str, repeats: int, config_overrides: dict | None = None):
     from pipeline.stitching import Stitcher
-    from profiling.bench_stitch import setting_config, textured_frames
+    from profiling.bench_stitch import setting_config
 
     rig, cfg = setting_config(setting_name, **(config_overrides or {}))
     stitcher = Stitcher(rig, cfg, device).build()
-    host = tank_frames(rig, device) if frames_kind == "tank" else textured_frames(rig)
-    frames = wp.array(host, dtype=wp.uint8, device=device)
+    frames = wp.array(frames_of(frames_kind, rig, device), dtype=wp.uint8, device=device)
     for _ in range(3):
         stitcher(frames)
     wp.synchronize_device(device)
@@ -87,7 +97,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--setting", default="published")
-    ap.add_argument("--frames", choices=("textured", "tank"), default="tank")
+    ap.add_argument("--frames", choices=FRAME_KINDS, default="tank")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=None,
                     help="StitchConfig.cost_precision (default: the config's)")

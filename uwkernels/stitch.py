@@ -415,12 +415,18 @@ def _path_pixel(g: wp.vec3, t: wp.vec3, k: float, width: int, height: int):
 
 
 @wp.func
+def _wrap(i: int, n: int):
+    """i modulo n in [0, n), for any i (a column or tile index around the longitude seam)."""
+    r = i % n
+    if r < 0:
+        r = r + n
+    return r
+
+
+@wp.func
 def _probe_cell(p: wp.vec2, width: int, height: int):
     """The (col, row) panorama pixel nearest p: col wrapped, row clamped."""
-    col = int(wp.round(p[0])) % width
-    if col < 0:
-        col = col + width
-    return wp.vec2i(col, wp.clamp(int(wp.round(p[1])), 0, height - 1))
+    return wp.vec2i(_wrap(int(wp.round(p[0])), width), wp.clamp(int(wp.round(p[1])), 0, height - 1))
 
 
 @wp.func
@@ -657,10 +663,7 @@ def empty_rows(occupied: wp.array2d(dtype=wp.uint8), cap: int, run: wp.array2d(d
         d = 0
     else:
         for dx in range(1, cap):
-            left = (tx - dx) % tiles_x
-            if left < 0:
-                left = left + tiles_x
-            if occupied[ty, (tx + dx) % tiles_x] != wp.uint8(0) or occupied[ty, left] != wp.uint8(0):
+            if occupied[ty, (tx + dx) % tiles_x] != wp.uint8(0) or occupied[ty, _wrap(tx - dx, tiles_x)] != wp.uint8(0):
                 d = dx
                 break
     run[ty, tx] = wp.uint8(d)

@@ -23,6 +23,8 @@ import sys
 
 import warp as wp
 
+from profiling.profile_kernels import FRAME_KINDS, frames_of
+
 
 def _profiler(start: bool) -> None:
     cuda = ctypes.CDLL("libcuda.so.1")
@@ -64,34 +66,35 @@ def summary_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    if argv is None:
-        argv = sys.argv[1:]
-    if argv[:1] == ["--summarise"]:
-        if len(argv) != 2:
-            print("usage: python -m profiling.ncu_frame --summarise DETAILS.txt", file=sys.stderr)
-            return 2
-        try:
-            with open(argv[1]) as f:
-                rows = summarise(f.read())
-        except OSError as e:
-            print(f"cannot read the Nsight Compute details {argv[1]}: {e.strerror}", file=sys.stderr)
-            return 2
-        if not rows:
-            print(f"{argv[1]} holds no kernel launch of an 'ncu --page details' report", file=sys.stderr)
-            return 2
-        print(summary_table(rows))
-        return 0
-    from pipeline.stitching import Stitcher
-    from profiling.bench_stitch import setting_config
-    from profiling.profile_kernels import FRAME_KINDS, frames_of
+def _print_summary(path: str) -> int:
+    """``--summarise``: the table of a details text, or a message naming the file and the problem."""
+    try:
+        with open(path) as f:
+            rows = summarise(f.read())
+    except OSError as e:
+        print(f"cannot read the Nsight Compute details {path}: {e.strerror}", file=sys.stderr)
+        return 2
+    if not rows:
+        print(f"{path} holds no kernel launch of an 'ncu --page details' report", file=sys.stderr)
+        return 2
+    print(summary_table(rows))
+    return 0
 
+
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--setting", default="published")
     ap.add_argument("--frames", choices=FRAME_KINDS, default="tank")
     ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--summarise", metavar="DETAILS.txt", default=None,
+                    help="print the one-line-per-launch table of an 'ncu --page details' text instead (any machine)")
     args = ap.parse_args(argv)
+    if args.summarise is not None:
+        return _print_summary(args.summarise)
+    from pipeline.stitching import Stitcher
+    from profiling.bench_stitch import setting_config
+
     if not wp.get_device(args.device).is_cuda:
         print("ncu_frame profiles CUDA kernels: it needs a CUDA device", file=sys.stderr)
         return 2

@@ -16,7 +16,6 @@ Run: python -m profiling.bench_overhead --setting published
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
@@ -24,7 +23,7 @@ import numpy as np
 import warp as wp
 
 from profiling.harness import StageTimer, launch_timings
-from profiling.profile_kernels import FRAME_KINDS, frames_of
+from profiling.profile_kernels import frame_parser, frames_of
 
 
 @wp.kernel(enable_backward=False)
@@ -83,10 +82,7 @@ def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "t
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--device", default="cuda:0")
-    ap.add_argument("--setting", default="published")
-    ap.add_argument("--frames", choices=FRAME_KINDS, default="textured")
+    ap = frame_parser(__doc__, "textured")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)

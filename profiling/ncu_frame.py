@@ -16,14 +16,13 @@ Run (CUDA device, Nsight Compute on the PATH):
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import re
 import sys
 
 import warp as wp
 
-from profiling.profile_kernels import FRAME_KINDS, frames_of
+from profiling.profile_kernels import frame_parser, frames_of
 
 
 def _profiler(start: bool) -> None:
@@ -82,10 +81,7 @@ def _print_summary(path: str) -> int:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--device", default="cuda:0")
-    ap.add_argument("--setting", default="published")
-    ap.add_argument("--frames", choices=FRAME_KINDS, default="tank")
+    ap = frame_parser(__doc__, "tank")
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--summarise", metavar="DETAILS.txt", default=None,
                     help="print the one-line-per-launch table of an 'ncu --page details' text instead (any machine)")

@@ -48,6 +48,16 @@ def frames_of(kind: str, rig, device: str) -> np.ndarray:
     return tank_frames(rig, device) if kind == "tank" else textured_frames(rig)
 
 
+def frame_parser(doc: str, frames: str) -> argparse.ArgumentParser:
+    """The command line of a script that stitches a setting's frames on a CUDA device: --device, --setting
+    and --frames (FRAME_KINDS, default ``frames``)."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda:0")
+    ap.add_argument("--setting", default="published")
+    ap.add_argument("--frames", choices=FRAME_KINDS, default=frames)
+    return ap
+
+
 def profile(device: str, setting_name: str, frames_kind: str, repeats: int, config_overrides: dict | None = None):
     from pipeline.stitching import Stitcher
     from profiling.bench_stitch import setting_config
@@ -94,10 +104,7 @@ def table(rows, info) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--device", default="cuda:0")
-    ap.add_argument("--setting", default="published")
-    ap.add_argument("--frames", choices=FRAME_KINDS, default="tank")
+    ap = frame_parser(__doc__, "tank")
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--cost-precision", choices=tuple(coststore.PRECISIONS), default=None,
                     help="StitchConfig.cost_precision (default: the config's)")

@@ -36,12 +36,14 @@ def run(device: str, setting_name: str, repeats: int, precision: str):
         print(f"texture sampler unavailable ({texture_error}); timing the others", file=sys.stderr)
         st = Stitcher(rig, dataclasses.replace(cfg, sampler="kernel"), device).build()
         st.stages(frames)[0][1]()
-    single = wp.empty(st.images.shape, dtype=wp.vec3, device=device)
-    wp.launch(sample.prepare_images, dim=single.shape, device=device,
-              inputs=[frames, st.gains, st.vignetting, 0], outputs=[single])
-    sources = {"single": single, "half": st.images}
+    # The two image arrays (the stitcher keeps none on CUDA, where its preparation writes the textures).
+    sources = {}
+    for name, dtype in (("single", wp.vec3), ("half", wp.vec4h)):
+        sources[name] = wp.empty((len(rig.cameras), st.height, st.width), dtype=dtype, device=device)
+        wp.launch(sample.prepare_images, dim=sources[name].shape, device=device,
+                  inputs=[frames, st.inv_gains, st.vignetting, 0], outputs=[sources[name]])
     if texture_error is None:
-        sources["texture"] = st.match_images
+        sources["texture"] = st.sampled
     dtype = coststore.dtype_of(precision)
     out = [coststore.empty(coststore.slice_count(ref["cost"]), *ref["cost"].shape[1:], dtype, device)
            for ref in st.refs]

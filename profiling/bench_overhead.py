@@ -7,9 +7,9 @@ on the device), at a ``bench_stitch`` setting:
 - ``kernels``: the sum of its kernels' device time (Warp's CUDA activity timing, one frame);
 - ``empty_launches``: as many launches of an empty one-thread kernel as the frame makes, in sequence
   (the graph's cost per dependent launch, which no kernel fusion below that count can avoid);
-- ``texture_fills``: copies of the prepared images into the matching's textures (``sample.fill_textures``),
-  which the frame no longer makes on CUDA: its preparation writes the textures through their surfaces
-  (``sample.prepare_images_to_textures``); timed as what that saves;
+- ``texture_fills``: copies of prepared float16 images into the stitcher's textures
+  (``sample.fill_textures``), which the frame no longer makes on CUDA: its preparation writes the textures
+  through their surfaces (``sample.prepare_textures``); timed as what that saves;
 - ``prepare``: the frame's preparation stage.
 Run: python -m profiling.bench_overhead --setting published
 """
@@ -57,6 +57,8 @@ def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "t
     launches = len(kernels[-1])
     kernel_ms = float(np.median([sum(r.elapsed for r in run) for run in kernels]))
     flag = wp.zeros(1, dtype=wp.int32, device=device)
+    # The frame keeps no image array on CUDA (its textures are written directly): the fills copy these.
+    images = wp.zeros((len(rig.cameras), stitcher.height, stitcher.width), dtype=wp.vec4h, device=device)
 
     def empties():
         for _ in range(launches):
@@ -64,7 +66,7 @@ def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "t
 
     graphs = {
         "empty_launches": _graph(device, empties),
-        "texture_fills": _graph(device, lambda: sample.fill_textures(stitcher.textures, stitcher.images)),
+        "texture_fills": _graph(device, lambda: sample.fill_textures(stitcher.textures, images)),
         "prepare": _graph(device, stages["prepare"]),
     }
     timer = StageTimer(device, warmup=5, repeats=repeats)

@@ -7,8 +7,9 @@ and a pad in float16, 8 bytes, one aligned load: a step of 1/8 of a colour level
 ``CameraTextures`` holds up to four cameras' float16 images as textures; its ``bilinear`` overload samples them
 with the texture units' filter (on CUDA: bilinear weights in steps of 1/256 px, one instruction for the four
 texels; on the CPU Warp filters in software, in float32). Kernels that take ``images: Any`` accept either.
-On CUDA ``prepare_images_to_textures`` writes the textures through their surfaces as it prepares the images
-(a native snippet: Warp has no surface store); on the CPU ``fill_textures`` copies the images in.
+On CUDA ``prepare_textures`` writes the textures through their surfaces as it prepares the texels (a
+native snippet: Warp has no surface store), and no image array is needed; on the CPU ``fill_textures``
+copies prepared images in.
 """
 
 from typing import Any
@@ -66,8 +67,8 @@ class CameraTextures:
 
 def camera_textures(ncam: int, width: int, height: int, device) -> tuple:
     """(CameraTextures, [texture per camera]) for ``ncam`` <= MAX_TEXTURE_CAMERAS cameras of width x height,
-    to be filled by ``fill_textures``, or on CUDA written by ``prepare_images_to_textures`` through their
-    surfaces (``texture_surfaces``)."""
+    to be filled by ``fill_textures``, or on CUDA written by ``prepare_textures`` through their surfaces
+    (``texture_surfaces``)."""
     if not 1 <= ncam <= MAX_TEXTURE_CAMERAS:
         raise ValueError(f"texture sampling takes 1 to {MAX_TEXTURE_CAMERAS} cameras, not {ncam}")
     textures = [wp.Texture2D(width=width, height=height, num_channels=4, dtype=wp.float16,
@@ -83,7 +84,7 @@ def camera_textures(ncam: int, width: int, height: int, device) -> tuple:
 
 def texture_surfaces(textures: list) -> wp.array:
     """The CUDA surface object of each texture of ``camera_textures`` as a uint64 array, for
-    ``prepare_images_to_textures``; on the CPU (whose software textures have no surfaces) an empty array:
+    ``prepare_textures``; on the CPU (whose software textures have no surfaces) an empty array:
     there ``fill_textures`` copies the images in."""
     device = textures[0].device
     handles = [t.cuda_surface for t in textures] if device.is_cuda else []
@@ -145,13 +146,19 @@ def bilinear(img: wp.array3d(dtype=Any), cam: int, uv: wp.vec2):
     return top + fy * (bot - top), True
 
 
+def inverse_gains(gains) -> np.ndarray:
+    """The per-camera RGB gains (ncam, 3) as the float32 reciprocals the preparation multiplies by (each
+    rounded once from float64)."""
+    return (1.0 / np.asarray(gains, dtype=np.float64)).astype(np.float32)
+
+
 @wp.func
-def _prepared(raw: wp.array4d(dtype=wp.uint8), gain: wp.array(dtype=wp.vec3), vignetting: wp.array2d(dtype=wp.float32),
-              use_vignetting: int, c: int, y: int, x: int):
-    """Texel (x, y) of camera c prepared (``prepare_images``): RGB on 0-255, gain and vignetting divided out."""
+def _prepared(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=wp.vec3),
+              vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int, c: int, y: int, x: int):
+    """Texel (x, y) of camera c prepared (``prepare_images``): RGB on 0-255, gain and vignetting divided out
+    (times the camera's inverse gains and one reciprocal of the vignetting: no division per channel)."""
     rgb = wp.vec3(float(raw[c, y, x, 2]), float(raw[c, y, x, 1]), float(raw[c, y, x, 0]))
-    g = gain[c]
-    rgb = wp.cw_div(rgb, g)
+    rgb = wp.cw_mul(rgb, inv_gain[c])
     if use_vignetting != 0:
         h = float(raw.shape[1])
         w = float(raw.shape[2])
@@ -159,20 +166,20 @@ def _prepared(raw: wp.array4d(dtype=wp.uint8), gain: wp.array(dtype=wp.vec3), vi
         dy = float(y) - vignetting[c, 4]
         r2 = (dx * dx + dy * dy) / (0.25 * (w * w + h * h))
         v = 1.0 + r2 * (vignetting[c, 0] + r2 * (vignetting[c, 1] + r2 * vignetting[c, 2]))
-        rgb = rgb / wp.max(v, 1.0e-3)
+        rgb = rgb * (1.0 / wp.max(v, 1.0e-3))
     return rgb
 
 
 @wp.kernel(enable_backward=False)
-def prepare_images(raw: wp.array4d(dtype=wp.uint8), gain: wp.array(dtype=wp.vec3),
+def prepare_images(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=wp.vec3),
                    vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int,
                    out: wp.array3d(dtype=Any)):
     """uint8 (ncam, H, W, 3) BGR frames -> RGB on 0-255 (stored as ``out``'s dtype), divided by the
-    per-camera colour gain and, when use_vignetting, by the per-camera radial vignetting polynomial
-    1 + v1 r^2 + v2 r^4 + v3 r^6 (r normalised by the half-diagonal; coefficients in vignetting[cam, 0:3],
-    centre in [3:5])."""
+    per-camera colour gain (given as ``inverse_gains``) and, when use_vignetting, by the per-camera radial
+    vignetting polynomial 1 + v1 r^2 + v2 r^4 + v3 r^6 (r normalised by the half-diagonal; coefficients in
+    vignetting[cam, 0:3], centre in [3:5])."""
     c, y, x = wp.tid()
-    store_texel(out, c, y, x, _prepared(raw, gain, vignetting, use_vignetting, c, y, x))
+    store_texel(out, c, y, x, _prepared(raw, inv_gain, vignetting, use_vignetting, c, y, x))
 
 
 @wp.func_native("""
@@ -184,16 +191,14 @@ def _surface_store(surface: wp.uint64, x: int, y: int, v: wp.vec4h): ...
 
 
 @wp.kernel(enable_backward=False)
-def prepare_images_to_textures(raw: wp.array4d(dtype=wp.uint8), gain: wp.array(dtype=wp.vec3),
-                               vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int,
-                               surfaces: wp.array(dtype=wp.uint64), out: wp.array3d(dtype=wp.vec4h)):
-    """``prepare_images`` into float16 images that also writes each texel into camera c's texture through
-    its CUDA surface (``texture_surfaces``; cameras past its length are not written, as on the CPU, whose
-    textures ``fill_textures`` fills). The same texels as the images, to the bit: the copy of every image
-    into its texture after the kernel is not needed. CUDA surfaces have no software counterpart in Warp, so
-    on the CPU the surface store compiles to nothing."""
+def prepare_textures(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=wp.vec3),
+                     vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int,
+                     surfaces: wp.array(dtype=wp.uint64)):
+    """``prepare_images`` into float16 texels written straight into each camera's texture through its CUDA
+    surface (``texture_surfaces``): the texels of ``prepare_images``' float16 images to the bit, with no
+    image array written or copied. CUDA surfaces have no software counterpart in Warp, so on the CPU (whose
+    ``texture_surfaces`` are empty) the kernel writes nothing: there ``prepare_images`` and
+    ``fill_textures`` fill the textures."""
     c, y, x = wp.tid()
-    t = half_texel(_prepared(raw, gain, vignetting, use_vignetting, c, y, x))
-    out[c, y, x] = t
     if c < surfaces.shape[0]:
-        _surface_store(surfaces[c], x, y, t)
+        _surface_store(surfaces[c], x, y, half_texel(_prepared(raw, inv_gain, vignetting, use_vignetting, c, y, x)))

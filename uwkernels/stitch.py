@@ -835,7 +835,7 @@ def _make_blend_kernels(lens: str, shape: str) -> dict:
     @wp.kernel(enable_backward=False, module="unique")
     def accumulate_colour(k: Any, h: Any, cos_half_fov: float, cam: int, R_c_rig: wp.mat33, t_c_rig: wp.vec3,
                           centre: wp.vec3, d_far: float, distance: wp.array2d(dtype=wp.float32),
-                          images: wp.array3d(dtype=Any), mask: wp.array3d(dtype=wp.uint8),
+                          images: Any, mask: wp.array3d(dtype=wp.uint8),
                           weights: wp.array3d(dtype=wp.float32), acc: wp.array2d(dtype=wp.vec4)):
         y, x = wp.tid()
         wgt = weights[cam, y, x]
@@ -914,11 +914,12 @@ def _table_pixel(table: wp.array4d(dtype=wp.vec2), cam: int, y: int, x: int, t: 
 
 @wp.func
 def table_colours(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float, d: float,
-                  images: wp.array3d(dtype=Any), mask: wp.array3d(dtype=wp.uint8),
+                  images: Any, mask: wp.array3d(dtype=wp.uint8),
                   weights: wp.array3d(dtype=wp.float32), y: int, x: int):
     """All cameras' weighted colours at panorama pixel (x, y) of distance d (0: unknown, taken at the far
     end), pixels interpolated (Catmull-Rom in inverse distance) from the plan's blend table: (sum of
-    weight x RGB, sum of weight), as the accumulator holds them."""
+    weight x RGB, sum of weight), as the accumulator holds them. images: the prepared images or
+    ``sample.CameraTextures``."""
     t = float(1.0)
     if d > 0.0:
         t = wp.clamp((1.0 / d - inv_near) / (inv_far - inv_near), 0.0, 1.0)
@@ -936,7 +937,7 @@ def table_colours(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: fl
 
 @wp.kernel(enable_backward=False, cuda_max_registers=BLEND_REGISTERS or None)
 def blend_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
-                       distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=Any),
+                       distance: wp.array2d(dtype=wp.float32), images: Any,
                        mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32), centre: wp.vec3,
                        row0: int, rgb: wp.array3d(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3)):
     """The panorama's colours and points from the blend table in one pass: ``table_colours`` of every pixel,
@@ -951,7 +952,7 @@ def blend_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_fa
 
 @wp.kernel(enable_backward=False)
 def camera_samples(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
-                   distance: wp.array2d(dtype=wp.float32), images: wp.array3d(dtype=Any),
+                   distance: wp.array2d(dtype=wp.float32), images: Any,
                    mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32),
                    colour: wp.array3d(dtype=wp.vec3), pixel: wp.array3d(dtype=wp.vec2)):
     """Each camera's own colour and pixel at every panorama point it sees (pixel -1e9 where it does not):

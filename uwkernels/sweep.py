@@ -200,9 +200,10 @@ PLAN_KERNELS = {key: _make_plan_kernels(*key) for key in camera_mod.KERNELS}
 
 
 @wp.kernel(enable_backward=False)
-def reference_colours(images: wp.array3d(dtype=Any), cam: int, grid_uv: wp.array2d(dtype=wp.vec2),
+def reference_colours(images: Any, cam: int, grid_uv: wp.array2d(dtype=wp.vec2),
                       valid: wp.array2d(dtype=wp.uint8), guide: wp.array2d(dtype=wp.vec3)):
-    """The reference camera's colour at every grid cell (the guidance image of the aggregation)."""
+    """The reference camera's colour at every grid cell (the guidance image of the aggregation); images: the
+    prepared images (``sample.IMAGE_PRECISIONS``) or ``sample.CameraTextures``, as the matching samples."""
     y, x = wp.tid()
     c = wp.vec3(0.0)
     if valid[y, x] != wp.uint8(0):

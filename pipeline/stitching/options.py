@@ -73,8 +73,9 @@ def add_kernel_options(group) -> None:
                        help="storage of the prepared images: float32 RGB, or float16 RGBA in one 8-byte load "
                             "(StitchConfig.image_precision; default: the device's choice)")
     group.add_argument("--sampler", choices=SAMPLERS, default=None,
-                       help="how the matching samples the other cameras: bilinear in the kernel, or the texture "
-                            "units' filter (needs half images; StitchConfig.sampler; default: the device's choice)")
+                       help="how the per-frame kernels sample the camera images: bilinear in the kernel, or the "
+                            "texture units' filter (needs half images; StitchConfig.sampler; default: the device's "
+                            "choice)")
     group.add_argument("--matching-order", choices=MATCHING_ORDERS, default=None,
                        help="thread layout of the matching kernel: one thread per candidate and cell, or per cell "
                             "for all candidates (StitchConfig.matching_order; default: the device's choice)")

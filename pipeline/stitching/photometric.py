@@ -31,7 +31,7 @@ def overlap_samples(stitcher):
     pixel = wp.zeros((ncam, H, W), dtype=wp.vec2, device=stitcher.device)
     wp.launch(stitch.camera_samples, dim=(ncam, H, W), device=stitcher.device,
               inputs=[stitcher.blend_table, stitcher.inv_near, stitcher.inv_far, stitcher.pano_distance,
-                      stitcher.images, stitcher.masks, stitcher.weights], outputs=[colour, pixel])
+                      stitcher.sampled, stitcher.masks, stitcher.weights], outputs=[colour, pixel])
     return colour.numpy(), pixel.numpy()
 
 

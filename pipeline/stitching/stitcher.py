@@ -46,9 +46,10 @@ class StitchConfig:
     # (float32 RGB, 12 bytes a texel) or "half" (float16 RGB and a pad, 8 bytes in one load; a step of 1/8
     # of a colour level at 128-255). Not a plan field.
     image_precision: str | None = None
-    # How the matching samples the other cameras (uwkernels.sample): "kernel" (bilinear in the kernel, float32
-    # weights) or "texture" (the texture units' filter on CUDA, weights in steps of 1/256 px; needs
-    # image_precision "half" and at most four cameras). Not a plan field.
+    # How the per-frame kernels sample the camera images (uwkernels.sample; the guides' reference colours, the
+    # matching and the blend): "kernel" (bilinear in the kernel, float32 weights) or "texture" (the texture
+    # units' filter on CUDA, weights in steps of 1/256 px, the textures prepared directly with no image array;
+    # needs image_precision "half" and at most four cameras). Not a plan field.
     sampler: str | None = None
     # Thread layout of the matching kernel (uwkernels.sweep.MATCHING_ORDERS): "candidates" (one thread per
     # candidate and cell) or "cells" (one thread per cell for all candidates); the same costs. Not a plan field.
@@ -276,21 +277,26 @@ class Stitcher:
         self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
         self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
         image_dtype = sample.IMAGE_PRECISIONS[cfg.image_precision]
-        self.images = wp.empty((ncam, self.height, self.width), dtype=image_dtype, device=dev)
-        # What the matching samples: the images, or textures written with them every frame (through their
-        # surfaces on CUDA, copied from them on the CPU: ``self.surfaces`` is empty there).
+        # What the per-frame kernels sample (the guides' reference colours, the matching, the blend): the
+        # prepared images, or textures prepared every frame. On CUDA the preparation writes the textures
+        # through their surfaces and no image array is kept (``images`` is None); on the CPU
+        # (``self.surfaces`` empty) the images are prepared and copied in.
         self.textures = []
         self.surfaces = None
-        self.match_images = self.images
+        self.images = None
         if cfg.sampler == "texture":
-            self.match_images, self.textures = sample.camera_textures(ncam, self.width, self.height, dev)
+            self.sampled, self.textures = sample.camera_textures(ncam, self.width, self.height, dev)
             self.surfaces = sample.texture_surfaces(self.textures)
+        if self.surfaces is None or self.surfaces.shape[0] == 0:
+            self.images = wp.empty((ncam, self.height, self.width), dtype=image_dtype, device=dev)
+        if cfg.sampler != "texture":
+            self.sampled = self.images
         # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
         self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
         self._graph = None
         self._measured_mask = None  # allocated by the first measured_mask()
-        gains = np.ones((ncam, 3), dtype=np.float32) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
-        self.gains = wp.array(gains, dtype=wp.vec3, device=dev)
+        gains = np.ones((ncam, 3)) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
+        self.inv_gains = wp.array(sample.inverse_gains(gains), dtype=wp.vec3, device=dev)
         vig = np.zeros((ncam, 5), dtype=np.float32)
         vig[:, 3] = (self.width - 1) / 2.0
         vig[:, 4] = (self.height - 1) / 2.0
@@ -443,21 +449,21 @@ class Stitcher:
         nb = self.row_bands
 
         def prepare():
-            inputs = [frames, self.gains, self.vignetting, 1 if cfg.vignetting is not None else 0]
-            if self.surfaces is None:
-                wp.launch(sample.prepare_images, dim=self.images.shape, device=dev, inputs=inputs,
-                          outputs=[self.images])
+            inputs = [frames, self.inv_gains, self.vignetting, 1 if cfg.vignetting is not None else 0]
+            if self.images is None:  # CUDA textures: prepared straight into them
+                wp.launch(sample.prepare_textures, dim=(len(self.textures), self.height, self.width), device=dev,
+                          inputs=[*inputs, self.surfaces])
                 return
-            wp.launch(sample.prepare_images_to_textures, dim=self.images.shape, device=dev,
-                      inputs=[*inputs, self.surfaces], outputs=[self.images])
-            if self.surfaces.shape[0] == 0:  # the CPU: no surfaces, the textures are copied
+            wp.launch(sample.prepare_images, dim=self.images.shape, device=dev, inputs=inputs,
+                      outputs=[self.images])
+            if self.textures:  # the CPU: no surfaces, the textures are copied
                 sample.fill_textures(self.textures, self.images)
 
         def match():
             for ref in self.refs:
                 wp.launch(sweep.reference_colours, dim=(M, M), device=dev,
-                          inputs=[self.images, ref["index"], ref["grid_uv"], ref["valid"]], outputs=[ref["guide"]])
-                sweep.launch_matching(self.match_images, ref["guide"], ref["selected"], ref["sweep_uv"],
+                          inputs=[self.sampled, ref["index"], ref["grid_uv"], ref["valid"]], outputs=[ref["guide"]])
+                sweep.launch_matching(self.sampled, ref["guide"], ref["selected"], ref["sweep_uv"],
                                       1.0 / self.pack_scale, ref["cost"], dev, nb, cfg.matching_order)
 
         def aggregate_and_select():
@@ -488,7 +494,7 @@ class Stitcher:
         def blend():
             if self.blend_table is not None:  # colours and finish in one pass, no accumulator
                 bands.launch_rows(stitch.blend_colour_table, (H, W),
-                                  [self.blend_table, self.inv_near, self.inv_far, self.pano_distance, self.images,
+                                  [self.blend_table, self.inv_near, self.inv_far, self.pano_distance, self.sampled,
                                    self.masks, self.weights, centre], [self.rgb, self.points], dev, nb)
                 return
             wp.launch(stitch.clear_accumulator, dim=(H, W), device=dev, outputs=[self.acc])
@@ -498,7 +504,7 @@ class Stitcher:
                 kcc = self.kcams[c]
                 wp.launch(stitch.BLEND_KERNELS[(kcc.lens, kcc.housing)]["accumulate_colour"], dim=(H, W), device=dev,
                           inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]), _vec3(T_c_rig[:3, 3]),
-                                  centre, cfg.max_dist, self.pano_distance, self.images, self.masks, self.weights],
+                                  centre, cfg.max_dist, self.pano_distance, self.sampled, self.masks, self.weights],
                           outputs=[self.acc])
             bands.launch_rows(stitch.finish_panorama, (H, W), [self.acc, self.pano_distance, centre],
                               [self.rgb, self.points], dev, nb)

@@ -60,3 +60,27 @@ def test_cpu_and_cuda_agree(underwater):
     rel = np.abs(cpu["distance"][both] - gpu["distance"][both]) / cpu["distance"][both]
     assert np.mean(rel < 1e-3) > 0.99
     assert np.mean(np.abs(cpu["rgb"].astype(int) - gpu["rgb"].astype(int)) <= 1) > 0.99
+
+
+def test_cuda_texture_path_prepares_no_image_array_and_keeps_the_panorama(underwater):
+    """CUDA's default kernels (float16 texels through the texture units, one thread per cell) prepare the
+    frames straight into the textures, with no image array, and sample them for the guides, the matching and
+    the blend: the panorama of the CPU's texture path (Warp's software filter of the same float16 texels, which
+    tests/pipeline/test_stitching.py holds to the float32 kernel sampler) within the texture units' weight
+    steps of 1/256 px."""
+    import warp as wp
+
+    if not wp.is_cuda_available():
+        pytest.skip("needs a CUDA device")
+    rig, frames, truth = underwater
+    cfg = StitchConfig(candidates=24, matching_size=96, pano_width=256, pano_height=128)
+    _, gpu, st_gpu = eval_stitch.evaluate(rig, frames, *truth, cfg, "cuda:0", "cuda")
+    _, cpu, st_cpu = eval_stitch.evaluate(rig, frames, *truth, st_gpu.config, "cpu", "cpu")
+    assert st_gpu.config.sampler == "texture" and st_gpu.images is None and st_gpu.sampled is not None
+    assert st_cpu.images is not None and st_cpu.sampled is not st_cpu.images
+    both = (cpu["distance"] > 0) & (gpu["distance"] > 0)
+    assert both.mean() > 0.5
+    rel = np.abs(cpu["distance"][both] - gpu["distance"][both]) / cpu["distance"][both]
+    assert np.mean(rel < 1e-2) > 0.98, np.mean(rel < 1e-2)
+    diff = np.abs(cpu["rgb"].astype(int) - gpu["rgb"].astype(int))
+    assert np.mean(diff <= 1) > 0.99 and np.mean(diff <= 3) > 0.999, (np.mean(diff <= 1), diff.max())

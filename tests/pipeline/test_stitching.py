@@ -150,7 +150,7 @@ def test_one_pass_table_blend_equals_accumulating_then_finishing(stitched):
     H, W = st.pano_distance.shape
     acc = wp.zeros((H, W), dtype=wp.vec4, device="cpu")
     wp.launch(_table_accumulate, dim=(H, W), device="cpu",
-              inputs=[st.blend_table, st.inv_near, st.inv_far, st.pano_distance, st.images, st.masks, st.weights],
+              inputs=[st.blend_table, st.inv_near, st.inv_far, st.pano_distance, st.sampled, st.masks, st.weights],
               outputs=[acc])
     rgb = wp.zeros((H, W, 3), dtype=wp.uint8, device="cpu")
     points = wp.zeros((H, W), dtype=wp.vec3, device="cpu")
@@ -229,13 +229,13 @@ def test_half_precision_images_keep_the_panorama(scene, stitched):
 
 
 def test_texture_sampler_and_cell_layout_keep_the_panorama(scene, stitched):
-    """The matching through textures (float16 images, the texture units' filter on CUDA, software on the CPU)
-    with one thread per cell: the distances of the float32 kernel sampler, the colours (blended from the
-    float16 images, not the textures) within a level."""
+    """Sampling through textures (float16 images, the texture units' filter on CUDA, software on the CPU:
+    the guides' colours, the matching and the blend) with one thread per cell: the distances of the float32
+    kernel sampler, the colours within a level."""
     rig, frames, _ = scene
     st, a = stitched
     tex = Stitcher(rig, _config(image_precision="half", sampler="texture", matching_order="cells"), "cpu").build()
-    assert len(tex.textures) == len(rig.cameras) and tex.match_images is not tex.images
+    assert len(tex.textures) == len(rig.cameras) and tex.sampled is not tex.images
     b = tex.stitch_numpy(frames)
     _assert_distances_close(a, b, st.config, 0.99)
     diff = np.abs(a["rgb"].astype(int) - b["rgb"].astype(int))

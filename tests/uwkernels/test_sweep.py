@@ -51,13 +51,13 @@ def test_half_images_sample_the_float16_texels(device, rng):
     img = rng.uniform(0, 255, size=(1, 37, 53, 3))
     img[0, :2, :2] = [[0.0, 255.0, 127.96], [255.0, 0.5, 128.06]]  # the ends and the steps of the range
     raw = np.clip(np.round(img), 0, 255).astype(np.uint8)
-    gain = wp.array(np.array([[1.1, 0.9, 1.0]], np.float32), dtype=wp.vec3, device=device)
+    inv_gain = wp.array(sample.inverse_gains([[1.1, 0.9, 1.0]]), dtype=wp.vec3, device=device)
     vig = wp.zeros((1, 5), dtype=wp.float32, device=device)
     prepared = {}
     for precision, dtype in sample.IMAGE_PRECISIONS.items():
         out = wp.zeros((1, 37, 53), dtype=dtype, device=device)
-        wp.launch(sample.prepare_images, dim=out.shape, inputs=[wp.array(raw, dtype=wp.uint8, device=device), gain,
-                                                                vig, 0], outputs=[out], device=device)
+        wp.launch(sample.prepare_images, dim=out.shape, inputs=[wp.array(raw, dtype=wp.uint8, device=device),
+                                                                inv_gain, vig, 0], outputs=[out], device=device)
         prepared[precision] = out
     single = prepared["single"].numpy()
     half = prepared["half"].numpy()
@@ -108,39 +108,79 @@ def test_texture_sampler_matches_the_float16_bilinear(device, rng):
         sample.camera_textures(5, w, h, device)
 
 
-def test_prepare_writes_the_textures_through_their_surfaces(device, rng):
-    """``prepare_images_to_textures`` gives the float16 images of ``prepare_images`` to the bit (gains and
-    vignetting applied) and, on CUDA, writes the same texels into each camera's texture through its surface
-    (no copy after it); on the CPU there are no surfaces, the kernel leaves the textures alone and
-    ``fill_textures`` copies the same texels in."""
-    ncam, h, w = 3, 23, 37
-    raw = wp.array(rng.integers(0, 256, (ncam, h, w, 3)).astype(np.uint8), dtype=wp.uint8, device=device)
-    gain = wp.array(rng.uniform(0.7, 1.3, (ncam, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+def _vignetting(rng, ncam, h, w):
     vig = np.zeros((ncam, 5), np.float32)
     vig[:, :3] = rng.uniform(-0.3, 0.1, (ncam, 3))
-    vig[:, 3:] = [(w - 1) / 2.0, (h - 1) / 2.0]
-    vig = wp.array(vig, dtype=wp.float32, device=device)
+    vig[:, 3:] = rng.uniform(0.3, 0.7, (ncam, 2)) * [w - 1, h - 1]
+    return vig
+
+
+def test_prepare_matches_the_float64_preparation(device, rng):
+    """``prepare_images`` into float32: BGR -> RGB divided by the gain and by the vignetting polynomial of the
+    normalised radius about each camera's centre, against float64 from the same uint8 frames and float32
+    parameters, to a few float32 ulps (it multiplies by reciprocals); at every pixel, with and without
+    vignetting, for gains far from 1."""
+    ncam, h, w = 3, 21, 34
+    raw = rng.integers(0, 256, (ncam, h, w, 3)).astype(np.uint8)
+    raw[0, 0, 0] = [0, 128, 255]
+    gains = rng.uniform(0.4, 2.5, (ncam, 3)).astype(np.float32)
+    vig = _vignetting(rng, ncam, h, w)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    for use in (0, 1):
+        out = wp.zeros((ncam, h, w), dtype=wp.vec3, device=device)
+        wp.launch(sample.prepare_images, dim=out.shape, device=device,
+                  inputs=[wp.array(raw, dtype=wp.uint8, device=device),
+                          wp.array(sample.inverse_gains(gains), dtype=wp.vec3, device=device),
+                          wp.array(vig, dtype=wp.float32, device=device), use], outputs=[out])
+        want = raw[..., ::-1].astype(np.float64) / gains[:, None, None, :].astype(np.float64)
+        if use:
+            v64 = vig.astype(np.float64)
+            r2 = ((xx - v64[:, 3, None, None]) ** 2 + (yy - v64[:, 4, None, None]) ** 2) / (0.25 * (w * w + h * h))
+            poly = 1 + r2 * (v64[:, 0, None, None] + r2 * (v64[:, 1, None, None] + r2 * v64[:, 2, None, None]))
+            assert poly.min() < 0.5 and (poly < 1e-3).any()  # strong vignetting, and its floor
+            want = want / np.maximum(poly, 1e-3)[..., None]
+            # float32 evaluates the polynomial with cancellation where it is small: its condition number
+            # (1 past the floor, a constant there)
+            terms = 1 + r2 * (np.abs(v64[:, 0, None, None]) + r2 * (np.abs(v64[:, 1, None, None])
+                                                                    + r2 * np.abs(v64[:, 2, None, None])))
+            cond = np.where(poly > 1e-3, terms / poly, 1.0)[..., None]
+        else:
+            cond = np.ones((ncam, h, w, 1))
+        got = out.numpy()
+        err = np.abs(got - want) / np.maximum(want, 1e-30)
+        assert (err <= 8 * 2.0 ** -24 * (2 + 2 * cond))[want > 0].all(), (use, err.max())
+        assert (got[want == 0] == 0).all()
+
+
+def test_prepare_writes_the_textures_through_their_surfaces(device, rng):
+    """``prepare_textures`` writes the float16 texels of ``prepare_images`` (gains and vignetting applied)
+    into each camera's texture through its surface on CUDA, to the bit, with no image array; on the CPU there
+    are no surfaces and the kernel leaves the textures alone: ``fill_textures`` copies prepared images in."""
+    ncam, h, w = 3, 23, 37
+    raw = wp.array(rng.integers(0, 256, (ncam, h, w, 3)).astype(np.uint8), dtype=wp.uint8, device=device)
+    inv_gain = wp.array(sample.inverse_gains(rng.uniform(0.7, 1.3, (ncam, 3))), dtype=wp.vec3, device=device)
+    vig = wp.array(_vignetting(rng, ncam, h, w), dtype=wp.float32, device=device)
     want = wp.zeros((ncam, h, w), dtype=wp.vec4h, device=device)
-    wp.launch(sample.prepare_images, dim=want.shape, inputs=[raw, gain, vig, 1], outputs=[want], device=device)
+    wp.launch(sample.prepare_images, dim=want.shape, inputs=[raw, inv_gain, vig, 1], outputs=[want], device=device)
     _, textures = sample.camera_textures(ncam, w, h, device)
     sample.fill_textures(textures, wp.zeros((ncam, h, w), dtype=wp.vec4h, device=device))
     surfaces = sample.texture_surfaces(textures)
     assert surfaces.shape == ((ncam,) if device != "cpu" else (0,))
-    got = wp.zeros((ncam, h, w), dtype=wp.vec4h, device=device)
-    wp.launch(sample.prepare_images_to_textures, dim=got.shape, inputs=[raw, gain, vig, 1, surfaces], outputs=[got],
-              device=device)
+    wp.launch(sample.prepare_textures, dim=(ncam, h, w), inputs=[raw, inv_gain, vig, 1, surfaces], device=device)
     texels = want.numpy()
-    assert np.array_equal(got.numpy().view(np.uint16), texels.view(np.uint16)) and np.abs(texels).max() > 100
+    assert np.abs(texels).max() > 100
     back = wp.zeros((h, w, 4), dtype=wp.float16, device=device)
     for c, tex in enumerate(textures):
         tex.copy_to(back)
         if device == "cpu":
             assert not back.numpy().any()  # still the zeros: the CPU's textures are copied
+        else:
+            assert np.array_equal(back.numpy().view(np.uint16), texels[c].view(np.uint16)), c
     if device == "cpu":
-        sample.fill_textures(textures, got)
-    for c, tex in enumerate(textures):
-        tex.copy_to(back)
-        assert np.array_equal(back.numpy().view(np.uint16), texels[c].view(np.uint16)), c
+        sample.fill_textures(textures, want)
+        for c, tex in enumerate(textures):
+            tex.copy_to(back)
+            assert np.array_equal(back.numpy().view(np.uint16), texels[c].view(np.uint16)), c
 
 
 def test_matching_cost_of_a_known_shift(device, rng):

@@ -4,7 +4,9 @@ thread per cell and slice (``aggregate.Pyramid(slice_cells=...)``).
 
 Random costs and guides at the published matching size; on CUDA the sequence is captured once as a graph
 and the replays are timed (as the stitcher runs it), so that launch overhead does not hide what the small
-levels cost. Every threshold must give the distances of the per-cell kernels (checked, reported). On CUDA,
+levels cost; on CUDA also the default threshold with the small levels a launch at a time and in one launch
+of other block sizes (``small_threads``). Every variant must give the distances of the per-cell kernels
+(checked, reported). On CUDA,
 the launches of the default threshold are also timed one by one (Warp's CUDA activity timing, outside a
 graph), each with the bytes its level must move and the bandwidth that gives.
 Run: python -m profiling.bench_pyramid --device cuda:0 [--json out.json]
@@ -19,6 +21,7 @@ import numpy as np
 import warp as wp
 
 THRESHOLDS = (0, 1 << 12, 1 << 14, 1 << 16, 1 << 18, 1 << 20)
+SMALL_THREADS = (0, 256, 512)  # block sizes of the small levels' launch beside the default (0: none)
 
 
 def synthetic_guides(m: int, references: int, rng) -> np.ndarray:
@@ -52,8 +55,14 @@ def run(device: str, matching: int, candidates: int, precision: str, repeats: in
     timer = StageTimer(device, warmup=3, repeats=repeats)
     is_cuda = wp.get_device(device).is_cuda
     ref = None
-    for cells in thresholds:
-        pyr = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=cells, references=R)
+    # each threshold with the device's small-level launch, then on CUDA the default threshold with the small
+    # levels a launch at a time (0) or in one launch of blocks of other sizes
+    configs = [(cells, None) for cells in thresholds]
+    if is_cuda:
+        configs += [(None, threads) for threads in SMALL_THREADS]
+    for cells, threads in configs:
+        pyr = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=cells, references=R,
+                                small_threads=threads)
         out = wp.zeros((R, m, m), dtype=wp.float32, device=device)
 
         def step(pyr=pyr, out=out):
@@ -67,7 +76,10 @@ def run(device: str, matching: int, candidates: int, precision: str, repeats: in
             graph = capture.graph
             fn = lambda graph=graph: wp.capture_launch(graph)  # noqa: E731
         per_slice = sum(pyr._per_slice(l) for l in range(1, pyr.levels))
-        record = timer.time(f"slice_cells={cells} ({per_slice} of {pyr.levels - 1} levels)", fn)
+        label = f"slice_cells={pyr.slice_cells} ({per_slice} of {pyr.levels - 1} levels)"
+        if threads is not None:
+            label += f", small levels {f'in blocks of {threads}' if threads else 'a launch at a time'}"
+        record = timer.time(label, fn)
         d = out.numpy()
         if ref is None:
             ref = d
@@ -109,9 +121,19 @@ def launch_plan(pyr, volume_dtype=None) -> list[tuple[str, int]]:
         kind = "slices" if pyr._per_slice(level) else "cells"
         return f"{h}x{w} ({kind})"
 
-    plan = [(f"down to {name(l)}", volume(l - 1) + guide(l - 1) + volume(l) + guide(l)) for l in range(1, pyr.levels)]
-    plan += [(f"up to {name(l)}", volume(l + 1) + guide(l + 1) + 2 * volume(l) + guide(l))
-             for l in range(pyr.levels - 2, 0, -1)]
+    def down(l):
+        return volume(l - 1) + guide(l - 1) + volume(l) + guide(l)
+
+    def up(l):
+        return volume(l + 1) + guide(l + 1) + 2 * volume(l) + guide(l)
+
+    # The small levels in one launch (``Pyramid.small_threads``): the bytes of the launches it replaces.
+    f = pyr.first_small if pyr.small_threads > 0 else pyr.levels
+    plan = [(f"down to {name(l)}", down(l)) for l in range(1, f)]
+    if f < pyr.levels:
+        plan.append((f"small levels {name(f)} to {name(pyr.levels - 1)}, down and up (one launch)",
+                     sum(down(l) for l in range(f, pyr.levels)) + sum(up(l) for l in range(f, pyr.levels - 1))))
+    plan += [(f"up to {name(l)}", up(l)) for l in range(min(f, pyr.levels - 1) - 1, 0, -1)]
     h, w = pyr.shapes[0]
     # the raw volume, level 1's, both guides; the selection, validity and distance of every cell
     plan.append((f"up and select {h}x{w}", volume(0) + volume(1) + guide(0) + guide(1) + R * h * w * 9))

@@ -18,11 +18,13 @@ The kernels aggregate R references' volumes in one launch: the costs of referenc
 its guide is plane r of an (R, h, w) array (E = the elements / the guide planes), so that the small levels,
 whose launches leave the device mostly idle, run once for all references. Each thread takes an element at a
 time (four candidates of a packed volume in one load): every candidate's arithmetic is the same whatever
-the element holds, so fixed16x4 gives fixed16's volumes bit for bit.
+the element holds, so fixed16x4 gives fixed16's volumes bit for bit. On CUDA the small levels, down and back
+up, are one launch (``small_levels``: a block per element, a barrier between levels).
 """
 
 from typing import Any
 
+import numpy as np
 import warp as wp
 
 from .bands import launch_rows
@@ -45,6 +47,11 @@ ELEMENT_GROUP = 0
 # choice). Nsight Compute, published frame, H200: 69 to 72 and 48 registers, 37.5 % and 62.5 % occupancy; the
 # frame capped at 64 (50 % for downsample_cost) 1.343 ms against 1.365 uncapped (same card).
 PYRAMID_REGISTERS = 64
+# On CUDA the levels run one thread per cell and element (the small ones, below SLICE_PARALLEL_CELLS) run in
+# one launch of ``small_levels``: a block of this many threads per element takes them all in turn, down and
+# up, with a block barrier between levels, in place of a launch per level and direction (each of those a
+# few microseconds of one thread's dependent loads). 0: a launch per level, as on the CPU.
+SMALL_LEVEL_THREADS = 1024
 
 
 @wp.func
@@ -104,6 +111,21 @@ def _down_guide(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int,
     return acc * inv_tau
 
 
+@wp.func
+def _down_cell(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), plane: int, k0: int, group: int,
+               y: int, x: int, inv_two_sigma2: float, coarse: wp.array3d(dtype=Any),
+               coarse_guide: wp.array3d(dtype=wp.vec3), guide_plane: int):
+    """eq. 19 at coarse cell (y, x) on elements k0 .. k0 + group - 1, with the weights of guide plane
+    ``plane``; the downsampled guide into plane ``guide_plane`` of ``coarse_guide`` (none where negative)."""
+    cy = wp.min(2 * y, fine.shape[1] - 1)
+    cx = wp.min(2 * x, fine.shape[2] - 1)
+    wgt, inv_tau = _down_weights(guide, plane, cy, cx, inv_two_sigma2)
+    if guide_plane >= 0:
+        coarse_guide[guide_plane, y, x] = _down_guide(guide, plane, cy, cx, wgt, inv_tau)
+    for k in range(k0, k0 + group):
+        store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
+
+
 @wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None)
 def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
                     group: int, row0: int, coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3)):
@@ -119,13 +141,10 @@ def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3
     e = fine.shape[0] / guide.shape[0]
     k0 = g * group
     r = k0 / e
-    cy = wp.min(2 * y, fine.shape[1] - 1)
-    cx = wp.min(2 * x, fine.shape[2] - 1)
-    wgt, inv_tau = _down_weights(guide, r, cy, cx, inv_two_sigma2)
+    guide_plane = int(-1)
     if k0 == r * e:
-        coarse_guide[r, y, x] = _down_guide(guide, r, cy, cx, wgt, inv_tau)
-    for k in range(k0, k0 + group):
-        store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
+        guide_plane = r
+    _down_cell(fine, guide, r, k0, group, y, x, inv_two_sigma2, coarse, coarse_guide, guide_plane)
 
 
 @wp.func
@@ -185,6 +204,17 @@ def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), k: in
     return mix_with_coarse(load_element(fine, k, y, x), coarse, k, cells, w, lam, use_up)
 
 
+@wp.func
+def _up_cell(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3), coarse: wp.array3d(dtype=Any),
+             coarse_guide: wp.array3d(dtype=wp.vec3), plane: int, k0: int, group: int, y: int, x: int,
+             inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=Any)):
+    """The guided upsampling and mix at fine cell (y, x) on elements k0 .. k0 + group - 1, with the weights
+    of guide plane ``plane``."""
+    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, plane, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
+    for k in range(k0, k0 + group):
+        store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))
+
+
 @wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None)
 def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
                  coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
@@ -198,10 +228,86 @@ def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.ve
     y = y + row0
     e = fine.shape[0] / fine_guide.shape[0]
     k0 = g * group
-    r = k0 / e
-    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
-    for k in range(k0, k0 + group):
-        store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))
+    _up_cell(fine, fine_guide, coarse, coarse_guide, k0 / e, k0, group, y, x, inv_two_sigma_i2, inv_two_sigma_s2,
+             out)
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+__syncthreads();
+#endif
+""")
+def _block_barrier(): ...
+
+
+@wp.func
+def _level(base: wp.uint64, geom: wp.vec4i, elements: int, like: wp.array3d(dtype=Any)):
+    """A small level's (elements, h, w) volume in its buffer (``Pyramid``: geom = (h, w, byte offset of the
+    volumes, byte offset of the guides)), of ``like``'s storage."""
+    return wp.array(ptr=base + wp.uint64(geom[2]), shape=(elements, geom[0], geom[1]), dtype=like.dtype)
+
+
+@wp.func
+def _guide_level(base: wp.uint64, geom: wp.vec4i, elements: int):
+    """A small level's guides, one plane per element, in their buffer."""
+    return wp.array(ptr=base + wp.uint64(geom[3]), shape=(elements, geom[0], geom[1]), dtype=wp.vec3)
+
+
+@wp.func
+def _down_cells(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), plane: int, k: int, t: int,
+                threads: int, inv_two_sigma2: float, coarse: wp.array3d(dtype=Any),
+                coarse_guide: wp.array3d(dtype=wp.vec3)):
+    """Thread t of ``threads``' share of a level's downsampling for element k (cells t, t + threads, ...)."""
+    w = coarse.shape[2]
+    for c in range(t, coarse.shape[1] * w, threads):
+        _down_cell(fine, guide, plane, k, 1, c / w, c % w, inv_two_sigma2, coarse, coarse_guide, k)
+
+
+@wp.func
+def _up_cells(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3), coarse: wp.array3d(dtype=Any),
+              coarse_guide: wp.array3d(dtype=wp.vec3), k: int, t: int, threads: int, inv_two_sigma_i2: float,
+              inv_two_sigma_s2: float, out: wp.array3d(dtype=Any)):
+    """Thread t of ``threads``' share of a level's upsampling and mix for element k."""
+    w = fine.shape[2]
+    for c in range(t, fine.shape[1] * w, threads):
+        _up_cell(fine, fine_guide, coarse, coarse_guide, k, k, 1, c / w, c % w, inv_two_sigma_i2, inv_two_sigma_s2,
+                 out)
+
+
+@wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None, module="unique")
+def small_levels(top: wp.array3d(dtype=Any), top_guide: wp.array3d(dtype=wp.vec3), inv_two_sigma_i2: float,
+                 inv_two_sigma_s2: float, geom: wp.array(dtype=wp.vec4i), threads: int, first: wp.array3d(dtype=Any),
+                 costs: wp.uint64, guides: wp.uint64, mixed: wp.uint64):
+    """The small levels of the pyramid in one launch: eq. 19 from ``top`` (the level above them, (R * E, h,
+    w) volumes and (R, h, w) guides) down through every small level, then the guided upsampling and mix back
+    up to the first small level, whose mixed volume the next upsampling reads. One block of ``threads``
+    threads per element (launched R * E * threads, block size ``threads``; on the CPU, 1), its threads taking
+    a level's cells in turn, a block barrier between levels. Each element's block keeps its own copy of the
+    guides (plane k of a level's (R * E, h, w) guides: the same values in every element of a reference), so
+    that no block waits for another; ``Pyramid`` sees plane r * E as reference r's guide. The levels'
+    volumes, mixed volumes and guides lie in three buffers at the byte offsets of ``geom`` (h, w, volume
+    offset, guide offset), the mixed volumes laid out as the volumes, in the storage of ``first`` (the first
+    small level's volume: the coarse levels' storage, which ``top``'s may differ from); the same per-cell
+    arithmetic as ``downsample_cost`` and ``upsample_mix``."""
+    i = wp.tid()
+    k = i / threads
+    t = i - k * threads
+    n = top.shape[0]
+    r = k / (n / top_guide.shape[0])
+    levels = geom.shape[0]
+    gp = guides
+    _down_cells(top, top_guide, r, k, t, threads, inv_two_sigma_i2, _level(costs, geom[0], n, first),
+                _guide_level(gp, geom[0], n))
+    for j in range(1, levels):
+        _block_barrier()
+        _down_cells(_level(costs, geom[j - 1], n, first), _guide_level(gp, geom[j - 1], n), k, k, t, threads,
+                    inv_two_sigma_i2, _level(costs, geom[j], n, first), _guide_level(gp, geom[j], n))
+    for j in range(levels - 2, -1, -1):
+        _block_barrier()
+        coarse = wp.where(j == levels - 2, costs, mixed)  # the last level's volume, else the mix above
+        _up_cells(_level(costs, geom[j], n, first), _guide_level(gp, geom[j], n), _level(coarse, geom[j + 1], n, first),
+                  _guide_level(gp, geom[j + 1], n), k, t, threads, inv_two_sigma_i2, inv_two_sigma_s2,
+                  _level(mixed, geom[j], n, first))
 
 
 def as_planes(a: wp.array) -> wp.array:
@@ -226,13 +332,15 @@ class Pyramid:
     one launch on CUDA). Levels of fewer than ``slice_cells`` cells launch one thread per cell and element
     (default: SLICE_PARALLEL_CELLS on CUDA, none on the CPU, whose one thread per band gains nothing from
     it), the others one thread per cell and ``element_group`` elements (default: ELEMENT_GROUP on CUDA, all
-    of a reference's on the CPU; the largest divisor of a reference's elements up to it, 0 all); the volumes
-    are the same.
+    of a reference's on the CPU; the largest divisor of a reference's elements up to it, 0 all). The levels
+    run by slice are all one launch of ``small_levels`` with blocks of ``small_threads`` threads per element
+    (default: SMALL_LEVEL_THREADS on CUDA; on the CPU 0, a launch per level, or 1); ``first_small`` is the
+    first of them (``levels`` where none). The volumes are the same whichever way.
     """
 
     def __init__(self, n: int, height: int, width: int, device, sigma_i: float = SIGMA_I, sigma_s: float = SIGMA_S,
                  min_size: int = 4, dtype=wp.float32, row_bands: int = 1, slice_cells: int | None = None,
-                 references: int = 1, element_group: int | None = None):
+                 references: int = 1, element_group: int | None = None, small_threads: int | None = None):
         if references < 1:
             raise ValueError(f"a pyramid aggregates at least one reference, got {references}")
         self.device = device
@@ -257,10 +365,50 @@ class Pyramid:
         per_reference = coststore.elements(n, dtype)
         cap = per_reference if element_group <= 0 else min(int(element_group), per_reference)
         self.group = max(d for d in range(1, cap + 1) if per_reference % d == 0)
-        self.guides = [None] + [wp.empty((references,) + s, dtype=wp.vec3, device=device) for s in self.shapes[1:]]
-        self.costs = [None] + [coststore.empty(slices, *s, dtype, device) for s in self.shapes[1:]]
+        # The levels run by slice, from ``first_small`` on, lie in three buffers (``small_levels``).
+        self.first_small = next((l for l in range(1, len(self.shapes)) if self._per_slice(l)), len(self.shapes))
+        if small_threads is None:
+            small_threads = SMALL_LEVEL_THREADS if cuda else 0
+        self.small_threads = int(small_threads) if self.first_small < len(self.shapes) else 0
+        if not cuda and self.small_threads > 1:
+            raise ValueError(f"on the CPU the small levels' kernel runs one thread per element (its threads do not "
+                             f"wait for each other): small_threads must be 0 or 1, got {small_threads}")
+        self.guides = [None] + [wp.empty((references,) + s, dtype=wp.vec3, device=device)
+                                for s in self.shapes[1:self.first_small]]
+        self.costs = [None] + [coststore.empty(slices, *s, dtype, device) for s in self.shapes[1:self.first_small]]
         # Level 0's mixed volume only exists for ``run`` (allocated on first use).
-        self.mixed = [None] + [coststore.empty(slices, *s, dtype, device) for s in self.shapes[1:-1]]
+        self.mixed = [None] + [coststore.empty(slices, *s, dtype, device) for s in self.shapes[1:self.first_small]]
+        self._small_buffers(coststore.elements(slices, dtype), per_reference)
+        del self.mixed[len(self.shapes) - 1:]  # none of the last level
+
+    def _small_buffers(self, elements: int, per_reference: int) -> None:
+        """The small levels' volumes and mixed volumes, each level's (elements, h, w) at an offset of one buffer
+        per kind, and their guides, each level's one plane per element (``small_levels``); ``guides[l]`` is the
+        view of planes r * per_reference (reference r's, which the per-level kernels write)."""
+        small = self.shapes[self.first_small:]
+        if not small:
+            self.small_geometry = None
+            return
+        item = wp.types.type_size_in_bytes(self.dtype)
+        guide_item = wp.types.type_size_in_bytes(wp.vec3)
+        cells = np.cumsum([0] + [h * w for h, w in small])
+        if cells[-1] * elements * max(item, guide_item) >= 2 ** 31:
+            raise ValueError(f"the pyramid's small levels ({int(cells[-1])} cells of {elements} elements) exceed "
+                             f"2 GiB: lower slice_cells")
+        dev = self.device
+        self._small_costs = wp.empty(int(cells[-1]) * elements, dtype=self.dtype, device=dev)
+        self._small_mixed = wp.empty(int(cells[-1]) * elements, dtype=self.dtype, device=dev)
+        self._small_guides = wp.empty(int(cells[-1]) * elements, dtype=wp.vec3, device=dev)
+        geometry = []
+        for (h, w), first in zip(small, cells[:-1]):
+            offset, guide_offset = int(first) * elements * item, int(first) * elements * guide_item
+            geometry.append((h, w, offset, guide_offset))
+            for buffer, levels in ((self._small_costs, self.costs), (self._small_mixed, self.mixed)):
+                levels.append(wp.array(ptr=buffer.ptr + offset, shape=(elements, h, w), dtype=self.dtype, device=dev))
+            self.guides.append(wp.array(ptr=self._small_guides.ptr + guide_offset, shape=(self.references, h, w),
+                                        strides=(per_reference * h * w * guide_item, w * guide_item, guide_item),
+                                        dtype=wp.vec3, device=dev))
+        self.small_geometry = wp.array(np.array(geometry, dtype=np.int32), dtype=wp.vec4i, device=dev)
 
     @property
     def levels(self) -> int:
@@ -288,14 +436,28 @@ class Pyramid:
         (the guides of every level are in ``guides``, level 0's as planes). Needs at least two levels."""
         self.guides[0] = self.check_inputs(cost, guide)
         self.costs[0] = cost
-        for l in range(1, len(self.shapes)):
+        fused = self.small_threads > 0
+        last = len(self.shapes) - 1
+        for l in range(1, self.first_small if fused else last + 1):
             inputs = [self.costs[l - 1], self.guides[l - 1], self.inv_i]
             outputs = [self.costs[l], self.guides[l]]
             group = self._group(l)
             launch_rows(downsample_cost, self._grouped(l, group), inputs + [group], outputs, self.device,
                         self.row_bands, row_axis=1)
         upper = self.costs[-1]
-        for l in range(len(self.shapes) - 2, 0, -1):
+        top = last - 1
+        if fused:
+            top = self.first_small - 1
+            f = self.first_small
+            elements = self.costs[0].shape[0]
+            block = {"block_dim": self.small_threads} if wp.get_device(self.device).is_cuda else {}
+            wp.launch(small_levels, dim=elements * self.small_threads, device=self.device, **block,
+                      inputs=[self.costs[f - 1], self.guides[f - 1], self.inv_i, self.inv_s, self.small_geometry,
+                              self.small_threads, self.costs[f], wp.uint64(self._small_costs.ptr), wp.uint64(self._small_guides.ptr),
+                              wp.uint64(self._small_mixed.ptr)])
+            if f < last:
+                upper = self.mixed[f]
+        for l in range(top, 0, -1):
             inputs = [self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s]
             group = self._group(l)
             launch_rows(upsample_mix, self._grouped(l, group), inputs + [group], [self.mixed[l]], self.device,

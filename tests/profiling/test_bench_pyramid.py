@@ -13,7 +13,7 @@ from uwkernels import aggregate, coststore, depth
 
 def _launched(pyr, n, m):
     """The kernels ``aggregate_and_select`` launches, in order, each with its launch's first dimension
-    (``wp.launch`` watched)."""
+    (its only one for a 1-D launch; ``wp.launch`` watched)."""
     dev = pyr.device
     R = pyr.references
     c = wp.zeros((R * n, m, m), dtype=pyr.costs[1].dtype, device=dev)
@@ -26,7 +26,7 @@ def _launched(pyr, n, m):
 
     def watch(kernel, *args, **kwargs):
         dim = kwargs.get("dim", args[0] if args else None)
-        names.append((kernel.key, dim[0]))
+        names.append((kernel.key, dim if isinstance(dim, int) else dim[0]))
         return launch(kernel, *args, **kwargs)
 
     mp = pytest.MonkeyPatch()
@@ -65,6 +65,19 @@ def test_launch_plan_follows_the_launches(slice_cells, references):
     # fixed16x4 moves fixed16's bytes (four 2-byte codes a word)
     packed = aggregate.Pyramid(n, m, m, "cpu", dtype=wp.uint64, slice_cells=slice_cells, references=references)
     assert bench_pyramid.launch_plan(packed) == plan
+    # the small levels in one launch (one thread per element on the CPU): the bytes of the launches it replaces
+    fused = aggregate.Pyramid(n, m, m, "cpu", dtype=wp.uint16, slice_cells=slice_cells, references=references,
+                              small_threads=1)
+    fused_plan = bench_pyramid.launch_plan(fused)
+    launched = _launched(fused, n, m)
+    assert len(fused_plan) == len(launched)
+    if slice_cells == 0:
+        assert fused_plan == plan and fused.small_threads == 0
+    else:  # 8x8 and 4x4, down and up, in one launch of a thread per element, then the selection at 16x16
+        assert [k for k, _ in launched] == ["small_levels", "upsample_winner_takes_all"]
+        assert launched[0][1] == references * n
+        assert fused_plan[0][0].startswith("small levels 8x8 (slices) to 4x4 (slices)")
+        assert fused_plan[0][1] == plan[0][1] + plan[1][1] + plan[2][1] and fused_plan[-1] == plan[-1]
 
 
 def test_main_runs_on_the_cpu(tmp_path, capsys):

@@ -5,7 +5,7 @@ does not build for CUDA (a builtin or type the CUDA path lacks, a generic overlo
 before the GPU machine does. A subprocess exercises, at tiny sizes on the CPU, what the GPU benchmarks run
 (the stitcher with every cost storage, both image storages and the texture sampler; the matching
 kernels by layout and sampler; launched stage by stage and as the
-captured-graph entry; the pyramid's per-slice kernels; the renderer; the ray tables of the uwa360 rig, of
+captured-graph entry; the pyramid's per-slice kernels and its fused small levels; the renderer; the ray tables of the uwa360 rig, of
 every lens in air and of the fisheye in every housing shape, and its projection through each), which
 loads their modules and instantiates the generic kernels' overloads, then compiles for CUDA every Warp
 module it loaded (each with all its kernels, launched or not). In a fresh process, so that the
@@ -58,15 +58,17 @@ def _exercise():
         camera.ray_table(cam, "cpu", "float32")
         if shape != housing.NONE:  # the projection through the housing (each shape's from_water)
             camera.project(cam, wp.array(np.array([[0.1, 0.05, 2.0]]), dtype=wp.vec3, device="cpu"))
-    # The pyramid's per-slice kernels, which only CUDA launches by default, in every cost storage.
+    # The pyramid's per-slice kernels and its small levels in one launch, which only CUDA runs by default, in
+    # every cost storage.
     from uwkernels import aggregate
 
     for precision in coststore.PRECISIONS:
         dtype = coststore.dtype_of(precision)
-        pyr = aggregate.Pyramid(4, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30)
-        cost = coststore.empty(4, 12, 12, dtype, "cpu")
-        cost.zero_()
-        pyr.run(cost, wp.zeros((12, 12), dtype=wp.vec3, device="cpu"))
+        for small_threads in (0, 1):
+            pyr = aggregate.Pyramid(4, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30, small_threads=small_threads)
+            cost = coststore.empty(4, 12, 12, dtype, "cpu")
+            cost.zero_()
+            pyr.run(cost, wp.zeros((12, 12), dtype=wp.vec3, device="cpu"))
 
 
 def _compile_loaded(arch: int) -> dict:
@@ -101,7 +103,7 @@ def test_kernels_compile_for_cuda(tmp_path):
     names = set(result)
     # The exercise reached what it is meant to cover (else the check would pass on nothing).
     for expected in ("uwkernels.stitch", "uwkernels.aggregate", "uwkernels.sweep", "uwkernels.depth",
-                     "uwkernels.render", "render_camera", "blend_table"):
+                     "uwkernels.render", "render_camera", "blend_table", "small_levels"):
         assert any(expected in n for n in names), f"{expected} was not loaded by the exercise: {sorted(names)}"
     pairs = len(MODELS) + len(housing.SHAPES)  # every lens in air, the fisheye in every housing shape
     assert sum("ray_table" in n for n in names) == pairs, sorted(names)

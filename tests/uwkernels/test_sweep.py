@@ -503,7 +503,9 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, p
 @pytest.mark.parametrize("precision", ["single", "fixed16", "sqrt8"])
 def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, precision):
     """Levels run one thread per cell and slice (the small levels on CUDA) give the volumes of one thread
-    per cell: the same weights, the same sums."""
+    per cell: the same weights, the same sums; launched a level at a time or all in one launch
+    (``small_levels``: one thread per element on the CPU, on CUDA a block per element, small enough that each
+    thread takes several cells of a level, or the default block)."""
     dtype = coststore.dtype_of(precision)
     level_dtype = _level(precision)[1]
     n, m = 5, 37  # odd sizes: the clamped last row and column
@@ -516,8 +518,14 @@ def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, p
     grouped = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=0, element_group=1)
     assert per_slice._per_slice(1) and not mixed._per_slice(1) and mixed._per_slice(mixed.levels - 1)
     assert per_cell.group == n and grouped.group == 1
+    # the small levels a launch at a time, and in one launch
+    cuda = device != "cpu"
+    assert mixed.small_threads == (aggregate.SMALL_LEVEL_THREADS if cuda else 0) and per_cell.small_threads == 0
+    assert mixed.first_small == 3 and per_slice.first_small == 1 and per_cell.first_small == per_cell.levels
+    fused = [aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=cells, small_threads=threads)
+             for cells in (100, m * m) for threads in ((32, 0) if cuda else (1,))]
     ref = per_cell.run(cost, guide).numpy()
-    for pyr in (per_slice, mixed, grouped):
+    for pyr in (per_slice, mixed, grouped, *fused):
         out = pyr.run(cost, guide).numpy()
         if device == "cpu":
             np.testing.assert_array_equal(out, ref)
@@ -528,6 +536,14 @@ def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, p
                 np.testing.assert_array_equal(pyr.guides[l].numpy(), per_cell.guides[l].numpy())
             else:
                 np.testing.assert_allclose(pyr.guides[l].numpy(), per_cell.guides[l].numpy(), rtol=1e-5, atol=1e-3)
+
+
+def test_small_levels_refuse_parallel_threads_on_the_cpu():
+    """On the CPU the threads of a launch run one after another, so the small levels' kernel takes one thread
+    per element; more would read levels before they are written."""
+    with pytest.raises(ValueError, match="small_threads must be 0 or 1, got 32"):
+        aggregate.Pyramid(4, 40, 40, "cpu", slice_cells=100, small_threads=32)
+    assert aggregate.Pyramid(4, 40, 40, "cpu", slice_cells=0, small_threads=32).small_threads == 0  # none small
 
 
 def test_pyramid_element_group_divides_the_elements():

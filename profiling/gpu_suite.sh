@@ -68,11 +68,11 @@ cuda_tests() {
 }
 # new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
 new_path_tests() {
-  step "CUDA tests of the paths new since the last GPU run (the rasteriser's triangle planes, the pyramid's element groups, the inpainting's march steps, register caps)"
-  limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_rasterise.py \
-    tests/uwkernels/test_coststore.py tests/uwkernels/test_sweep.py tests/uwkernels/test_inpaint.py \
-    tests/uwkernels/test_remap_blend.py tests/pipeline/test_runtime.py \
-    -k "rasteris or deferred or empty_and_nan or store or fixed16 or pyramid or downsample or upsample or group or inpaint or skip or march or speed or blend or stitch_stage"
+  step "CUDA tests of the paths new since the last GPU run (the preparation into the textures, the texture sampler's guides and blend, the small levels in one launch)"
+  limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py \
+    tests/uwkernels/test_coststore.py tests/uwkernels/test_remap_blend.py tests/pipeline/test_runtime.py \
+    -k "prepare or texture or pyramid or small or packed or store or blend or stitch_stage"
+  limited 90 python -m pytest -q -p no:cacheprovider tests/pipeline/test_stitch_accuracy.py -k "texture_path or agree"
 }
 # old_profile SETTING [FRAMES]: the per-kernel profile of the baseline tree, on the same card (FRAMES tank or
 # textured, default tank)
@@ -178,23 +178,27 @@ part3() {
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
 # quick: the figures that decide the newest changes: the headline frames of the default against the
-# same-card baseline, published and full; the register caps around their defaults; the per-kernel profile;
-# the CUDA tests of the newest paths and the accuracy; then the remaining CUDA tests, the live pipeline and
-# Nsight Compute's view of the frame.
+# same-card baseline, published and full; the compile-time sizes around their defaults; the per-kernel
+# profiles of both trees; the CUDA tests of the newest paths and the accuracy; the pyramid alone; then the
+# remaining CUDA tests, the live pipeline and Nsight Compute's view of the frame.
 partquick() {
   stitch_bench published default 60
   old_bench published
   stitch_bench full default 40
   old_bench full
-  group_variants INPAINT_REGISTERS:uwkernels/stitch.py:56 PYRAMID_REGISTERS:uwkernels/aggregate.py:0 \
-    BLEND_REGISTERS:uwkernels/stitch.py:40
-  step "per-kernel profile with the copies, published, tank frames"
+  group_variants SMALL_LEVEL_THREADS:uwkernels/aggregate.py:0 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:256 \
+    SMALL_LEVEL_THREADS:uwkernels/aggregate.py:512 SLICE_PARALLEL_CELLS:uwkernels/aggregate.py:65536 \
+    SLICE_PARALLEL_CELLS:uwkernels/aggregate.py:4096 INPAINT_REGISTERS:uwkernels/stitch.py:56
+  step "per-kernel profile, published, tank frames"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"
-  new_path_tests 100
+  old_profile published
+  new_path_tests 120
   accuracy default
+  step "cost pyramid and selection, by threshold and small-level launch (graph replays)"
+  limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
   # The whole CUDA run took 117 to 359 s on H200s (the longer ones compiling changed modules first).
-  cuda_tests 420
+  cuda_tests 300
   pipeline_bench 100 60
   ncu_profile published tank
 }

@@ -36,7 +36,7 @@ SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
 # On CUDA, levels of fewer cells than this run one thread per cell and element (group 1). On the
 # H200 (profiling/bench_pyramid, 1024^2 x 32): pyramid and selection 0.56 ms with none, 0.46 ms from 64^2
 # cells down (this), 0.47 ms from 128^2 down, 0.55 ms from 256^2 down, 0.90 ms at every level.
-SLICE_PARALLEL_CELLS = 1 << 14
+SLICE_PARALLEL_CELLS = 16384
 # On CUDA, the larger levels' kernels take this many elements of a cell per thread (the largest divisor of a
 # reference's elements up to it; 0: all of them, one thread per cell), so that a level has more threads,
 # each with fewer loads in turn, at the price of the cell's weights computed once per group. On the H200

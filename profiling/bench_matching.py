@@ -2,8 +2,8 @@
 how the other cameras are sampled: float32 or float16 images with the kernel's bilinear, or float16
 textures through the texture units.
 
-The published setting (or ``--setting``) with bench_stitch's textured frames; on CUDA each variant's two
-launches are captured as a graph and the replays timed. Every variant's costs are compared with the
+The published setting (or ``--setting``) with bench_stitch's textured frames; on CUDA each variant's launch
+(both references at once, as the stitcher runs it) is captured as a graph and the replays timed. Every variant's costs are compared with the
 float32, one-thread-per-candidate costs (reported: the largest and the mean absolute difference, 0-255).
 Run: python -m profiling.bench_matching --device cuda:0 [--json out.json]
 """
@@ -18,6 +18,14 @@ import numpy as np
 import warp as wp
 
 
+def _prepare_and_match(stitcher, frames) -> None:
+    """The stitcher's first two stages on the frames: its textures (or images) and the guides' colours, which
+    the timed matching reads."""
+    stages = dict(stitcher.stages(frames))
+    stages["prepare"]()
+    stages["match"]()
+
+
 def run(device: str, setting_name: str, repeats: int, precision: str):
     from pipeline.stitching import Stitcher
     from profiling.bench_stitch import setting_config, textured_frames
@@ -29,13 +37,13 @@ def run(device: str, setting_name: str, repeats: int, precision: str):
     texture_error = None
     try:
         st = Stitcher(rig, cfg, device).build()
-        st.stages(frames)[0][1]()  # prepare: float16 images and their textures
+        _prepare_and_match(st, frames)
         wp.synchronize_device(device)
     except Exception as exc:  # the other variants are still worth timing
         texture_error = f"{type(exc).__name__}: {exc}"
         print(f"texture sampler unavailable ({texture_error}); timing the others", file=sys.stderr)
         st = Stitcher(rig, dataclasses.replace(cfg, sampler="kernel"), device).build()
-        st.stages(frames)[0][1]()
+        _prepare_and_match(st, frames)
     # The two image arrays (the stitcher keeps none on CUDA, where its preparation writes the textures).
     sources = {}
     for name, dtype in (("single", wp.vec3), ("half", wp.vec4h)):
@@ -45,17 +53,15 @@ def run(device: str, setting_name: str, repeats: int, precision: str):
     if texture_error is None:
         sources["texture"] = st.sampled
     dtype = coststore.dtype_of(precision)
-    out = [coststore.empty(coststore.slice_count(ref["cost"]), *ref["cost"].shape[1:], dtype, device)
-           for ref in st.refs]
+    out = coststore.empty(coststore.slice_count(st.costs), *st.costs.shape[1:], dtype, device)  # both references
     timer = StageTimer(device, warmup=3, repeats=repeats)
     is_cuda = wp.get_device(device).is_cuda
     baseline = None
     for images in sources:
         for order in sweep.MATCHING_ORDERS:
-            def step(images=sources[images], order=order):
-                for ref, cost in zip(st.refs, out):
-                    sweep.launch_matching(images, ref["guide"], ref["selected"], ref["sweep_uv"], 1.0 / st.pack_scale,
-                                          cost, device, st.row_bands, order)
+            def step(images=sources[images], order=order):  # one launch for the references, as the stitcher
+                sweep.launch_matching(images, st.guides, st.selected, st.sweep_uv, 1.0 / st.pack_scale, out, device,
+                                      st.row_bands, order)
 
             step()  # compiles
             fn = step
@@ -64,7 +70,7 @@ def run(device: str, setting_name: str, repeats: int, precision: str):
                     step()
                 fn = lambda graph=capture.graph: wp.capture_launch(graph)  # noqa: E731
             record = timer.time(f"{images} images, one thread per {order[:-1]}", fn)
-            costs = np.stack([coststore.decode(c.numpy()) for c in out])
+            costs = coststore.decode(out.numpy())
             if baseline is None:
                 baseline = costs
             diff = np.abs(costs - baseline)

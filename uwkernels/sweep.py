@@ -200,15 +200,17 @@ PLAN_KERNELS = {key: _make_plan_kernels(*key) for key in camera_mod.KERNELS}
 
 
 @wp.kernel(enable_backward=False)
-def reference_colours(images: Any, cam: int, grid_uv: wp.array2d(dtype=wp.vec2),
-                      valid: wp.array2d(dtype=wp.uint8), guide: wp.array2d(dtype=wp.vec3)):
-    """The reference camera's colour at every grid cell (the guidance image of the aggregation); images: the
-    prepared images (``sample.IMAGE_PRECISIONS``) or ``sample.CameraTextures``, as the matching samples."""
-    y, x = wp.tid()
+def reference_colours(images: Any, cams: wp.array(dtype=wp.int32), grid_uv: wp.array3d(dtype=wp.vec2),
+                      valid: wp.array3d(dtype=wp.uint8), guide: wp.array3d(dtype=wp.vec3)):
+    """Each reference camera's colour at every cell of its grid (the guidance images of the aggregation):
+    R references at once, launched (R, M, M), reference r camera cams[r] with plane r of ``grid_uv``,
+    ``valid`` and ``guide``. images: the prepared images (``sample.IMAGE_PRECISIONS``) or
+    ``sample.CameraTextures``, as the matching samples."""
+    r, y, x = wp.tid()
     c = wp.vec3(0.0)
-    if valid[y, x] != wp.uint8(0):
-        c, ok = bilinear(images, cam, grid_uv[y, x])
-    guide[y, x] = c
+    if valid[r, y, x] != wp.uint8(0):
+        c, ok = bilinear(images, cams[r], grid_uv[r, y, x])
+    guide[r, y, x] = c
 
 
 @wp.func
@@ -237,41 +239,46 @@ def element_costs(images: Any, cam: int, sweep_uv: wp.array3d(dtype=wp.uint32), 
 
 
 @wp.kernel(enable_backward=False)
-def matching_cost(images: Any, guide: wp.array2d(dtype=wp.vec3), selected: wp.array2d(dtype=wp.int32),
+def matching_cost(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
                   sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int, cost: wp.array3d(dtype=Any)):
     """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale), one
     thread per element of the volume and cell (launched like the volume: a candidate, or four of a packed
-    word). images: the prepared images (``sample.IMAGE_PRECISIONS``) or ``sample.CameraTextures``;
-    sweep_uv: the packed sweep grid (pack_pixel with 1 / inv_scale); cost in any ``coststore`` storage;
-    row0: the first row of the launch (``bands.launch_rows``)."""
+    word). R references at once: reference r's candidates are [r * N, (r + 1) * N) of the stacked sweep
+    grid (R * N, M, M) and volume (``coststore``), its cells plane r of ``guide`` and ``selected`` (R, M, M).
+    images: the prepared images (``sample.IMAGE_PRECISIONS``) or ``sample.CameraTextures``; sweep_uv: the
+    packed sweep grids (pack_pixel with 1 / inv_scale); cost in any ``coststore`` storage; row0: the first row
+    of the launch (``bands.launch_rows``, rows on axis 1)."""
     k, y, x = wp.tid()
     y = y + row0
-    cam = selected[y, x]
+    r = k / (cost.shape[0] / selected.shape[0])
+    cam = selected[r, y, x]
     if cam < 0:  # no camera sees the cell
         store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
         return
     per = element_slices(cost)
-    store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, guide[y, x], k * per, per, y, x))
+    store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, guide[r, y, x], k * per, per, y, x))
 
 
 @wp.kernel(enable_backward=False)
-def matching_cost_cells(images: Any, guide: wp.array2d(dtype=wp.vec3), selected: wp.array2d(dtype=wp.int32),
+def matching_cost_cells(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
                         sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int,
                         cost: wp.array3d(dtype=Any)):
-    """``matching_cost`` with one thread per cell for all its candidates: the cell's camera and reference
-    colour are read once, and its candidates, in turn, sample neighbouring texels along the epipolar curve
-    (cache hits), where ``matching_cost``, whose candidate index varies slowest, sweeps the whole image once
-    per element. The same values. The candidates are taken an element at a time (``coststore``)."""
-    y, x = wp.tid()
+    """``matching_cost`` with one thread per cell for all its candidates (launched (R, M, M), rows on axis 1):
+    the cell's camera and reference colour are read once, and its candidates, in turn, sample neighbouring
+    texels along the epipolar curve (cache hits), where ``matching_cost``, whose candidate index varies
+    slowest, sweeps the whole image once per element. The same values. The candidates are taken an element
+    at a time (``coststore``)."""
+    r, y, x = wp.tid()
     y = y + row0
-    cam = selected[y, x]
+    e = cost.shape[0] / selected.shape[0]
+    cam = selected[r, y, x]
     if cam < 0:  # no camera sees the cell
-        for k in range(cost.shape[0]):
+        for k in range(r * e, (r + 1) * e):
             store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
         return
     per = element_slices(cost)
-    g = guide[y, x]
-    for k in range(cost.shape[0]):
+    g = guide[r, y, x]
+    for k in range(r * e, (r + 1) * e):
         store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
 
 
@@ -281,20 +288,31 @@ DEFAULT_MATCHING_ORDER = "candidates"
 
 def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.array, inv_scale: float,
                     cost: wp.array, device, row_bands: int = 1, order: str = DEFAULT_MATCHING_ORDER) -> None:
-    """The matching cost of one reference into ``cost`` (a ``coststore`` volume of N candidates over M x M
-    cells), by ``order`` (``MATCHING_ORDERS``): one thread per element (a candidate, or a packed word) and
-    cell, or per cell for all candidates; in ``row_bands`` CPU threads."""
+    """The matching cost of R references into ``cost`` (a ``coststore`` volume of R * N candidates over M x M
+    cells, references stacked) from their stacked sweep grids (R * N, M, M), guides and selections (R, M, M),
+    or of one reference from its (N, M, M) grid and (M, M) guide and selection; by ``order``
+    (``MATCHING_ORDERS``): one thread per element (a candidate, or a packed word) and cell, or per cell for
+    all candidates; in ``row_bands`` CPU threads."""
+    guide, selected = (a.reshape((1,) + tuple(a.shape)) if a is not None and a.ndim == 2 else a
+                       for a in (guide, selected))
     inputs = [images, guide, selected, sweep_uv, inv_scale]
     elements, m_rows, m_cols = cost.shape
     if sweep_uv.shape[0] != coststore.slice_count(cost):
         raise ValueError(f"the sweep grid has {sweep_uv.shape[0]} candidates, the cost volume "
                          f"{coststore.slice_count(cost)}")
+    if order not in MATCHING_ORDERS:
+        raise ValueError(f"matching order must be one of {', '.join(MATCHING_ORDERS)}, got {order!r}")
+    references = selected.shape[0]
+    planes = (references, m_rows, m_cols)
+    if elements % references or tuple(guide.shape) != planes or tuple(selected.shape) != planes:
+        raise ValueError(f"the cost volume's {elements} elements over {m_rows}x{m_cols} cells do not stack "
+                         f"{references} reference(s) of guides {tuple(guide.shape)} and selections "
+                         f"{tuple(selected.shape)}")
     if order == "candidates":
         launch_rows(matching_cost, (elements, m_rows, m_cols), inputs, [cost], device, row_bands, row_axis=1)
-    elif order == "cells":
-        launch_rows(matching_cost_cells, (m_rows, m_cols), inputs, [cost], device, row_bands)
     else:
-        raise ValueError(f"matching order must be one of {', '.join(MATCHING_ORDERS)}, got {order!r}")
+        launch_rows(matching_cost_cells, (references, m_rows, m_cols), inputs, [cost], device, row_bands,
+                    row_axis=1)
 
 
 def half_fov_radians(fov_deg: float | None) -> float:

@@ -245,14 +245,18 @@ class Stitcher:
         self.distances = wp.empty((R, M, M), dtype=wp.float32, device=dev)
         self.selected = wp.empty((R, M, M), dtype=wp.int32, device=dev)
         self.valid = wp.empty((R, M, M), dtype=wp.uint8, device=dev)
+        # the plan's grids too, so that the guides' colours and the matching run once for all references
+        self.grid_uv = wp.empty((R, M, M), dtype=wp.vec2, device=dev)
+        self.sweep_uv = wp.empty((R * n, M, M), dtype=wp.uint32, device=dev)
+        self.reference_cams = wp.array(np.asarray(cfg.references, dtype=np.int32), dtype=wp.int32, device=dev)
         for i, (r, ref) in enumerate(zip(cfg.references, self.refs)):
             ref["index"] = r
             ref["T_rig_ref"] = T[r]
             ref["guide"] = self.guides[i]
             ref["cost"] = coststore.candidate_view(self.costs, i * n, n)
             ref["distance"] = self.distances[i]
-            for key in ("selected", "valid"):
-                stacked = getattr(self, key)[i]
+            for key, stacked in (("selected", self.selected[i]), ("valid", self.valid[i]),
+                                 ("grid_uv", self.grid_uv[i]), ("sweep_uv", self.sweep_uv[i * n:(i + 1) * n])):
                 wp.copy(stacked, ref[key])
                 ref[key] = stacked
         self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size,
@@ -459,12 +463,11 @@ class Stitcher:
             if self.textures:  # the CPU: no surfaces, the textures are copied
                 sample.fill_textures(self.textures, self.images)
 
-        def match():
-            for ref in self.refs:
-                wp.launch(sweep.reference_colours, dim=(M, M), device=dev,
-                          inputs=[self.sampled, ref["index"], ref["grid_uv"], ref["valid"]], outputs=[ref["guide"]])
-                sweep.launch_matching(self.sampled, ref["guide"], ref["selected"], ref["sweep_uv"],
-                                      1.0 / self.pack_scale, ref["cost"], dev, nb, cfg.matching_order)
+        def match():  # all references at once
+            wp.launch(sweep.reference_colours, dim=self.guides.shape, device=dev,
+                      inputs=[self.sampled, self.reference_cams, self.grid_uv, self.valid], outputs=[self.guides])
+            sweep.launch_matching(self.sampled, self.guides, self.selected, self.sweep_uv, 1.0 / self.pack_scale,
+                                  self.costs, dev, nb, cfg.matching_order)
 
         def aggregate_and_select():
             depth.aggregate_and_select(self.pyramid, self.costs, self.guides, self.selected, self.valid,

@@ -183,6 +183,59 @@ def test_prepare_writes_the_textures_through_their_surfaces(device, rng):
             assert np.array_equal(back.numpy().view(np.uint16), texels[c].view(np.uint16)), c
 
 
+@pytest.mark.parametrize("order", ["candidates", "cells"])
+def test_stacked_references_match_as_each_alone(device, rng, order):
+    """Two references' matching in one launch (their sweep grids, guides, selections and volumes stacked, as
+    the stitcher runs it) gives each the volume of its own launch, to the bit: the same kernel on the same
+    values; and the guides' colours of both references at once are each reference's own, including the
+    invalid cells (black). Stacks that do not fit are refused."""
+    h, w, n, R = 19, 27, 8, 2
+    images = _stack([rng.uniform(0, 255, size=(h, w, 3)) for _ in range(3)]).to(device)
+    guides = rng.uniform(0, 255, size=(R, h, w, 3)).astype(np.float32)
+    selected = rng.integers(-1, 3, size=(R, h, w)).astype(np.int32)
+    uv = np.stack([rng.uniform(-1, w, (R * n, h, w)), rng.uniform(-1, h, (R * n, h, w))], -1).astype(np.float32)
+    scale = sweep.pack_scale(w, h)
+    packed = sweep.pack_pixels(uv, scale)
+    for precision in ("fixed16", "fixed16x4"):
+        dtype = coststore.dtype_of(precision)
+        both = coststore.empty(R * n, h, w, dtype, device)
+        sweep.launch_matching(images, wp.array(guides, dtype=wp.vec3, device=device),
+                              wp.array(selected, device=device), wp.array(packed, dtype=wp.uint32, device=device),
+                              1.0 / scale, both, device, 2, order)
+        for r in range(R):
+            alone = coststore.empty(n, h, w, dtype, device)
+            sweep.launch_matching(images, wp.array(guides[r], dtype=wp.vec3, device=device),
+                                  wp.array(selected[r], device=device),
+                                  wp.array(packed[r * n:(r + 1) * n], dtype=wp.uint32, device=device), 1.0 / scale,
+                                  alone, device, 1, order)
+            part = coststore.candidate_view(both, r * n, n)
+            assert np.array_equal(part.numpy(), alone.numpy()), (precision, r)
+            decoded = coststore.decode(alone.numpy())
+            seen = decoded[:, selected[r] >= 0]
+            assert (decoded[:, selected[r] < 0] == float(sweep.INVALID_COST)).all()
+            assert np.mean(seen != float(sweep.INVALID_COST)) > 0.6  # most candidates fall inside the image
+    with pytest.raises(ValueError, match="do not stack 2 reference"):
+        sweep.launch_matching(images, wp.array(guides[0], dtype=wp.vec3, device=device),
+                              wp.array(selected, device=device), wp.array(packed, dtype=wp.uint32, device=device),
+                              1.0 / scale, coststore.empty(R * n, h, w, wp.uint16, device), device, 1, order)
+    # the guides' colours: reference r's camera at its grid pixels
+    grid = np.stack([rng.uniform(-1, w, (R, h, w)), rng.uniform(-1, h, (R, h, w))], -1).astype(np.float32)
+    valid = (rng.uniform(size=(R, h, w)) > 0.2).astype(np.uint8)
+    cams = np.array([2, 0], np.int32)
+    out = wp.zeros((R, h, w), dtype=wp.vec3, device=device)
+    wp.launch(sweep.reference_colours, dim=(R, h, w), device=device,
+              inputs=[images, wp.array(cams, device=device), wp.array(grid, dtype=wp.vec2, device=device),
+                      wp.array(valid, device=device)], outputs=[out])
+    got = out.numpy()
+    img = images.numpy()
+    for r in range(R):
+        ref = stitch_ref.bilinear(img[cams[r]].astype(np.float64), grid[r, ..., 0].astype(np.float64),
+                                  grid[r, ..., 1].astype(np.float64))
+        ok = (valid[r] > 0) & ~np.isnan(ref[..., 0])
+        np.testing.assert_allclose(got[r][ok], ref[ok], atol=2e-3)
+        assert (got[r][valid[r] == 0] == 0).all() and ok.mean() > 0.6
+
+
 def test_matching_cost_of_a_known_shift(device, rng):
     """A second camera that sees the reference shifted by 3 px: the candidate whose sweep pixel carries that
     shift has zero cost, the others the reference's mean absolute difference (eq. 17)."""
@@ -204,10 +257,11 @@ def test_matching_cost_of_a_known_shift(device, rng):
     packed = wp.array(sweep.pack_pixels(uv, scale), dtype=wp.uint32, device=device)
     cost = wp.zeros((n, h, w), dtype=wp.float32, device=device)
     # in three row bands (threads on the CPU, one launch on CUDA): the same cells as one launch
+    planes = (1, h, w)  # the kernels take R references' planes
     bands.launch_rows(sweep.matching_cost, (n, h, w),
-                      [images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
-                       wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale], [cost], device, 3,
-                      row_axis=1)
+                      [images.to(device), wp.array(guide.reshape(*planes, 3), dtype=wp.vec3, device=device),
+                       wp.array(selected.reshape(planes), dtype=wp.int32, device=device), packed, 1.0 / scale],
+                      [cost], device, 3, row_axis=1)
     c = cost.numpy()
     # One thread per cell for all candidates, in row bands: the same costs.
     cells = wp.zeros((n, h, w), dtype=wp.float32, device=device)
@@ -223,8 +277,8 @@ def test_matching_cost_of_a_known_shift(device, rng):
     for precision in ("half", "fixed16"):  # the 16-bit storages hold the float32 cost as coststore encodes it
         stored = wp.zeros((n, h, w), dtype=coststore.dtype_of(precision), device=device)
         wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,
-                  inputs=[images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
-                          wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale, 0],
+                  inputs=[images.to(device), wp.array(guide.reshape(*planes, 3), dtype=wp.vec3, device=device),
+                          wp.array(selected.reshape(planes), dtype=wp.int32, device=device), packed, 1.0 / scale, 0],
                   outputs=[stored])
         np.testing.assert_allclose(coststore.decode(stored.numpy()), c, rtol=1e-3, atol=2.0 / coststore.FIXED_STEPS)
     sqrt8 = wp.zeros((n, h, w), dtype=coststore.dtype_of("sqrt8"), device=device)  # and the 8-bit code, by cell

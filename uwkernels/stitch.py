@@ -181,34 +181,36 @@ def _raster_quad(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: w
 
 
 @wp.kernel(enable_backward=False)
-def reference_vertices(distance: wp.array2d(dtype=wp.float32), origin: wp.array2d(dtype=wp.vec3),
-                       direction: wp.array2d(dtype=wp.vec3), R_rig_ref: wp.mat33, t_rig_ref: wp.vec3,
-                       centre: wp.vec3, width: int, height: int, vertex: wp.array2d(dtype=wp.vec3)):
+def reference_vertices(distance: wp.array3d(dtype=wp.float32), origin: wp.array3d(dtype=wp.vec3),
+                       direction: wp.array3d(dtype=wp.vec3), R_rig_ref: wp.array(dtype=wp.mat33),
+                       t_rig_ref: wp.array(dtype=wp.vec3), centre: wp.vec3, width: int, height: int,
+                       vertex: wp.array3d(dtype=wp.vec3)):
     """Each reference grid cell's point in the panorama: (col, row, distance from the panorama centre), or
     (0, 0, 0) where the cell has no distance. Computed once per cell for the four quads that share it
-    (``rasterise_reference``)."""
-    y, x = wp.tid()
-    d = distance[y, x]
+    (``rasterise_reference``). R references at once, launched (R, M, M): reference r's cells are plane r of
+    the (R, M, M) arrays, its pose in the rig R_rig_ref[r], t_rig_ref[r]."""
+    r, y, x = wp.tid()
+    d = distance[r, y, x]
     if not (d > 0.0):
-        vertex[y, x] = wp.vec3(0.0)
+        vertex[r, y, x] = wp.vec3(0.0)
         return
-    p = _pano_point(origin[y, x], direction[y, x], d, R_rig_ref, t_rig_ref, centre)
+    p = _pano_point(origin[r, y, x], direction[r, y, x], d, R_rig_ref[r], t_rig_ref[r], centre)
     uv = dir_to_pixel(p, width, height)
-    vertex[y, x] = wp.vec3(uv[0], uv[1], wp.length(p))
+    vertex[r, y, x] = wp.vec3(uv[0], uv[1], wp.length(p))
 
 
 @wp.func
-def _quad_corners(vertex: wp.array2d(dtype=wp.vec3), y: int, x: int, max_ratio: float, max_span: float,
+def _quad_corners(vertex: wp.array3d(dtype=wp.vec3), r: int, y: int, x: int, max_ratio: float, max_span: float,
                   width: int):
-    """The grid quad whose first corner is cell (y, x): (drawn, a, b, c, d, r00, r01, r10, r11), the corners
+    """The grid quad of reference r whose first corner is cell (y, x): (drawn, a, b, c, d, r00, r01, r10, r11), the corners
     (col, row) with b, c, d moved to a's side of the longitude seam, and their distances. drawn is False for a
     quad with a corner without distance, across a depth discontinuity (corner distances differing by more than
     max_ratio: left as a hole for the parallax inpainting), or spanning more than max_span pixels (degenerate
     near the poles, or stretched)."""
-    v00 = vertex[y, x]
-    v01 = vertex[y, x + 1]
-    v10 = vertex[y + 1, x]
-    v11 = vertex[y + 1, x + 1]
+    v00 = vertex[r, y, x]
+    v01 = vertex[r, y, x + 1]
+    v10 = vertex[r, y + 1, x]
+    v11 = vertex[r, y + 1, x + 1]
     r00 = v00[2]
     r01 = v01[2]
     r10 = v10[2]
@@ -237,16 +239,17 @@ def _quad_corners(vertex: wp.array2d(dtype=wp.vec3), y: int, x: int, max_ratio: 
 
 
 @wp.kernel(enable_backward=False, cuda_max_registers=RASTER_REGISTERS or None)
-def rasterise_reference(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float,
+def rasterise_reference(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_span: float,
                         depth: wp.array2d(dtype=wp.int32)):
-    """Draw the reference's grid quads (corners from ``reference_vertices``, see ``_quad_corners``) into the
-    depth buffer (viewed as int32, see ``depth_min``), one thread per quad, as two triangles (a, b, d) and
-    (a, d, c): the rasteriser in one pass (``launch_rasterise`` with large_px 0)."""
-    y, x = wp.tid()
-    if x + 1 >= vertex.shape[1] or y + 1 >= vertex.shape[0]:
+    """Draw the references' grid quads (corners from ``reference_vertices``, (R, M, M), see
+    ``_quad_corners``) into the depth buffer (viewed as int32, see ``depth_min``), one thread per quad
+    (launched like the vertices), as two triangles (a, b, d) and (a, d, c): the rasteriser in one pass
+    (``launch_rasterise`` with large_px 0)."""
+    r, y, x = wp.tid()
+    if x + 1 >= vertex.shape[2] or y + 1 >= vertex.shape[1]:
         return
     width = depth.shape[1]
-    drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, x, max_ratio, max_span, width)
+    drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, r, y, x, max_ratio, max_span, width)
     if drawn:
         _raster_quad(depth, a, b, c, d, r00, r01, r10, r11, width, depth.shape[0])
 
@@ -263,18 +266,18 @@ def _quad_boxes(a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2, height: int):
 
 
 @wp.kernel(enable_backward=False)
-def rasterise_classify(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float, large_px: int,
+def rasterise_classify(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_span: float, large_px: int,
                        width: int, height: int, listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
     """The first pass of the rasteriser (``launch_rasterise``), one thread per quad of the reference grid
     (corners from ``reference_vertices``, see ``_quad_corners``): each quad that is drawn is appended (its
-    index y * columns + x) to list 0 if its pixel box holds at most ``large_px`` pixels, else to list 1,
+    index (r * rows + y) * columns + x) to list 0 if its pixel box holds at most ``large_px`` pixels, else to list 1,
     not at all if the box is empty; ``counts`` (zero before the launch) counts them. Most quads of a frame
     are not drawn (no distance, a discontinuity) and box sizes vary: one thread per grid quad drawing its
     box would leave most lanes of a warp idle while one draws."""
-    y, x = wp.tid()
-    if x + 1 >= vertex.shape[1] or y + 1 >= vertex.shape[0]:
+    r, y, x = wp.tid()
+    if x + 1 >= vertex.shape[2] or y + 1 >= vertex.shape[1]:
         return
-    drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, x, max_ratio, max_span, width)
+    drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, r, y, x, max_ratio, max_span, width)
     if not drawn:
         return
     which = int(0)
@@ -284,7 +287,16 @@ def rasterise_classify(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
     if n > large_px:
         which = 1
     slot = wp.atomic_add(counts, which, 1)
-    listed[which, slot] = y * vertex.shape[1] + x
+    listed[which, slot] = (r * vertex.shape[1] + y) * vertex.shape[2] + x
+
+
+@wp.func
+def _listed_corners(vertex: wp.array3d(dtype=wp.vec3), q: int, max_ratio: float, max_span: float, width: int):
+    """``_quad_corners`` of the quad of index q of ``rasterise_classify``'s lists."""
+    columns = vertex.shape[2]
+    ry = q / columns
+    r = ry / vertex.shape[1]
+    return _quad_corners(vertex, r, ry - r * vertex.shape[1], q - ry * columns, max_ratio, max_span, width)
 
 
 @wp.func
@@ -299,7 +311,7 @@ def _raster_box_pixel(depth: wp.array2d(dtype=wp.int32), box: wp.vec4i, valid: b
 
 
 @wp.kernel(enable_backward=False)
-def rasterise_listed(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float,
+def rasterise_listed(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_span: float,
                      listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
                      depth: wp.array2d(dtype=wp.int32)):
     """Draw the quads of list 0 of ``rasterise_classify``, one thread each (launched over the list's
@@ -308,11 +320,8 @@ def rasterise_listed(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_sp
     i = wp.tid()
     if i >= counts[0]:
         return
-    q = listed[0, i]
-    columns = vertex.shape[1]
-    y = q / columns
     width = depth.shape[1]
-    drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, q - y * columns, max_ratio, max_span, width)
+    drawn, a, b, c, d, r00, r01, r10, r11 = _listed_corners(vertex, listed[0, i], max_ratio, max_span, width)
     _raster_quad(depth, a, b, c, d, r00, r01, r10, r11, width, depth.shape[0])
 
 
@@ -320,7 +329,7 @@ RASTER_LANES = wp.constant(32)  # threads that share a large quad's pixels (one 
 
 
 @wp.kernel(enable_backward=False)
-def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_span: float,
+def rasterise_deferred(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_span: float,
                        listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32), groups: int,
                        depth: wp.array2d(dtype=wp.int32)):
     """Draw the quads of list 1 of ``rasterise_classify`` (the large boxes): ``groups`` groups of
@@ -330,12 +339,8 @@ def rasterise_deferred(vertex: wp.array2d(dtype=wp.vec3), max_ratio: float, max_
     lane = tid % RASTER_LANES
     width = depth.shape[1]
     height = depth.shape[0]
-    columns = vertex.shape[1]
     for i in range(tid / RASTER_LANES, counts[1], groups):
-        q = listed[1, i]
-        y = q / columns
-        drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, y, q - y * columns, max_ratio, max_span,
-                                                              width)
+        drawn, a, b, c, d, r00, r01, r10, r11 = _listed_corners(vertex, listed[1, i], max_ratio, max_span, width)
         box1, box2, n = _quad_boxes(a, b, c, d, height)
         valid1, w1, wx1, wy1 = _triangle_plane(a, b, d, box1[0], box1[2])
         valid2, w2, wx2, wy2 = _triangle_plane(a, d, c, box2[0], box2[2])
@@ -366,7 +371,8 @@ DEFERRED_GROUPS = {"cuda": 2048, "cpu": 4}
 
 def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_bits: wp.array,
                      listed: wp.array, counts: wp.array, device, large_px: int = LARGE_QUAD_PX):
-    """Draw a reference's grid quads into the depth buffer's bits: large_px 0 in one pass
+    """Draw the references' grid quads (vertices (R, M, M), or one reference's (M, M)) into the depth
+    buffer's bits: large_px 0 in one pass
     (``rasterise_reference``), else in three: ``rasterise_classify`` lists the quads that are drawn,
     ``rasterise_listed`` draws those of at most ``large_px`` pixels one a thread, ``rasterise_deferred``
     the larger ones with their pixels spread over lanes. The same pixels are drawn either way, with the same
@@ -375,6 +381,8 @@ def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_
     ``listed`` (2, >= vertex.size) and ``counts`` (2,) int32 are the three passes' scratch. Only launches
     and a memset (capturable)."""
     device = wp.get_device(device)
+    if vertex.ndim == 2:
+        vertex = vertex.reshape((1,) + tuple(vertex.shape))
     if large_px <= 0:
         wp.launch(rasterise_reference, dim=vertex.shape, device=device, inputs=[vertex, max_ratio, max_span],
                   outputs=[depth_bits])

@@ -249,6 +249,12 @@ class Stitcher:
         self.grid_uv = wp.empty((R, M, M), dtype=wp.vec2, device=dev)
         self.sweep_uv = wp.empty((R * n, M, M), dtype=wp.uint32, device=dev)
         self.reference_cams = wp.array(np.asarray(cfg.references, dtype=np.int32), dtype=wp.int32, device=dev)
+        # and their water rays and poses, so that their cells are drawn into the panorama in one launch
+        self.origins = wp.empty((R, M, M), dtype=wp.vec3, device=dev)
+        self.directions = wp.empty((R, M, M), dtype=wp.vec3, device=dev)
+        poses = np.stack([T[r] for r in cfg.references]).astype(np.float32)
+        self.R_rig_ref = wp.array(poses[:, :3, :3], dtype=wp.mat33, device=dev)
+        self.t_rig_ref = wp.array(poses[:, :3, 3], dtype=wp.vec3, device=dev)
         for i, (r, ref) in enumerate(zip(cfg.references, self.refs)):
             ref["index"] = r
             ref["T_rig_ref"] = T[r]
@@ -256,7 +262,8 @@ class Stitcher:
             ref["cost"] = coststore.candidate_view(self.costs, i * n, n)
             ref["distance"] = self.distances[i]
             for key, stacked in (("selected", self.selected[i]), ("valid", self.valid[i]),
-                                 ("grid_uv", self.grid_uv[i]), ("sweep_uv", self.sweep_uv[i * n:(i + 1) * n])):
+                                 ("grid_uv", self.grid_uv[i]), ("sweep_uv", self.sweep_uv[i * n:(i + 1) * n]),
+                                 ("origin", self.origins[i]), ("direction", self.directions[i])):
                 wp.copy(stacked, ref[key])
                 ref[key] = stacked
         self.pyramid = aggregate.Pyramid(n, M, M, dev, cfg.sigma_i, cfg.sigma_s, cfg.pyramid_min_size,
@@ -269,10 +276,10 @@ class Stitcher:
         self.empty_run = wp.empty(tiles, dtype=wp.uint8, device=dev)
         self.march = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
-        self.vertices = wp.empty((M, M), dtype=wp.vec3, device=dev)  # a reference's cells in the panorama
+        self.vertices = wp.empty((R, M, M), dtype=wp.vec3, device=dev)  # the references' cells in the panorama
         self.depth_bits = self.depth_buffer.view(wp.int32)  # the rasteriser's depth test (stitch.depth_min)
         # the rasteriser's lists of drawn quads, used where it runs in three passes (stitch.LARGE_QUAD_PX)
-        self.quad_lists = wp.empty((2, M * M if stitch.LARGE_QUAD_PX > 0 else 1), dtype=wp.int32, device=dev)
+        self.quad_lists = wp.empty((2, R * M * M if stitch.LARGE_QUAD_PX > 0 else 1), dtype=wp.int32, device=dev)
         self.quad_counts = wp.zeros(2, dtype=wp.int32, device=dev)
         self.pano_distance = wp.empty((H, W), dtype=wp.float32, device=dev)
         # The colour accumulator of the exact blend (blend_nodes 0); the table's blend finishes each pixel in
@@ -476,13 +483,11 @@ class Stitcher:
         def rasterise():
             wp.launch(stitch.clear_depth, dim=(H, W), device=dev, inputs=[self.tile],
                       outputs=[self.depth_buffer, self.occupied])
-            for ref in self.refs:
-                T = ref["T_rig_ref"]
-                wp.launch(stitch.reference_vertices, dim=(M, M), device=dev,
-                          inputs=[ref["distance"], ref["origin"], ref["direction"], _mat33(T[:3, :3]), _vec3(T[:3, 3]),
-                                  centre, W, H], outputs=[self.vertices])
-                stitch.launch_rasterise(self.vertices, cfg.max_depth_ratio, cfg.max_quad_span_px, self.depth_bits,
-                                        self.quad_lists, self.quad_counts, dev)
+            wp.launch(stitch.reference_vertices, dim=self.vertices.shape, device=dev,  # all references at once
+                      inputs=[self.distances, self.origins, self.directions, self.R_rig_ref, self.t_rig_ref, centre, W,
+                              H], outputs=[self.vertices])
+            stitch.launch_rasterise(self.vertices, cfg.max_depth_ratio, cfg.max_quad_span_px, self.depth_bits,
+                                    self.quad_lists, self.quad_counts, dev)
             wp.launch(stitch.mark_occupancy, dim=(H, W), device=dev, inputs=[self.depth_buffer, self.tile],
                       outputs=[self.occupied])
             wp.launch(stitch.empty_rows, dim=self.occupied.shape, device=dev, inputs=[self.occupied, self.skip_cap],

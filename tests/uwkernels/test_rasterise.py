@@ -105,3 +105,35 @@ def test_empty_and_nan_grids_draw_nothing(device):
         for large_px in (0, 1):
             got, lists = _rasterise(v, device, large_px)
             assert lists == [[], []] and (got == np.float32(stitch.FAR_SENTINEL)).all()
+
+
+@pytest.mark.parametrize("large_px", [0, 6])
+def test_stacked_references_draw_as_each_in_turn(device, rng, large_px):
+    """Two references' vertices, stacked (R, M, M), drawn in one launch (one pass or three) give the depth
+    buffer of each drawn in turn, to the bit (the depth test keeps the nearest whatever the order), and the
+    lists index the quads of both (reference r's quad (y, x) at (r * M + y) * M + x)."""
+    v = np.stack([_vertices(rng), _vertices(rng)])
+    v[1, ..., 2] *= 0.9  # the second nearer in places
+    stacked = wp.array(v, dtype=wp.vec3, device=device)
+    depth = wp.full((H, W), float(stitch.FAR_SENTINEL), dtype=wp.float32, device=device)
+    listed = wp.full((2, 2 * M * M), -1, dtype=wp.int32, device=device)
+    counts = wp.zeros(2, dtype=wp.int32, device=device)
+    stitch.launch_rasterise(stacked, MAX_RATIO, MAX_SPAN, depth.view(wp.int32), listed, counts, device, large_px)
+    turn = wp.full((H, W), float(stitch.FAR_SENTINEL), dtype=wp.float32, device=device)
+    alone = []
+    for r in range(2):
+        one = wp.full((H, W), float(stitch.FAR_SENTINEL), dtype=wp.float32, device=device)
+        for target in (turn, one):
+            stitch.launch_rasterise(wp.array(v[r], dtype=wp.vec3, device=device), MAX_RATIO, MAX_SPAN,
+                                    target.view(wp.int32), wp.full((2, M * M), -1, dtype=wp.int32, device=device),
+                                    wp.zeros(2, dtype=wp.int32, device=device), device, large_px)
+        alone.append(one.numpy())
+    got = depth.numpy()
+    assert np.array_equal(got, turn.numpy())
+    assert np.array_equal(got, np.minimum(alone[0], alone[1]))
+    assert all((a < float(stitch.FAR_SENTINEL)).mean() > 0.3 for a in alone)
+    assert ((alone[1] < alone[0]) & (alone[0] < float(stitch.FAR_SENTINEL))).any()  # the second wins in places
+    if large_px:
+        n = counts.numpy()
+        quads = np.concatenate([listed.numpy()[i, :n[i]] for i in range(2)])
+        assert (quads >= M * M).any() and (quads < M * M).any() and quads.max() < 2 * M * M

@@ -177,15 +177,17 @@ part3() {
   limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
-# quick: the figures that decide the newest changes: the headline frames of the default against the
-# same-card baseline, published and full; the compile-time sizes around their defaults; the per-kernel
-# profiles of both trees; the CUDA tests of the newest paths and the accuracy; the pyramid alone; then the
-# remaining CUDA tests, the live pipeline and Nsight Compute's view of the frame.
+# quick: the figures that decide the newest changes: the published frame against the same-card baseline,
+# the CUDA tests of the newest paths, the full frame against the baseline, the accuracy; the compile-time
+# sizes around their defaults; the per-kernel profiles of both trees; the pyramid alone; then the remaining
+# CUDA tests, the live pipeline and Nsight Compute's view of the frame.
 partquick() {
   stitch_bench published default 60
   old_bench published
+  new_path_tests 120
   stitch_bench full default 40
   old_bench full
+  accuracy default
   group_variants SMALL_LEVEL_THREADS:uwkernels/aggregate.py:0 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:256 \
     SMALL_LEVEL_THREADS:uwkernels/aggregate.py:512 SLICE_PARALLEL_CELLS:uwkernels/aggregate.py:65536 \
     SLICE_PARALLEL_CELLS:uwkernels/aggregate.py:4096 INPAINT_REGISTERS:uwkernels/stitch.py:56
@@ -193,8 +195,6 @@ partquick() {
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"
   old_profile published
-  new_path_tests 120
-  accuracy default
   step "cost pyramid and selection, by threshold and small-level launch (graph replays)"
   limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"
   # The whole CUDA run took 117 to 359 s on H200s (the longer ones compiling changed modules first).

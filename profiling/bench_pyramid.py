@@ -21,7 +21,7 @@ import numpy as np
 import warp as wp
 
 THRESHOLDS = (0, 1 << 12, 1 << 14, 1 << 16, 1 << 18, 1 << 20)
-SMALL_THREADS = (0, 256, 512)  # block sizes of the small levels' launch beside the default (0: none)
+SMALL_THREADS = (0, 256, 512, 1024)  # block sizes of the small levels' one launch (0: a launch per level)
 
 
 def synthetic_guides(m: int, references: int, rng) -> np.ndarray:

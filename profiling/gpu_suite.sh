@@ -188,9 +188,8 @@ partquick() {
   stitch_bench full default 40
   old_bench full
   accuracy default
-  group_variants SMALL_LEVEL_THREADS:uwkernels/aggregate.py:0 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:256 \
-    SMALL_LEVEL_THREADS:uwkernels/aggregate.py:512 SLICE_PARALLEL_CELLS:uwkernels/aggregate.py:65536 \
-    SLICE_PARALLEL_CELLS:uwkernels/aggregate.py:4096 INPAINT_REGISTERS:uwkernels/stitch.py:56
+  group_variants SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:512 \
+    SMALL_LEVEL_THREADS:uwkernels/aggregate.py:256 INPAINT_REGISTERS:uwkernels/stitch.py:56
   step "per-kernel profile, published, tank frames"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"

@@ -18,8 +18,8 @@ The kernels aggregate R references' volumes in one launch: the costs of referenc
 its guide is plane r of an (R, h, w) array (E = the elements / the guide planes), so that the small levels,
 whose launches leave the device mostly idle, run once for all references. Each thread takes an element at a
 time (four candidates of a packed volume in one load): every candidate's arithmetic is the same whatever
-the element holds, so fixed16x4 gives fixed16's volumes bit for bit. On CUDA the small levels, down and back
-up, are one launch (``small_levels``: a block per element, a barrier between levels).
+the element holds, so fixed16x4 gives fixed16's volumes bit for bit. The small levels, down and back up, can
+run as one launch (``small_levels``: a block per element, a barrier between levels; SMALL_LEVEL_THREADS).
 """
 
 from typing import Any
@@ -47,11 +47,14 @@ ELEMENT_GROUP = 0
 # choice). Nsight Compute, published frame, H200: 69 to 72 and 48 registers, 37.5 % and 62.5 % occupancy; the
 # frame capped at 64 (50 % for downsample_cost) 1.343 ms against 1.365 uncapped (same card).
 PYRAMID_REGISTERS = 64
-# On CUDA the levels run one thread per cell and element (the small ones, below SLICE_PARALLEL_CELLS) run in
-# one launch of ``small_levels``: a block of this many threads per element takes them all in turn, down and
-# up, with a block barrier between levels, in place of a launch per level and direction (each of those a
-# few microseconds of one thread's dependent loads). 0: a launch per level, as on the CPU.
-SMALL_LEVEL_THREADS = 1024
+# Threads per element of ``small_levels`` on CUDA: the levels run one thread per cell and element (the small
+# ones, below SLICE_PARALLEL_CELLS) in one launch, a block of this many threads per element taking them all
+# in turn, down and up, with a block barrier between levels, in place of a launch per level and direction
+# (each of those a few microseconds of one thread's dependent loads). 0: a launch per level, as on the
+# CPU. Off until it is timed and tested on a GPU: its arithmetic is the per-level kernels' to the bit on the
+# CPU (one thread per element) and it compiles for CUDA, but its barriers have not run on a device
+# (gpu_suite.sh PART=quick times 256, 512 and 1024).
+SMALL_LEVEL_THREADS = 0
 
 
 @wp.func

@@ -577,7 +577,7 @@ def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, p
     assert mixed.small_threads == (aggregate.SMALL_LEVEL_THREADS if cuda else 0) and per_cell.small_threads == 0
     assert mixed.first_small == 3 and per_slice.first_small == 1 and per_cell.first_small == per_cell.levels
     fused = [aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=cells, small_threads=threads)
-             for cells in (100, m * m) for threads in ((32, 0) if cuda else (1,))]
+             for cells in (100, m * m) for threads in ((32, 1024, 0) if cuda else (1,))]
     ref = per_cell.run(cost, guide).numpy()
     for pyr in (per_slice, mixed, grouped, *fused):
         out = pyr.run(cost, guide).numpy()

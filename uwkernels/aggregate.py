@@ -456,8 +456,8 @@ class Pyramid:
             block = {"block_dim": self.small_threads} if wp.get_device(self.device).is_cuda else {}
             wp.launch(small_levels, dim=elements * self.small_threads, device=self.device, **block,
                       inputs=[self.costs[f - 1], self.guides[f - 1], self.inv_i, self.inv_s, self.small_geometry,
-                              self.small_threads, self.costs[f], wp.uint64(self._small_costs.ptr), wp.uint64(self._small_guides.ptr),
-                              wp.uint64(self._small_mixed.ptr)])
+                              self.small_threads, self.costs[f], wp.uint64(self._small_costs.ptr),
+                              wp.uint64(self._small_guides.ptr), wp.uint64(self._small_mixed.ptr)])
             if f < last:
                 upper = self.mixed[f]
         for l in range(top, 0, -1):

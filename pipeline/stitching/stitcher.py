@@ -103,6 +103,12 @@ class StitchConfig:
         if not self.inpaint_blend_ratio >= 1.0:  # NaN fails too
             problems.append(f"inpaint_blend_ratio must be >= 1 (1: the farther side everywhere), "
                             f"got {self.inpaint_blend_ratio}")
+        if self.gains is not None:
+            gains = np.asarray(self.gains, dtype=np.float64)
+            if gains.shape != (ncam, 3) or not (np.isfinite(gains) & (gains > 0)).all():
+                shown = np.array2string(gains, precision=3, threshold=12, separator=", ").replace("\n", "")
+                problems.append(f"gains must be positive finite RGB gains, one row per camera ({ncam}, 3), got "
+                                f"{shown} of shape {gains.shape}")
         if self.blend_nodes != 0 and self.blend_nodes < 4:
             problems.append(f"blend_nodes must be 0 (exact per-frame solve) or >= 4, got {self.blend_nodes}")
 

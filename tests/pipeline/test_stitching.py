@@ -268,6 +268,11 @@ def test_bad_input(scene, stitched, tmp_path):
     for ratio in (0.5, float("nan")):
         with pytest.raises(Uw360Error, match=r"inpaint_blend_ratio must be >= 1 .*got"):
             Stitcher(rig, _config(inpaint_blend_ratio=ratio), "cpu")
+    ncam = len(rig.cameras)
+    for gains in ([[1.0, 1.0, 1.0]] * (ncam - 1), [[1.0, 0.0, 1.0]] * ncam, [[1.0, float("nan"), 1.0]] * ncam):
+        with pytest.raises(Uw360Error, match=rf"gains must be positive finite RGB gains, one row per camera "
+                                             rf"\({ncam}, 3\), got .* of shape"):
+            Stitcher(rig, _config(gains=tuple(map(tuple, gains))), "cpu")
     with pytest.raises(Uw360Error, match=r"cost_precision 'fixed16x4' with candidates 22: fixed16x4 packs 4 "
                                          r"candidates to a word: .* multiple of 4, got 22 \(fixed16 stores"):
         Stitcher(rig, _config(cost_precision="fixed16x4", candidates=22), "cpu")

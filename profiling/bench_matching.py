@@ -3,8 +3,9 @@ how the other cameras are sampled: float32 or float16 images with the kernel's b
 textures through the texture units.
 
 The published setting (or ``--setting``) with bench_stitch's textured frames; on CUDA each variant's launch
-(both references at once, as the stitcher runs it) is captured as a graph and the replays timed. Every variant's costs are compared with the
-float32, one-thread-per-candidate costs (reported: the largest and the mean absolute difference, 0-255).
+(both references at once, as the stitcher runs it) is captured as a graph and the replays timed. Every
+variant's costs are compared with the float32, one-thread-per-candidate costs (reported: the largest and
+the mean absolute difference, 0-255).
 Run: python -m profiling.bench_matching --device cuda:0 [--json out.json]
 """
 

@@ -5,10 +5,9 @@ thread per cell and slice (``aggregate.Pyramid(slice_cells=...)``).
 Random costs and guides at the published matching size; on CUDA the sequence is captured once as a graph
 and the replays are timed (as the stitcher runs it), so that launch overhead does not hide what the small
 levels cost; on CUDA also the default threshold with the small levels a launch at a time and in one launch
-of other block sizes (``small_threads``). Every variant must give the distances of the per-cell kernels
-(checked, reported). On CUDA,
-the launches of the default threshold are also timed one by one (Warp's CUDA activity timing, outside a
-graph), each with the bytes its level must move and the bandwidth that gives.
+of several block sizes (``small_threads``). Every variant must give the distances of the per-cell kernels
+(checked, reported). On CUDA, the launches of the default threshold are also timed one by one (Warp's CUDA
+activity timing, outside a graph), each with the bytes its level must move and the bandwidth that gives.
 Run: python -m profiling.bench_pyramid --device cuda:0 [--json out.json]
 """
 

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from .bands import launch_rows
+from .bands import as_planes, launch_rows
 from . import coststore
 from .coststore import load_element, store_element
 
@@ -298,24 +298,18 @@ def small_levels(top: wp.array3d(dtype=Any), top_guide: wp.array3d(dtype=wp.vec3
     n = top.shape[0]
     r = k / (n / top_guide.shape[0])
     levels = geom.shape[0]
-    gp = guides
     _down_cells(top, top_guide, r, k, t, threads, inv_two_sigma_i2, _level(costs, geom[0], n, first),
-                _guide_level(gp, geom[0], n))
+                _guide_level(guides, geom[0], n))
     for j in range(1, levels):
         _block_barrier()
-        _down_cells(_level(costs, geom[j - 1], n, first), _guide_level(gp, geom[j - 1], n), k, k, t, threads,
-                    inv_two_sigma_i2, _level(costs, geom[j], n, first), _guide_level(gp, geom[j], n))
+        _down_cells(_level(costs, geom[j - 1], n, first), _guide_level(guides, geom[j - 1], n), k, k, t, threads,
+                    inv_two_sigma_i2, _level(costs, geom[j], n, first), _guide_level(guides, geom[j], n))
     for j in range(levels - 2, -1, -1):
         _block_barrier()
         coarse = wp.where(j == levels - 2, costs, mixed)  # the last level's volume, else the mix above
-        _up_cells(_level(costs, geom[j], n, first), _guide_level(gp, geom[j], n), _level(coarse, geom[j + 1], n, first),
-                  _guide_level(gp, geom[j + 1], n), k, t, threads, inv_two_sigma_i2, inv_two_sigma_s2,
-                  _level(mixed, geom[j], n, first))
-
-
-def as_planes(a: wp.array) -> wp.array:
-    """A 2-D array as the one plane of a 3-D view (1, h, w); 3-D arrays as they are."""
-    return a.reshape((1,) + tuple(a.shape)) if a.ndim == 2 else a
+        _up_cells(_level(costs, geom[j], n, first), _guide_level(guides, geom[j], n),
+                  _level(coarse, geom[j + 1], n, first), _guide_level(guides, geom[j + 1], n), k, t, threads,
+                  inv_two_sigma_i2, inv_two_sigma_s2, _level(mixed, geom[j], n, first))
 
 
 class Pyramid:
@@ -380,14 +374,16 @@ class Pyramid:
                                 for s in self.shapes[1:self.first_small]]
         self.costs = [None] + [coststore.empty(slices, *s, dtype, device) for s in self.shapes[1:self.first_small]]
         # Level 0's mixed volume only exists for ``run`` (allocated on first use).
-        self.mixed = [None] + [coststore.empty(slices, *s, dtype, device) for s in self.shapes[1:self.first_small]]
+        # none of the last level (its volume is the coarsest the upsampling starts from)
+        self.mixed = [None] + [coststore.empty(slices, *s, dtype, device)
+                               for s in self.shapes[1:min(self.first_small, len(self.shapes) - 1)]]
         self._small_buffers(coststore.elements(slices, dtype), per_reference)
-        del self.mixed[len(self.shapes) - 1:]  # none of the last level
 
     def _small_buffers(self, elements: int, per_reference: int) -> None:
-        """The small levels' volumes and mixed volumes, each level's (elements, h, w) at an offset of one buffer
-        per kind, and their guides, each level's one plane per element (``small_levels``); ``guides[l]`` is the
-        view of planes r * per_reference (reference r's, which the per-level kernels write)."""
+        """The small levels' volumes and mixed volumes (the last level has none), each level's (elements, h,
+        w) at an offset of one buffer per kind, and their guides, each level's one plane per element
+        (``small_levels``); ``guides[l]`` is the view of planes r * per_reference (reference r's, which the
+        per-level kernels write)."""
         small = self.shapes[self.first_small:]
         if not small:
             self.small_geometry = None
@@ -403,11 +399,13 @@ class Pyramid:
         self._small_mixed = wp.empty(int(cells[-1]) * elements, dtype=self.dtype, device=dev)
         self._small_guides = wp.empty(int(cells[-1]) * elements, dtype=wp.vec3, device=dev)
         geometry = []
-        for (h, w), first in zip(small, cells[:-1]):
+        for level, ((h, w), first) in enumerate(zip(small, cells[:-1]), self.first_small):
             offset, guide_offset = int(first) * elements * item, int(first) * elements * guide_item
             geometry.append((h, w, offset, guide_offset))
-            for buffer, levels in ((self._small_costs, self.costs), (self._small_mixed, self.mixed)):
-                levels.append(wp.array(ptr=buffer.ptr + offset, shape=(elements, h, w), dtype=self.dtype, device=dev))
+            volume = dict(shape=(elements, h, w), dtype=self.dtype, device=dev)
+            self.costs.append(wp.array(ptr=self._small_costs.ptr + offset, **volume))
+            if level < len(self.shapes) - 1:
+                self.mixed.append(wp.array(ptr=self._small_mixed.ptr + offset, **volume))
             self.guides.append(wp.array(ptr=self._small_guides.ptr + guide_offset, shape=(self.references, h, w),
                                         strides=(per_reference * h * w * guide_item, w * guide_item, guide_item),
                                         dtype=wp.vec3, device=dev))

@@ -31,6 +31,12 @@ def default_bands(device) -> int:
     return 1 if wp.get_device(device).is_cuda else (os.cpu_count() or 1)
 
 
+def as_planes(a: wp.array) -> wp.array:
+    """A 2-D array as the one plane of a 3-D view (1, h, w); 3-D arrays as they are (the kernels that take R
+    references' planes at once take one reference's array this way)."""
+    return a.reshape((1,) + tuple(a.shape)) if a.ndim == 2 else a
+
+
 def launch_rows(kernel, dim, inputs, outputs, device, bands: int, row_axis: int = 0) -> None:
     """wp.launch(kernel, dim, inputs + [row0], outputs) over ``bands`` bands of dim[row_axis]."""
     dev = wp.get_device(device)

@@ -14,8 +14,8 @@ from typing import Any
 
 import warp as wp
 
-from .aggregate import Pyramid, as_planes, mix_with_coarse, upsample_stencil
-from .bands import launch_rows
+from .aggregate import Pyramid, mix_with_coarse, upsample_stencil
+from .bands import as_planes, launch_rows
 from .coststore import PACK, element_slices, load_cost, load_element
 from .sweep import INVALID_COST
 

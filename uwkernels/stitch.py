@@ -24,6 +24,7 @@ from typing import Any
 import warp as wp
 
 from . import camera as camera_mod
+from .bands import as_planes
 from .equirect import dir_to_pixel, pixel_to_dir
 from .sample import bilinear
 from .sweep import in_image_mask
@@ -202,11 +203,11 @@ def reference_vertices(distance: wp.array3d(dtype=wp.float32), origin: wp.array3
 @wp.func
 def _quad_corners(vertex: wp.array3d(dtype=wp.vec3), r: int, y: int, x: int, max_ratio: float, max_span: float,
                   width: int):
-    """The grid quad of reference r whose first corner is cell (y, x): (drawn, a, b, c, d, r00, r01, r10, r11), the corners
-    (col, row) with b, c, d moved to a's side of the longitude seam, and their distances. drawn is False for a
-    quad with a corner without distance, across a depth discontinuity (corner distances differing by more than
-    max_ratio: left as a hole for the parallax inpainting), or spanning more than max_span pixels (degenerate
-    near the poles, or stretched)."""
+    """The grid quad of reference r whose first corner is cell (y, x): (drawn, a, b, c, d, r00, r01, r10,
+    r11), the corners (col, row) with b, c, d moved to a's side of the longitude seam, and their distances.
+    drawn is False for a quad with a corner without distance, across a depth discontinuity (corner distances
+    differing by more than max_ratio: left as a hole for the parallax inpainting), or spanning more than
+    max_span pixels (degenerate near the poles, or stretched)."""
     v00 = vertex[r, y, x]
     v01 = vertex[r, y, x + 1]
     v10 = vertex[r, y + 1, x]
@@ -270,8 +271,8 @@ def rasterise_classify(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_
                        width: int, height: int, listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
     """The first pass of the rasteriser (``launch_rasterise``), one thread per quad of the reference grid
     (corners from ``reference_vertices``, see ``_quad_corners``): each quad that is drawn is appended (its
-    index (r * rows + y) * columns + x) to list 0 if its pixel box holds at most ``large_px`` pixels, else to list 1,
-    not at all if the box is empty; ``counts`` (zero before the launch) counts them. Most quads of a frame
+    index (r * rows + y) * columns + x) to list 0 if its pixel box holds at most ``large_px`` pixels, else
+    to list 1, not at all if the box is empty; ``counts`` (zero before the launch) counts them. Most quads of a frame
     are not drawn (no distance, a discontinuity) and box sizes vary: one thread per grid quad drawing its
     box would leave most lanes of a warp idle while one draws."""
     r, y, x = wp.tid()
@@ -381,8 +382,7 @@ def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_
     ``listed`` (2, >= vertex.size) and ``counts`` (2,) int32 are the three passes' scratch. Only launches
     and a memset (capturable)."""
     device = wp.get_device(device)
-    if vertex.ndim == 2:
-        vertex = vertex.reshape((1,) + tuple(vertex.shape))
+    vertex = as_planes(vertex)
     if large_px <= 0:
         wp.launch(rasterise_reference, dim=vertex.shape, device=device, inputs=[vertex, max_ratio, max_span],
                   outputs=[depth_bits])

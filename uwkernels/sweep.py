@@ -27,7 +27,7 @@ import numpy as np
 import warp as wp
 
 from . import camera as camera_mod
-from .bands import launch_rows
+from .bands import as_planes, launch_rows
 from . import coststore
 from .coststore import PACK, element_slices, store_element
 from .sample import bilinear
@@ -293,15 +293,14 @@ def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.ar
     or of one reference from its (N, M, M) grid and (M, M) guide and selection; by ``order``
     (``MATCHING_ORDERS``): one thread per element (a candidate, or a packed word) and cell, or per cell for
     all candidates; in ``row_bands`` CPU threads."""
-    guide, selected = (a.reshape((1,) + tuple(a.shape)) if a is not None and a.ndim == 2 else a
-                       for a in (guide, selected))
+    if order not in MATCHING_ORDERS:
+        raise ValueError(f"matching order must be one of {', '.join(MATCHING_ORDERS)}, got {order!r}")
+    guide, selected = as_planes(guide), as_planes(selected)
     inputs = [images, guide, selected, sweep_uv, inv_scale]
     elements, m_rows, m_cols = cost.shape
     if sweep_uv.shape[0] != coststore.slice_count(cost):
         raise ValueError(f"the sweep grid has {sweep_uv.shape[0]} candidates, the cost volume "
                          f"{coststore.slice_count(cost)}")
-    if order not in MATCHING_ORDERS:
-        raise ValueError(f"matching order must be one of {', '.join(MATCHING_ORDERS)}, got {order!r}")
     references = selected.shape[0]
     planes = (references, m_rows, m_cols)
     if elements % references or tuple(guide.shape) != planes or tuple(selected.shape) != planes:

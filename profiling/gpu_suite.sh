@@ -68,10 +68,10 @@ cuda_tests() {
 }
 # new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
 new_path_tests() {
-  step "CUDA tests of the paths new since the last GPU run (the preparation into the textures, the texture sampler's guides and blend, the small levels in one launch)"
+  step "CUDA tests of the paths new since the last GPU run (the preparation into the textures, the texture sampler's guides and blend, the small levels in one launch, the costs addressed by offsets)"
   limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py \
     tests/uwkernels/test_coststore.py tests/uwkernels/test_remap_blend.py tests/pipeline/test_runtime.py \
-    -k "prepare or texture or pyramid or small or packed or store or blend or stitch_stage"
+    -k "prepare or texture or pyramid or small or packed or store or blend or stitch_stage or fused_upsample"
   limited 90 python -m pytest -q -p no:cacheprovider tests/pipeline/test_stitch_accuracy.py -k "texture_path or agree"
 }
 # old_profile SETTING [FRAMES]: the per-kernel profile of the baseline tree, on the same card (FRAMES tank or
@@ -188,8 +188,9 @@ partquick() {
   stitch_bench full default 40
   old_bench full
   accuracy default
-  group_variants SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:512 \
-    SMALL_LEVEL_THREADS:uwkernels/aggregate.py:256 INPAINT_REGISTERS:uwkernels/stitch.py:56
+  group_variants SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024 DIRECT_LOADS:uwkernels/aggregate.py:1 \
+    SMALL_LEVEL_THREADS:uwkernels/aggregate.py:512 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:256 \
+    INPAINT_REGISTERS:uwkernels/stitch.py:56
   step "per-kernel profile, published, tank frames"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"

@@ -29,7 +29,8 @@ import warp as wp
 
 from .bands import as_planes, launch_rows
 from . import coststore
-from .coststore import load_element, store_element
+from .coststore import (element_address, element_bytes, load_element, load_element_at, offset_address, store_element,
+                        store_element_at)
 
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
 SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
@@ -55,6 +56,14 @@ PYRAMID_REGISTERS = 64
 # CPU (one thread per element) and it compiles for CUDA, but its barriers have not run on a device
 # (gpu_suite.sh PART=quick times 256, 512 and 1024).
 SMALL_LEVEL_THREADS = 0
+# 1: the per-cell kernels address the costs of a cell's neighbourhood by offsets from one address (a row,
+# a plane, an element: ``coststore.element_address``) where the neighbourhood lies inside the grid, in
+# place of the index arithmetic of each load (Warp's array indexing: a negative-index wrap and a 64-bit
+# multiply per axis); and the downsampling adds the nine neighbours without testing their weights (a
+# weight is zero only outside the grid or where exp underflows, and 0 * c adds nothing to the sum of
+# finite costs). The same volumes to the bit (test_sweep). 0: every load indexed. The default of
+# ``Pyramid(direct_loads=...)`` on every device; not yet timed on a GPU.
+DIRECT_LOADS = 0
 
 
 @wp.func
@@ -104,6 +113,19 @@ def _down_element(fine: wp.array3d(dtype=Any), k: int, cy: int, cx: int,
 
 
 @wp.func
+def _down_element_at(fine: wp.array3d(dtype=Any), centre: wp.uint64, row: wp.int64,
+                     wgt: wp.types.vector(length=9, dtype=wp.float32), inv_tau: float):
+    """``_down_element`` around the element at byte address ``centre``, all nine neighbours inside the grid
+    (``row``: the bytes of a row)."""
+    step = wp.int64(element_bytes(fine))
+    acc = wp.vec4(0.0)
+    for n9 in range(9):
+        offset = wp.int64(n9 / 3 - 1) * row + wp.int64(n9 % 3 - 1) * step
+        acc = acc + wgt[n9] * load_element_at(fine, offset_address(centre, offset))
+    return acc * inv_tau
+
+
+@wp.func
 def _down_guide(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int,
                 wgt: wp.types.vector(length=9, dtype=wp.float32), inv_tau: float):
     """The guidance image downsampled by the filter of its own weights (eq. 19 applied to the colours)."""
@@ -116,29 +138,42 @@ def _down_guide(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int,
 
 @wp.func
 def _down_cell(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), plane: int, k0: int, group: int,
-               y: int, x: int, inv_two_sigma2: float, coarse: wp.array3d(dtype=Any),
+               y: int, x: int, inv_two_sigma2: float, direct: int, coarse: wp.array3d(dtype=Any),
                coarse_guide: wp.array3d(dtype=wp.vec3), guide_plane: int):
     """eq. 19 at coarse cell (y, x) on elements k0 .. k0 + group - 1, with the weights of guide plane
-    ``plane``; the downsampled guide into plane ``guide_plane`` of ``coarse_guide`` (none where negative)."""
+    ``plane``; the downsampled guide into plane ``guide_plane`` of ``coarse_guide`` (none where negative).
+    direct: address the elements by offsets (DIRECT_LOADS) where the neighbourhood is inside the grid."""
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
     wgt, inv_tau = _down_weights(guide, plane, cy, cx, inv_two_sigma2)
     if guide_plane >= 0:
         coarse_guide[guide_plane, y, x] = _down_guide(guide, plane, cy, cx, wgt, inv_tau)
-    for k in range(k0, k0 + group):
-        store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
+    if direct != 0 and cy >= 1 and cx >= 1 and cy + 1 < fine.shape[1] and cx + 1 < fine.shape[2]:
+        row = wp.int64(fine.shape[2] * element_bytes(fine))
+        plane_in = wp.uint64(fine.shape[1]) * wp.uint64(row)
+        plane_out = wp.uint64(coarse.shape[1] * coarse.shape[2] * element_bytes(coarse))
+        src = element_address(fine, k0, cy, cx)
+        dst = element_address(coarse, k0, y, x)
+        for k in range(group):
+            store_element_at(coarse, dst + wp.uint64(k) * plane_out,
+                             _down_element_at(fine, src + wp.uint64(k) * plane_in, row, wgt, inv_tau))
+    else:
+        for k in range(k0, k0 + group):
+            store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
 
 
 @wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None)
 def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
-                    group: int, row0: int, coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3)):
+                    direct: int, group: int, row0: int, coarse: wp.array3d(dtype=Any),
+                    coarse_guide: wp.array3d(dtype=wp.vec3)):
     """eq. 19 on every cost slice: (R * E, h, w) -> (R * E, ceil(h/2), ceil(w/2)), and on the guidance
     images (R, h, w) (the next level's guides, with the same weights). One thread per coarse cell and
     ``group`` consecutive elements of a reference (``group`` divides E), launched (R * E / group,
     ceil(h/2), ceil(w/2)), computes the nine weights once and applies them to its elements in turn; the
     thread of a reference's first group also to the guide. group = E: one thread per reference and cell.
     Cost arrays in any ``coststore`` storage, the same number of candidates an element (accumulation in
-    float32 either way). row0: the first row of the launch (``bands.launch_rows``, rows on axis 1)."""
+    float32 either way). direct: DIRECT_LOADS (contiguous volumes only). row0: the first row of the launch
+    (``bands.launch_rows``, rows on axis 1)."""
     g, y, x = wp.tid()
     y = y + row0
     e = fine.shape[0] / guide.shape[0]
@@ -147,7 +182,7 @@ def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3
     guide_plane = int(-1)
     if k0 == r * e:
         guide_plane = r
-    _down_cell(fine, guide, r, k0, group, y, x, inv_two_sigma2, coarse, coarse_guide, guide_plane)
+    _down_cell(fine, guide, r, k0, group, y, x, inv_two_sigma2, direct, coarse, coarse_guide, guide_plane)
 
 
 @wp.func
@@ -208,31 +243,70 @@ def mixed_cost(fine: wp.array3d(dtype=Any), coarse: wp.array3d(dtype=Any), k: in
 
 
 @wp.func
+def stencil_offsets(coarse: wp.array3d(dtype=Any), cells: wp.vec4i):
+    """The byte offsets, in a contiguous volume, of the stencil's second column and second row (cells
+    (y0, x1) and (y1, x0)) from its first cell (y0, x0): zero where the stencil is clamped at the edge."""
+    b = element_bytes(coarse)
+    return wp.int64((cells[3] - cells[1]) * b), wp.int64((cells[2] - cells[0]) * coarse.shape[2] * b)
+
+
+@wp.func
+def mix_with_coarse_at(f: wp.vec4, coarse: wp.array3d(dtype=Any), first: wp.uint64, dx: wp.int64, dy: wp.int64,
+                       w: wp.vec4, lam: float, use_up: bool):
+    """``mix_with_coarse`` with the stencil's four elements at byte addresses first, first + dx, first + dy,
+    first + dy + dx (``stencil_offsets``): the same arithmetic."""
+    up = f
+    if use_up:
+        up = (w[0] * load_element_at(coarse, first) + w[1] * load_element_at(coarse, offset_address(first, dx))
+              + w[2] * load_element_at(coarse, offset_address(first, dy))
+              + w[3] * load_element_at(coarse, offset_address(first, dy + dx)))
+    return (1.0 - lam) * f + lam * up
+
+
+@wp.func
+def plane_bytes(a: wp.array3d(dtype=Any)):
+    """The bytes of one element plane (h x w elements) of a contiguous volume."""
+    return wp.uint64(a.shape[1] * a.shape[2] * element_bytes(a))
+
+
+@wp.func
 def _up_cell(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3), coarse: wp.array3d(dtype=Any),
              coarse_guide: wp.array3d(dtype=wp.vec3), plane: int, k0: int, group: int, y: int, x: int,
-             inv_two_sigma_i2: float, inv_two_sigma_s2: float, out: wp.array3d(dtype=Any)):
+             inv_two_sigma_i2: float, inv_two_sigma_s2: float, direct: int, out: wp.array3d(dtype=Any)):
     """The guided upsampling and mix at fine cell (y, x) on elements k0 .. k0 + group - 1, with the weights
-    of guide plane ``plane``."""
+    of guide plane ``plane``. direct: address the elements by offsets (DIRECT_LOADS)."""
     cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, plane, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
-    for k in range(k0, k0 + group):
-        store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))
+    if direct != 0:
+        src = element_address(fine, k0, y, x)
+        first = element_address(coarse, k0, cells[0], cells[1])
+        dst = element_address(out, k0, y, x)
+        dx, dy = stencil_offsets(coarse, cells)
+        for k in range(group):
+            f = load_element_at(fine, src + wp.uint64(k) * plane_bytes(fine))
+            store_element_at(out, dst + wp.uint64(k) * plane_bytes(out),
+                             mix_with_coarse_at(f, coarse, first + wp.uint64(k) * plane_bytes(coarse), dx, dy, w,
+                                                lam, use_up))
+    else:
+        for k in range(k0, k0 + group):
+            store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))
 
 
 @wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None)
 def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
                  coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
-                 inv_two_sigma_i2: float, inv_two_sigma_s2: float, group: int, row0: int,
+                 inv_two_sigma_i2: float, inv_two_sigma_s2: float, direct: int, group: int, row0: int,
                  out: wp.array3d(dtype=Any)):
     """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
     One thread per fine cell and ``group`` consecutive elements of a reference (launched
     (R * E / group, h, w), as ``downsample_cost``): the four guidance weights and the scale weight once,
-    then its elements in turn. row0: the first row of the launch (rows on axis 1)."""
+    then its elements in turn. direct: DIRECT_LOADS (contiguous volumes only). row0: the first row of the
+    launch (rows on axis 1)."""
     g, y, x = wp.tid()
     y = y + row0
     e = fine.shape[0] / fine_guide.shape[0]
     k0 = g * group
     _up_cell(fine, fine_guide, coarse, coarse_guide, k0 / e, k0, group, y, x, inv_two_sigma_i2, inv_two_sigma_s2,
-             out)
+             direct, out)
 
 
 @wp.func_native("""
@@ -258,28 +332,29 @@ def _guide_level(base: wp.uint64, geom: wp.vec4i, elements: int):
 
 @wp.func
 def _down_cells(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), plane: int, k: int, t: int,
-                threads: int, inv_two_sigma2: float, coarse: wp.array3d(dtype=Any),
+                threads: int, inv_two_sigma2: float, direct: int, coarse: wp.array3d(dtype=Any),
                 coarse_guide: wp.array3d(dtype=wp.vec3)):
     """Thread t of ``threads``' share of a level's downsampling for element k (cells t, t + threads, ...)."""
     w = coarse.shape[2]
     for c in range(t, coarse.shape[1] * w, threads):
-        _down_cell(fine, guide, plane, k, 1, c / w, c % w, inv_two_sigma2, coarse, coarse_guide, k)
+        _down_cell(fine, guide, plane, k, 1, c / w, c % w, inv_two_sigma2, direct, coarse, coarse_guide, k)
 
 
 @wp.func
 def _up_cells(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3), coarse: wp.array3d(dtype=Any),
               coarse_guide: wp.array3d(dtype=wp.vec3), k: int, t: int, threads: int, inv_two_sigma_i2: float,
-              inv_two_sigma_s2: float, out: wp.array3d(dtype=Any)):
+              inv_two_sigma_s2: float, direct: int, out: wp.array3d(dtype=Any)):
     """Thread t of ``threads``' share of a level's upsampling and mix for element k."""
     w = fine.shape[2]
     for c in range(t, fine.shape[1] * w, threads):
         _up_cell(fine, fine_guide, coarse, coarse_guide, k, k, 1, c / w, c % w, inv_two_sigma_i2, inv_two_sigma_s2,
-                 out)
+                 direct, out)
 
 
 @wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None, module="unique")
 def small_levels(top: wp.array3d(dtype=Any), top_guide: wp.array3d(dtype=wp.vec3), inv_two_sigma_i2: float,
-                 inv_two_sigma_s2: float, geom: wp.array(dtype=wp.vec4i), threads: int, first: wp.array3d(dtype=Any),
+                 inv_two_sigma_s2: float, geom: wp.array(dtype=wp.vec4i), threads: int, direct: int,
+                 first: wp.array3d(dtype=Any),
                  costs: wp.uint64, guides: wp.uint64, mixed: wp.uint64):
     """The small levels of the pyramid in one launch: eq. 19 from ``top`` (the level above them, (R * E, h,
     w) volumes and (R, h, w) guides) down through every small level, then the guided upsampling and mix back
@@ -291,25 +366,25 @@ def small_levels(top: wp.array3d(dtype=Any), top_guide: wp.array3d(dtype=wp.vec3
     volumes, mixed volumes and guides lie in three buffers at the byte offsets of ``geom`` (h, w, volume
     offset, guide offset), the mixed volumes laid out as the volumes, in the storage of ``first`` (the first
     small level's volume: the coarse levels' storage, which ``top``'s may differ from); the same per-cell
-    arithmetic as ``downsample_cost`` and ``upsample_mix``."""
+    arithmetic as ``downsample_cost`` and ``upsample_mix`` (direct: DIRECT_LOADS)."""
     i = wp.tid()
     k = i / threads
     t = i - k * threads
     n = top.shape[0]
     r = k / (n / top_guide.shape[0])
     levels = geom.shape[0]
-    _down_cells(top, top_guide, r, k, t, threads, inv_two_sigma_i2, _level(costs, geom[0], n, first),
+    _down_cells(top, top_guide, r, k, t, threads, inv_two_sigma_i2, direct, _level(costs, geom[0], n, first),
                 _guide_level(guides, geom[0], n))
     for j in range(1, levels):
         _block_barrier()
         _down_cells(_level(costs, geom[j - 1], n, first), _guide_level(guides, geom[j - 1], n), k, k, t, threads,
-                    inv_two_sigma_i2, _level(costs, geom[j], n, first), _guide_level(guides, geom[j], n))
+                    inv_two_sigma_i2, direct, _level(costs, geom[j], n, first), _guide_level(guides, geom[j], n))
     for j in range(levels - 2, -1, -1):
         _block_barrier()
         coarse = wp.where(j == levels - 2, costs, mixed)  # the last level's volume, else the mix above
         _up_cells(_level(costs, geom[j], n, first), _guide_level(guides, geom[j], n),
                   _level(coarse, geom[j + 1], n, first), _guide_level(guides, geom[j + 1], n), k, t, threads,
-                  inv_two_sigma_i2, inv_two_sigma_s2, _level(mixed, geom[j], n, first))
+                  inv_two_sigma_i2, inv_two_sigma_s2, direct, _level(mixed, geom[j], n, first))
 
 
 class Pyramid:
@@ -332,12 +407,15 @@ class Pyramid:
     of a reference's on the CPU; the largest divisor of a reference's elements up to it, 0 all). The levels
     run by slice are all one launch of ``small_levels`` with blocks of ``small_threads`` threads per element
     (default: SMALL_LEVEL_THREADS on CUDA; on the CPU 0, a launch per level, or 1); ``first_small`` is the
-    first of them (``levels`` where none). The volumes are the same whichever way.
+    first of them (``levels`` where none). ``direct_loads`` (default DIRECT_LOADS) has the cost kernels
+    address a cell's neighbourhood by offsets (the caller's volume only where it is contiguous). The
+    volumes are the same whichever way.
     """
 
     def __init__(self, n: int, height: int, width: int, device, sigma_i: float = SIGMA_I, sigma_s: float = SIGMA_S,
                  min_size: int = 4, dtype=wp.float32, row_bands: int = 1, slice_cells: int | None = None,
-                 references: int = 1, element_group: int | None = None, small_threads: int | None = None):
+                 references: int = 1, element_group: int | None = None, small_threads: int | None = None,
+                 direct_loads: int | None = None):
         if references < 1:
             raise ValueError(f"a pyramid aggregates at least one reference, got {references}")
         self.device = device
@@ -367,6 +445,7 @@ class Pyramid:
         if small_threads is None:
             small_threads = SMALL_LEVEL_THREADS if cuda else 0
         self.small_threads = int(small_threads) if self.first_small < len(self.shapes) else 0
+        self.direct = int(bool(DIRECT_LOADS if direct_loads is None else direct_loads))
         if not cuda and self.small_threads > 1:
             raise ValueError(f"on the CPU the small levels' kernel runs one thread per element (its threads do not "
                              f"wait for each other): small_threads must be 0 or 1, got {small_threads}")
@@ -443,8 +522,8 @@ class Pyramid:
             inputs = [self.costs[l - 1], self.guides[l - 1], self.inv_i]
             outputs = [self.costs[l], self.guides[l]]
             group = self._group(l)
-            launch_rows(downsample_cost, self._grouped(l, group), inputs + [group], outputs, self.device,
-                        self.row_bands, row_axis=1)
+            launch_rows(downsample_cost, self._grouped(l, group), inputs + [self.direct_for(l - 1), group], outputs,
+                        self.device, self.row_bands, row_axis=1)
         upper = self.costs[-1]
         top = last - 1
         if fused:
@@ -454,17 +533,22 @@ class Pyramid:
             block = {"block_dim": self.small_threads} if wp.get_device(self.device).is_cuda else {}
             wp.launch(small_levels, dim=elements * self.small_threads, device=self.device, **block,
                       inputs=[self.costs[f - 1], self.guides[f - 1], self.inv_i, self.inv_s, self.small_geometry,
-                              self.small_threads, self.costs[f], wp.uint64(self._small_costs.ptr),
+                              self.small_threads, self.direct_for(f - 1), self.costs[f], wp.uint64(self._small_costs.ptr),
                               wp.uint64(self._small_guides.ptr), wp.uint64(self._small_mixed.ptr)])
             if f < last:
                 upper = self.mixed[f]
         for l in range(top, 0, -1):
             inputs = [self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s]
             group = self._group(l)
-            launch_rows(upsample_mix, self._grouped(l, group), inputs + [group], [self.mixed[l]], self.device,
-                        self.row_bands, row_axis=1)
+            launch_rows(upsample_mix, self._grouped(l, group), inputs + [self.direct, group], [self.mixed[l]],
+                        self.device, self.row_bands, row_axis=1)
             upper = self.mixed[l]
         return upper
+
+    def direct_for(self, level: int) -> int:
+        """``direct`` for the kernels that read level ``level``'s volume: the pyramid's own levels are
+        contiguous; level 0 is the caller's, addressed by offsets only where it is contiguous."""
+        return self.direct if level > 0 or self.costs[0].is_contiguous else 0
 
     def _group(self, level: int) -> int:
         """The elements a thread of the level's kernels takes: one at the levels run by slice, else
@@ -487,6 +571,7 @@ class Pyramid:
         if self.mixed[0] is None:
             self.mixed[0] = wp.empty(cost.shape, dtype=self.dtype, device=self.device)  # as many elements
         launch_rows(upsample_mix, self._grouped(0, self.group),
-                    [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s, self.group], [self.mixed[0]],
+                    [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s, self.direct_for(0), self.group],
+                    [self.mixed[0]],
                     self.device, self.row_bands, row_axis=1)
         return self.mixed[0]

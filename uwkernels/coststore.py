@@ -174,6 +174,60 @@ def store_element(a: wp.array3d(dtype=wp.uint64), k: int, y: int, x: int, v: wp.
     a[k, y, x] = word
 
 
+@wp.func
+def element_bytes(a: wp.array3d(dtype=wp.float32)):
+    """The bytes of one element of a's storage (a compile-time constant of each overload)."""
+    return 4
+
+
+@wp.func
+def element_bytes(a: wp.array3d(dtype=wp.float16)):
+    return 2
+
+
+@wp.func
+def element_bytes(a: wp.array3d(dtype=wp.uint16)):
+    return 2
+
+
+@wp.func
+def element_bytes(a: wp.array3d(dtype=wp.uint8)):
+    return 1
+
+
+@wp.func
+def element_bytes(a: wp.array3d(dtype=wp.uint64)):
+    return 8
+
+
+@wp.func
+def element_address(a: wp.array3d(dtype=Any), k: int, y: int, x: int):
+    """The byte address of element k of cell (y, x) of a contiguous volume (every volume ``empty`` allocates
+    and its ``candidate_view``s): with ``load_element_at``, a kernel that reads many elements around one
+    cell computes their addresses by adding offsets (a row, a plane, an element) in place of the index
+    arithmetic of each ``a[k, y, x]``."""
+    cell = (wp.uint64(k) * wp.uint64(a.shape[1]) + wp.uint64(y)) * wp.uint64(a.shape[2]) + wp.uint64(x)
+    return a.ptr + cell * wp.uint64(element_bytes(a))
+
+
+@wp.func
+def offset_address(address: wp.uint64, offset: wp.int64):
+    """address + offset (bytes, either sign)."""
+    return wp.uint64(wp.int64(address) + offset)
+
+
+@wp.func
+def load_element_at(a: wp.array3d(dtype=Any), address: wp.uint64):
+    """``load_element`` of the element at byte ``address`` of a's storage (``element_address``)."""
+    return load_element(wp.array(ptr=address, shape=(1, 1, 1), dtype=a.dtype), 0, 0, 0)
+
+
+@wp.func
+def store_element_at(a: wp.array3d(dtype=Any), address: wp.uint64, v: wp.vec4):
+    """``store_element`` of v at byte ``address`` of a's storage."""
+    store_element(wp.array(ptr=address, shape=(1, 1, 1), dtype=a.dtype), 0, 0, 0, v)
+
+
 def element_slices_of(dtype) -> int:
     """The candidates an element of a ``dtype`` volume holds (host twin of ``element_slices``)."""
     return PACK if dtype == wp.uint64 else 1

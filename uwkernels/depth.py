@@ -14,9 +14,9 @@ from typing import Any
 
 import warp as wp
 
-from .aggregate import Pyramid, mix_with_coarse, upsample_stencil
+from .aggregate import Pyramid, mix_with_coarse, mix_with_coarse_at, plane_bytes, stencil_offsets, upsample_stencil
 from .bands import as_planes, launch_rows
-from .coststore import PACK, element_slices, load_cost, load_element
+from .coststore import PACK, element_address, element_slices, load_cost, load_element, load_element_at
 from .sweep import INVALID_COST
 
 
@@ -100,13 +100,13 @@ def winner_takes_all(cost: wp.array3d(dtype=Any), raw: wp.array3d(dtype=Any), se
 def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
                               coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
                               inv_two_sigma_i2: float, inv_two_sigma_s2: float, selected: wp.array3d(dtype=wp.int32),
-                              valid: wp.array3d(dtype=wp.uint8), inv_near: float, inv_far: float, row0: int,
-                              distance: wp.array3d(dtype=wp.float32)):
+                              valid: wp.array3d(dtype=wp.uint8), inv_near: float, inv_far: float, direct: int,
+                              row0: int, distance: wp.array3d(dtype=wp.float32)):
     """The last guided upsampling (``aggregate.upsample_mix``) and the winner-takes-all in one pass: each
     candidate's aggregated cost is formed in registers and only the winner and its two neighbours are
     kept, with the same result as the two kernels in sequence (``fine`` is the raw cost, which tells whether a
-    camera saw the cell). R references at once, stacked as for ``winner_takes_all``. row0: the first row of
-    the launch (rows on axis 1)."""
+    camera saw the cell). R references at once, stacked as for ``winner_takes_all``. direct:
+    ``aggregate.DIRECT_LOADS`` (contiguous volumes only). row0: the first row of the launch (rows on axis 1)."""
     r, y, x = wp.tid()
     y = y + row0
     e = fine.shape[0] / fine_guide.shape[0]
@@ -123,11 +123,21 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array3
     prev = float(0.0)
     want_plus = bool(False)
     seen = bool(False)
+    src = element_address(fine, r * e, y, x)
+    first = element_address(coarse, r * e, cells[0], cells[1])
+    dx, dy = stencil_offsets(coarse, cells)
     for k in range(e):
         # An element's costs (one candidate, or a packed word's four) are read once: the mix and whether a
         # camera saw the candidate; then its candidates in turn.
-        f = load_element(fine, r * e + k, y, x)
-        values = mix_with_coarse(f, coarse, r * e + k, cells, w, lam, use_up)
+        f = wp.vec4(0.0)
+        values = wp.vec4(0.0)
+        if direct != 0:
+            f = load_element_at(fine, src + wp.uint64(k) * plane_bytes(fine))
+            values = mix_with_coarse_at(f, coarse, first + wp.uint64(k) * plane_bytes(coarse), dx, dy, w, lam,
+                                        use_up)
+        else:
+            f = load_element(fine, r * e + k, y, x)
+            values = mix_with_coarse(f, coarse, r * e + k, cells, w, lam, use_up)
         for j in range(PACK):
             if j < per:
                 if seen_cost(f[j]):
@@ -165,4 +175,4 @@ def aggregate_and_select(pyramid: Pyramid, cost: wp.array, guide: wp.array, sele
     upper = pyramid.run_to_level1(cost, guide)
     launch_rows(upsample_winner_takes_all, planes,
                 [cost, pyramid.guides[0], upper, pyramid.guides[1], pyramid.inv_i, pyramid.inv_s, selected, valid,
-                 inv_near, inv_far], [distance], dev, row_bands, row_axis=1)
+                 inv_near, inv_far, pyramid.direct_for(0)], [distance], dev, row_bands, row_axis=1)

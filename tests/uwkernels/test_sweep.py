@@ -1,5 +1,6 @@
 """Stitching kernels against small float64 NumPy references: cost, pyramid, winner-takes-all, blending."""
 
+import itertools
 from typing import Any
 
 import numpy as np
@@ -352,6 +353,17 @@ def _level(precision):
     return name, coststore.dtype_of(name)
 
 
+def _assert_same_volume(a, b, device):
+    """The same stored volume (or guides): to the bit on the CPU; on CUDA, where the compiler may contract
+    the two paths' sums differently, within a code of 16-bit storage."""
+    if device == "cpu":
+        np.testing.assert_array_equal(a, b)
+    elif a.dtype in (np.float32, np.float16) and a.ndim == b.ndim:
+        np.testing.assert_allclose(a.astype(np.float64), b.astype(np.float64), rtol=1e-5, atol=1e-3)
+    else:
+        np.testing.assert_allclose(coststore.decode(a), coststore.decode(b), rtol=1e-5, atol=1.5 / 256)
+
+
 @pytest.mark.parametrize("precision", _STORAGES)
 def test_pyramid_downsample_matches_reference(device, rng, precision):
     """Two references stacked ((R * N, h, w) costs, (R, h, w) guides), each against the reference alone;
@@ -366,11 +378,14 @@ def test_pyramid_downsample_matches_reference(device, rng, precision):
     inputs = [wp.array(stored, dtype=dtype, device=device),
               wp.array(guides.astype(np.float32), dtype=wp.vec3, device=device), inv]
     hc, wc = (h + 1) // 2, (w + 1) // 2
-    for group in (n, 1):  # a thread per cell and all its elements, or one element
+    results = {}
+    # A thread per cell and all its elements, or one element; the elements indexed or addressed by offsets.
+    for group, direct in itertools.product((n, 1), (0, 1)):
         out = wp.zeros((R * n, hc, wc), dtype=level_dtype, device=device)
         g = wp.zeros((R, hc, wc), dtype=wp.vec3, device=device)
-        bands.launch_rows(aggregate.downsample_cost, (R * n // group, hc, wc), inputs + [group], [out, g], device,
-                          2, row_axis=1)
+        bands.launch_rows(aggregate.downsample_cost, (R * n // group, hc, wc), inputs + [direct, group], [out, g],
+                          device, 2, row_axis=1)
+        results[group, direct] = out.numpy(), g.numpy()
         for r in range(R):
             part = slice(r * n, (r + 1) * n)
             np.testing.assert_allclose(coststore.decode(out.numpy()[part]),
@@ -378,6 +393,9 @@ def test_pyramid_downsample_matches_reference(device, rng, precision):
             # The next level's guide, written by the same launch with the same weights.
             ref = np.moveaxis(stitch_ref.downsample(np.moveaxis(guides[r], -1, 0), guides[r], 10.0), 0, -1)
             np.testing.assert_allclose(g.numpy()[r], ref, rtol=1e-4, atol=1e-3)
+    for group in (n, 1):  # the offsets address the same elements: the same volume
+        _assert_same_volume(*(results[group, d][0] for d in (0, 1)), device)
+        _assert_same_volume(*(results[group, d][1] for d in (0, 1)), device)
 
 
 def test_pyramid_preserves_a_step_edge_and_smooths_flat_regions(device, rng):
@@ -490,15 +508,19 @@ def test_pyramid_upsample_matches_reference(device, rng, precision):
               wp.array(fine_guide.astype(np.float32), dtype=wp.vec3, device=device),
               wp.array(coarse_s, dtype=level_dtype, device=device),
               wp.array(coarse_guide.astype(np.float32), dtype=wp.vec3, device=device), 1 / (2 * si**2), 1 / (2 * ss**2)]
-    for group in (n, 1):  # as in test_pyramid_downsample_matches_reference
+    results = {}
+    for group, direct in itertools.product((n, 1), (0, 1)):  # as in test_pyramid_downsample_matches_reference
         out = wp.zeros((R * n, h, w), dtype=level_dtype, device=device)
-        bands.launch_rows(aggregate.upsample_mix, (R * n // group, h, w), inputs + [group], [out], device, 2,
+        bands.launch_rows(aggregate.upsample_mix, (R * n // group, h, w), inputs + [direct, group], [out], device, 2,
                           row_axis=1)
+        results[group, direct] = out.numpy()
         for r in range(R):
             part = slice(r * n, (r + 1) * n)
             ref = stitch_ref.upsample_mix(coststore.decode(fine_s[part]).astype(np.float64), fine_guide[r],
                                           coststore.decode(coarse_s[part]).astype(np.float64), coarse_guide[r], si, ss)
             np.testing.assert_allclose(coststore.decode(out.numpy()[part]), ref, **_STORE_TOL[level])
+    for group in (n, 1):
+        _assert_same_volume(results[group, 0], results[group, 1], device)
 
 
 @pytest.mark.parametrize("precision", _STORAGES)
@@ -529,6 +551,14 @@ def test_fused_upsample_and_winner_takes_all_equal_the_two_passes(device, rng, p
     pyr = aggregate.Pyramid(n, m, m, device, dtype=level_dtype)
     fused = wp.zeros((m, m), dtype=wp.float32, device=device)
     depth.aggregate_and_select(pyr, c, g, sel, val, inv_near, inv_far, fused)
+    # the costs addressed by offsets from each cell (DIRECT_LOADS) in every kernel: the same distances
+    direct = wp.zeros((m, m), dtype=wp.float32, device=device)
+    direct_pyr = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, direct_loads=1 - pyr.direct)
+    depth.aggregate_and_select(direct_pyr, c, g, sel, val, inv_near, inv_far, direct)
+    if device == "cpu":
+        np.testing.assert_array_equal(direct.numpy(), fused.numpy())
+    else:
+        np.testing.assert_allclose(direct.numpy(), fused.numpy(), rtol=1e-4)
     banded = wp.zeros((m, m), dtype=wp.float32, device=device)
     # every cost kernel in three row bands (threads on the CPU): the same distances
     banded_pyr = aggregate.Pyramid(n, m, m, device, dtype=level_dtype, row_bands=3)
@@ -578,8 +608,11 @@ def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, p
     assert mixed.first_small == 3 and per_slice.first_small == 1 and per_cell.first_small == per_cell.levels
     fused = [aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=cells, small_threads=threads)
              for cells in (100, m * m) for threads in ((32, 1024, 0) if cuda else (1,))]
+    # the costs addressed by offsets from each cell (DIRECT_LOADS), a level at a time and in one launch
+    direct = [aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=100, small_threads=threads,
+                                direct_loads=1 - per_cell.direct) for threads in ((0, 1024) if cuda else (0, 1))]
     ref = per_cell.run(cost, guide).numpy()
-    for pyr in (per_slice, mixed, grouped, *fused):
+    for pyr in (per_slice, mixed, grouped, *fused, *direct):
         out = pyr.run(cost, guide).numpy()
         if device == "cpu":
             np.testing.assert_array_equal(out, ref)
@@ -704,27 +737,31 @@ def test_packed_storage_equals_fixed16(device, rng):
     planes_val = wp.array((rng.uniform(size=(R, h, w)) > 0.05).astype(np.uint8), device=device)
     for slice_cells in (0, 40, 1 << 30):
         out = {}
-        for name in ("fixed16", "fixed16x4"):
+        # the packed words indexed, and addressed by offsets from each cell (DIRECT_LOADS)
+        for name, direct in (("fixed16", 0), ("fixed16x4", 0), ("fixed16x4", 1)):
             dt = coststore.dtype_of(name)
             c = wp.array(coststore.encode(cost, name), dtype=dt, device=device)
-            pyr = aggregate.Pyramid(n, h, w, device, dtype=dt, slice_cells=slice_cells, references=R, row_bands=2)
+            pyr = aggregate.Pyramid(n, h, w, device, dtype=dt, slice_cells=slice_cells, references=R, row_bands=2,
+                                    direct_loads=direct)
             d = wp.zeros((R, h, w), dtype=wp.float32, device=device)
             depth.aggregate_and_select(pyr, c, guides, planes_sel, planes_val, inv_near, inv_far, d, row_bands=2)
             volume = pyr.run(c, guides)
             one = wp.zeros((R, h, w), dtype=wp.float32, device=device)  # winner-takes-all of the volume
             wp.launch(depth.winner_takes_all, dim=(R, h, w), device=device,
                       inputs=[volume, c, planes_sel, planes_val, inv_near, inv_far], outputs=[one])
-            out[name] = ([coststore.decode(l.numpy()) for l in pyr.costs[1:]], coststore.decode(volume.numpy()),
-                         d.numpy(), one.numpy())
-        a, b = out["fixed16"], out["fixed16x4"]
-        for l, (x, y) in enumerate(zip(a[0], b[0])):
-            same(y, x, f"level {l + 1}, slice_cells {slice_cells}")
-        same(b[1], a[1], f"aggregated volume, slice_cells {slice_cells}")
-        for x, y, what in ((a[2], b[2], "fused selection"), (a[3], b[3], "winner-takes-all")):
-            if exact:
-                np.testing.assert_array_equal(y, x, err_msg=what)
-            else:
-                assert np.mean(np.abs(y - x) <= 1e-4 * x + 1e-6) > 0.99, what
+            out[name, direct] = ([coststore.decode(l.numpy()) for l in pyr.costs[1:]],
+                                 coststore.decode(volume.numpy()), d.numpy(), one.numpy())
+        a = out["fixed16", 0]
+        for direct in (0, 1):
+            b = out["fixed16x4", direct]
+            for l, (x, y) in enumerate(zip(a[0], b[0])):
+                same(y, x, f"level {l + 1}, slice_cells {slice_cells}, direct {direct}")
+            same(b[1], a[1], f"aggregated volume, slice_cells {slice_cells}, direct {direct}")
+            for x, y, what in ((a[2], b[2], "fused selection"), (a[3], b[3], "winner-takes-all")):
+                if exact:
+                    np.testing.assert_array_equal(y, x, err_msg=f"{what}, direct {direct}")
+                else:
+                    assert np.mean(np.abs(y - x) <= 1e-4 * x + 1e-6) > 0.99, f"{what}, direct {direct}"
         assert (a[2][1, :4, :4] == 0).all() and (a[2] > 0).mean() > 0.5
     with pytest.raises(ValueError, match="multiple of 4"):
         aggregate.Pyramid(6, h, w, device, dtype=wp.uint64)

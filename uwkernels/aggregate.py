@@ -29,8 +29,8 @@ import warp as wp
 
 from .bands import as_planes, launch_rows
 from . import coststore
-from .coststore import (element_address, element_bytes, load_element, load_element_at, offset_address, store_element,
-                        store_element_at)
+from .coststore import (element_address, element_bytes, load_element, load_element_at, offset_address, plane_bytes,
+                        store_element, store_element_at)
 
 SIGMA_I = 10.0  # edge preservation, 0-255 colours (REFERENCE.md section 4)
 SIGMA_S = 25.0  # scale weight, 0-255 colours (REFERENCE.md section 4)
@@ -56,14 +56,6 @@ PYRAMID_REGISTERS = 64
 # CPU (one thread per element) and it compiles for CUDA, but its barriers have not run on a device
 # (gpu_suite.sh PART=quick times 256, 512 and 1024).
 SMALL_LEVEL_THREADS = 0
-# 1: the per-cell kernels address the costs of a cell's neighbourhood by offsets from one address (a row,
-# a plane, an element: ``coststore.element_address``) where the neighbourhood lies inside the grid, in
-# place of the index arithmetic of each load (Warp's array indexing: a negative-index wrap and a 64-bit
-# multiply per axis); and the downsampling adds the nine neighbours without testing their weights (a
-# weight is zero only outside the grid or where exp underflows, and 0 * c adds nothing to the sum of
-# finite costs). The same volumes to the bit (test_sweep). 0: every load indexed. The default of
-# ``Pyramid(direct_loads=...)`` on every device; not yet timed on a GPU.
-DIRECT_LOADS = 0
 
 
 @wp.func
@@ -142,7 +134,9 @@ def _down_cell(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), pl
                coarse_guide: wp.array3d(dtype=wp.vec3), guide_plane: int):
     """eq. 19 at coarse cell (y, x) on elements k0 .. k0 + group - 1, with the weights of guide plane
     ``plane``; the downsampled guide into plane ``guide_plane`` of ``coarse_guide`` (none where negative).
-    direct: address the elements by offsets (DIRECT_LOADS) where the neighbourhood is inside the grid."""
+    direct: address the elements by offsets (``coststore.DIRECT_LOADS``) where the neighbourhood is inside
+    the grid, the nine neighbours added without testing their weights (a weight is zero only outside the
+    grid or where exp underflows, and 0 * c adds nothing to a sum of finite costs)."""
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
     wgt, inv_tau = _down_weights(guide, plane, cy, cx, inv_two_sigma2)
@@ -172,7 +166,7 @@ def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3
     ceil(h/2), ceil(w/2)), computes the nine weights once and applies them to its elements in turn; the
     thread of a reference's first group also to the guide. group = E: one thread per reference and cell.
     Cost arrays in any ``coststore`` storage, the same number of candidates an element (accumulation in
-    float32 either way). direct: DIRECT_LOADS (contiguous volumes only). row0: the first row of the launch
+    float32 either way). direct: ``coststore.DIRECT_LOADS`` (contiguous volumes only). row0: the first row of the launch
     (``bands.launch_rows``, rows on axis 1)."""
     g, y, x = wp.tid()
     y = y + row0
@@ -264,17 +258,11 @@ def mix_with_coarse_at(f: wp.vec4, coarse: wp.array3d(dtype=Any), first: wp.uint
 
 
 @wp.func
-def plane_bytes(a: wp.array3d(dtype=Any)):
-    """The bytes of one element plane (h x w elements) of a contiguous volume."""
-    return wp.uint64(a.shape[1] * a.shape[2] * element_bytes(a))
-
-
-@wp.func
 def _up_cell(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3), coarse: wp.array3d(dtype=Any),
              coarse_guide: wp.array3d(dtype=wp.vec3), plane: int, k0: int, group: int, y: int, x: int,
              inv_two_sigma_i2: float, inv_two_sigma_s2: float, direct: int, out: wp.array3d(dtype=Any)):
     """The guided upsampling and mix at fine cell (y, x) on elements k0 .. k0 + group - 1, with the weights
-    of guide plane ``plane``. direct: address the elements by offsets (DIRECT_LOADS)."""
+    of guide plane ``plane``. direct: address the elements by offsets (``coststore.DIRECT_LOADS``)."""
     cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, plane, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
     if direct != 0:
         src = element_address(fine, k0, y, x)
@@ -299,7 +287,7 @@ def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.ve
     """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
     One thread per fine cell and ``group`` consecutive elements of a reference (launched
     (R * E / group, h, w), as ``downsample_cost``): the four guidance weights and the scale weight once,
-    then its elements in turn. direct: DIRECT_LOADS (contiguous volumes only). row0: the first row of the
+    then its elements in turn. direct: ``coststore.DIRECT_LOADS`` (contiguous volumes only). row0: the first row of the
     launch (rows on axis 1)."""
     g, y, x = wp.tid()
     y = y + row0
@@ -366,7 +354,7 @@ def small_levels(top: wp.array3d(dtype=Any), top_guide: wp.array3d(dtype=wp.vec3
     volumes, mixed volumes and guides lie in three buffers at the byte offsets of ``geom`` (h, w, volume
     offset, guide offset), the mixed volumes laid out as the volumes, in the storage of ``first`` (the first
     small level's volume: the coarse levels' storage, which ``top``'s may differ from); the same per-cell
-    arithmetic as ``downsample_cost`` and ``upsample_mix`` (direct: DIRECT_LOADS)."""
+    arithmetic as ``downsample_cost`` and ``upsample_mix`` (direct: ``coststore.DIRECT_LOADS``)."""
     i = wp.tid()
     k = i / threads
     t = i - k * threads
@@ -407,7 +395,7 @@ class Pyramid:
     of a reference's on the CPU; the largest divisor of a reference's elements up to it, 0 all). The levels
     run by slice are all one launch of ``small_levels`` with blocks of ``small_threads`` threads per element
     (default: SMALL_LEVEL_THREADS on CUDA; on the CPU 0, a launch per level, or 1); ``first_small`` is the
-    first of them (``levels`` where none). ``direct_loads`` (default DIRECT_LOADS) has the cost kernels
+    first of them (``levels`` where none). ``direct_loads`` (default ``coststore.DIRECT_LOADS``) has the cost kernels
     address a cell's neighbourhood by offsets (the caller's volume only where it is contiguous). The
     volumes are the same whichever way.
     """
@@ -445,7 +433,7 @@ class Pyramid:
         if small_threads is None:
             small_threads = SMALL_LEVEL_THREADS if cuda else 0
         self.small_threads = int(small_threads) if self.first_small < len(self.shapes) else 0
-        self.direct = int(bool(DIRECT_LOADS if direct_loads is None else direct_loads))
+        self.direct = int(bool(coststore.DIRECT_LOADS if direct_loads is None else direct_loads))
         if not cuda and self.small_threads > 1:
             raise ValueError(f"on the CPU the small levels' kernel runs one thread per element (its threads do not "
                              f"wait for each other): small_threads must be 0 or 1, got {small_threads}")
@@ -533,8 +521,9 @@ class Pyramid:
             block = {"block_dim": self.small_threads} if wp.get_device(self.device).is_cuda else {}
             wp.launch(small_levels, dim=elements * self.small_threads, device=self.device, **block,
                       inputs=[self.costs[f - 1], self.guides[f - 1], self.inv_i, self.inv_s, self.small_geometry,
-                              self.small_threads, self.direct_for(f - 1), self.costs[f], wp.uint64(self._small_costs.ptr),
-                              wp.uint64(self._small_guides.ptr), wp.uint64(self._small_mixed.ptr)])
+                              self.small_threads, self.direct_for(f - 1), self.costs[f],
+                              wp.uint64(self._small_costs.ptr), wp.uint64(self._small_guides.ptr),
+                              wp.uint64(self._small_mixed.ptr)])
             if f < last:
                 upper = self.mixed[f]
         for l in range(top, 0, -1):
@@ -571,7 +560,6 @@ class Pyramid:
         if self.mixed[0] is None:
             self.mixed[0] = wp.empty(cost.shape, dtype=self.dtype, device=self.device)  # as many elements
         launch_rows(upsample_mix, self._grouped(0, self.group),
-                    [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s, self.direct_for(0), self.group],
-                    [self.mixed[0]],
-                    self.device, self.row_bands, row_axis=1)
+                    [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s, self.direct_for(0),
+                     self.group], [self.mixed[0]], self.device, self.row_bands, row_axis=1)
         return self.mixed[0]

@@ -39,6 +39,13 @@ _FIXED_MAX = wp.constant(65535.0)
 SQRT_STEPS = wp.constant(16.0)  # sqrt8 steps per unit of sqrt(cost): a power of two, so decoding is exact
 _SQRT_MAX = wp.constant(255.0)
 
+# 1: the kernels that read or write many elements around one cell (the matching, the pyramid, the fused
+# selection) address them by offsets from one address (a row, a plane, an element: ``element_address``),
+# in place of the index arithmetic of each ``a[k, y, x]`` (Warp's indexing wraps negative indices and
+# multiplies in 64 bits per axis: about eight integer instructions a load); contiguous arrays only. The
+# same values to the bit (test_sweep). 0: every access indexed. The default of ``Pyramid(direct_loads=...)``
+# and ``sweep.launch_matching(direct=...)`` on every device; off until it is timed on a GPU.
+DIRECT_LOADS = 0
 PRECISIONS = {"single": wp.float32, "half": wp.float16, "fixed16": wp.uint16, "sqrt8": wp.uint8,
               "fixed16x4": wp.uint64}
 PACK = 4  # fixed16x4 candidates per uint64 word; every element's costs fit a wp.vec4
@@ -198,6 +205,17 @@ def element_bytes(a: wp.array3d(dtype=wp.uint8)):
 @wp.func
 def element_bytes(a: wp.array3d(dtype=wp.uint64)):
     return 8
+
+
+@wp.func
+def element_bytes(a: wp.array3d(dtype=wp.uint32)):
+    return 4  # the sweep grid's packed pixels (``sweep.pack_pixel``), addressed as the volumes are
+
+
+@wp.func
+def plane_bytes(a: wp.array3d(dtype=Any)):
+    """The bytes of one element plane (h x w elements) of a contiguous volume."""
+    return wp.uint64(a.shape[1] * a.shape[2] * element_bytes(a))
 
 
 @wp.func

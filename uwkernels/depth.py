@@ -14,9 +14,9 @@ from typing import Any
 
 import warp as wp
 
-from .aggregate import Pyramid, mix_with_coarse, mix_with_coarse_at, plane_bytes, stencil_offsets, upsample_stencil
+from .aggregate import Pyramid, mix_with_coarse, mix_with_coarse_at, stencil_offsets, upsample_stencil
 from .bands import as_planes, launch_rows
-from .coststore import PACK, element_address, element_slices, load_cost, load_element, load_element_at
+from .coststore import PACK, element_address, element_slices, load_cost, load_element, load_element_at, plane_bytes
 from .sweep import INVALID_COST
 
 
@@ -106,7 +106,7 @@ def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array3
     candidate's aggregated cost is formed in registers and only the winner and its two neighbours are
     kept, with the same result as the two kernels in sequence (``fine`` is the raw cost, which tells whether a
     camera saw the cell). R references at once, stacked as for ``winner_takes_all``. direct:
-    ``aggregate.DIRECT_LOADS`` (contiguous volumes only). row0: the first row of the launch (rows on axis 1)."""
+    ``coststore.DIRECT_LOADS`` (contiguous volumes only). row0: the first row of the launch (rows on axis 1)."""
     r, y, x = wp.tid()
     y = y + row0
     e = fine.shape[0] / fine_guide.shape[0]

@@ -29,7 +29,7 @@ import warp as wp
 from . import camera as camera_mod
 from .bands import as_planes, launch_rows
 from . import coststore
-from .coststore import PACK, element_slices, store_element
+from .coststore import PACK, element_address, element_slices, plane_bytes, store_element, store_element_at
 from .sample import bilinear
 
 # Cost of a candidate the selected camera cannot see: a poor but bounded match on the 0-255 scale, so that
@@ -238,16 +238,36 @@ def element_costs(images: Any, cam: int, sweep_uv: wp.array3d(dtype=wp.uint32), 
     return values
 
 
+@wp.func
+def _packed_at(address: wp.uint64):
+    """The packed sweep-grid entry (uint32) at byte ``address``."""
+    return wp.array(ptr=address, shape=(1,), dtype=wp.uint32)[0]
+
+
+@wp.func
+def element_costs_at(images: Any, cam: int, uv_address: wp.uint64, uv_plane: wp.uint64, inv_scale: float,
+                     g: wp.vec3, count: int):
+    """``element_costs`` with the element's first packed entry at byte ``uv_address`` of a contiguous sweep
+    grid, its next ones a plane (``uv_plane`` bytes) apart: the same values."""
+    values = wp.vec4(0.0)
+    for j in range(PACK):
+        if j < count:
+            values[j] = colour_cost(images, cam, _packed_at(uv_address + wp.uint64(j) * uv_plane), inv_scale, g)
+    return values
+
+
 @wp.kernel(enable_backward=False)
 def matching_cost(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
-                  sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int, cost: wp.array3d(dtype=Any)):
+                  sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, direct: int, row0: int,
+                  cost: wp.array3d(dtype=Any)):
     """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale), one
     thread per element of the volume and cell (launched like the volume: a candidate, or four of a packed
     word). R references at once: reference r's candidates are [r * N, (r + 1) * N) of the stacked sweep
     grid (R * N, M, M) and volume (``coststore``), its cells plane r of ``guide`` and ``selected`` (R, M, M).
     images: the prepared images (``sample.IMAGE_PRECISIONS``) or ``sample.CameraTextures``; sweep_uv: the
-    packed sweep grids (pack_pixel with 1 / inv_scale); cost in any ``coststore`` storage; row0: the first row
-    of the launch (``bands.launch_rows``, rows on axis 1)."""
+    packed sweep grids (pack_pixel with 1 / inv_scale); cost in any ``coststore`` storage; direct:
+    ``coststore.DIRECT_LOADS`` (contiguous grid and volume only); row0: the first row of the launch
+    (``bands.launch_rows``, rows on axis 1)."""
     k, y, x = wp.tid()
     y = y + row0
     r = k / (cost.shape[0] / selected.shape[0])
@@ -256,12 +276,18 @@ def matching_cost(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.ar
         store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
         return
     per = element_slices(cost)
-    store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, guide[r, y, x], k * per, per, y, x))
+    if direct != 0:
+        uv = element_address(sweep_uv, k * per, y, x)
+        store_element_at(cost, element_address(cost, k, y, x),
+                         element_costs_at(images, cam, uv, plane_bytes(sweep_uv), inv_scale, guide[r, y, x], per))
+    else:
+        store_element(cost, k, y, x,
+                      element_costs(images, cam, sweep_uv, inv_scale, guide[r, y, x], k * per, per, y, x))
 
 
 @wp.kernel(enable_backward=False)
 def matching_cost_cells(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
-                        sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int,
+                        sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, direct: int, row0: int,
                         cost: wp.array3d(dtype=Any)):
     """``matching_cost`` with one thread per cell for all its candidates (launched (R, M, M), rows on axis 1):
     the cell's camera and reference colour are read once, and its candidates, in turn, sample neighbouring
@@ -278,8 +304,18 @@ def matching_cost_cells(images: Any, guide: wp.array3d(dtype=wp.vec3), selected:
         return
     per = element_slices(cost)
     g = guide[r, y, x]
-    for k in range(r * e, (r + 1) * e):
-        store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
+    if direct != 0:
+        uv_plane = plane_bytes(sweep_uv)
+        uv = element_address(sweep_uv, r * e * per, y, x)
+        out = element_address(cost, r * e, y, x)
+        out_plane = plane_bytes(cost)
+        for k in range(e):
+            store_element_at(cost, out + wp.uint64(k) * out_plane,
+                             element_costs_at(images, cam, uv + wp.uint64(k * per) * uv_plane, uv_plane, inv_scale,
+                                              g, per))
+    else:
+        for k in range(r * e, (r + 1) * e):
+            store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
 
 
 MATCHING_ORDERS = ("candidates", "cells")  # matching_cost, matching_cost_cells
@@ -287,12 +323,14 @@ DEFAULT_MATCHING_ORDER = "candidates"
 
 
 def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.array, inv_scale: float,
-                    cost: wp.array, device, row_bands: int = 1, order: str = DEFAULT_MATCHING_ORDER) -> None:
+                    cost: wp.array, device, row_bands: int = 1, order: str = DEFAULT_MATCHING_ORDER,
+                    direct: int | None = None) -> None:
     """The matching cost of R references into ``cost`` (a ``coststore`` volume of R * N candidates over M x M
     cells, references stacked) from their stacked sweep grids (R * N, M, M), guides and selections (R, M, M),
     or of one reference from its (N, M, M) grid and (M, M) guide and selection; by ``order``
     (``MATCHING_ORDERS``): one thread per element (a candidate, or a packed word) and cell, or per cell for
-    all candidates; in ``row_bands`` CPU threads."""
+    all candidates; in ``row_bands`` CPU threads; ``direct`` (default ``coststore.DIRECT_LOADS``): the grid's
+    and the volume's elements addressed by offsets from each cell's (where both are contiguous)."""
     if order not in MATCHING_ORDERS:
         raise ValueError(f"matching order must be one of {', '.join(MATCHING_ORDERS)}, got {order!r}")
     guide, selected = as_planes(guide), as_planes(selected)
@@ -307,6 +345,8 @@ def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.ar
         raise ValueError(f"the cost volume's {elements} elements over {m_rows}x{m_cols} cells do not stack "
                          f"{references} reference(s) of guides {tuple(guide.shape)} and selections "
                          f"{tuple(selected.shape)}")
+    direct = coststore.DIRECT_LOADS if direct is None else direct
+    inputs.append(int(bool(direct) and sweep_uv.is_contiguous and cost.is_contiguous))
     if order == "candidates":
         launch_rows(matching_cost, (elements, m_rows, m_cols), inputs, [cost], device, row_bands, row_axis=1)
     else:

@@ -197,20 +197,25 @@ def test_stacked_references_match_as_each_alone(device, rng, order):
     uv = np.stack([rng.uniform(-1, w, (R * n, h, w)), rng.uniform(-1, h, (R * n, h, w))], -1).astype(np.float32)
     scale = sweep.pack_scale(w, h)
     packed = sweep.pack_pixels(uv, scale)
-    for precision in ("fixed16", "fixed16x4"):
+    for precision, direct in itertools.product(("fixed16", "fixed16x4"), (0, 1)):
         dtype = coststore.dtype_of(precision)
         both = coststore.empty(R * n, h, w, dtype, device)
+        # stacked, with the elements addressed by offsets from each cell's or indexed: as each alone, indexed
         sweep.launch_matching(images, wp.array(guides, dtype=wp.vec3, device=device),
                               wp.array(selected, device=device), wp.array(packed, dtype=wp.uint32, device=device),
-                              1.0 / scale, both, device, 2, order)
+                              1.0 / scale, both, device, 2, order, direct=direct)
         for r in range(R):
             alone = coststore.empty(n, h, w, dtype, device)
             sweep.launch_matching(images, wp.array(guides[r], dtype=wp.vec3, device=device),
                                   wp.array(selected[r], device=device),
                                   wp.array(packed[r * n:(r + 1) * n], dtype=wp.uint32, device=device), 1.0 / scale,
-                                  alone, device, 1, order)
+                                  alone, device, 1, order, direct=0)
             part = coststore.candidate_view(both, r * n, n)
-            assert np.array_equal(part.numpy(), alone.numpy()), (precision, r)
+            if direct == 0 or device == "cpu":
+                assert np.array_equal(part.numpy(), alone.numpy()), (precision, r, direct)
+            else:  # the same arithmetic in another branch: the compiler may contract it differently
+                np.testing.assert_allclose(coststore.decode(part.numpy()), coststore.decode(alone.numpy()),
+                                           rtol=1e-5, atol=1.5 / 256)
             decoded = coststore.decode(alone.numpy())
             seen = decoded[:, selected[r] >= 0]
             assert (decoded[:, selected[r] < 0] == float(sweep.INVALID_COST)).all()
@@ -261,7 +266,7 @@ def test_matching_cost_of_a_known_shift(device, rng):
     planes = (1, h, w)  # the kernels take R references' planes
     bands.launch_rows(sweep.matching_cost, (n, h, w),
                       [images.to(device), wp.array(guide.reshape(*planes, 3), dtype=wp.vec3, device=device),
-                       wp.array(selected.reshape(planes), dtype=wp.int32, device=device), packed, 1.0 / scale],
+                       wp.array(selected.reshape(planes), dtype=wp.int32, device=device), packed, 1.0 / scale, 0],
                       [cost], device, 3, row_axis=1)
     c = cost.numpy()
     # One thread per cell for all candidates, in row bands: the same costs.
@@ -269,18 +274,25 @@ def test_matching_cost_of_a_known_shift(device, rng):
     sweep.launch_matching(images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
                           wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale, cells, device, 3,
                           order="cells")
-    if device == "cpu":
-        np.testing.assert_array_equal(cells.numpy(), c)
-    else:
-        np.testing.assert_allclose(cells.numpy(), c, rtol=1e-6, atol=1e-4)
+    # and both orders with the grid and the volume addressed by offsets from each cell's
+    for order in ("cells", "candidates"):
+        direct = wp.zeros((n, h, w), dtype=wp.float32, device=device)
+        sweep.launch_matching(images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
+                              wp.array(selected, dtype=wp.int32, device=device), packed, 1.0 / scale, direct, device,
+                              2, order=order, direct=1)
+        for got in (cells, direct):
+            if device == "cpu":
+                np.testing.assert_array_equal(got.numpy(), c)
+            else:
+                np.testing.assert_allclose(got.numpy(), c, rtol=1e-6, atol=1e-4)
     with pytest.raises(ValueError, match="matching order must be one of candidates, cells"):
         sweep.launch_matching(images.to(device), None, None, packed, 1.0, cells, device, order="rows")
     for precision in ("half", "fixed16"):  # the 16-bit storages hold the float32 cost as coststore encodes it
         stored = wp.zeros((n, h, w), dtype=coststore.dtype_of(precision), device=device)
         wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,
                   inputs=[images.to(device), wp.array(guide.reshape(*planes, 3), dtype=wp.vec3, device=device),
-                          wp.array(selected.reshape(planes), dtype=wp.int32, device=device), packed, 1.0 / scale, 0],
-                  outputs=[stored])
+                          wp.array(selected.reshape(planes), dtype=wp.int32, device=device), packed, 1.0 / scale, 0,
+                          0], outputs=[stored])
         np.testing.assert_allclose(coststore.decode(stored.numpy()), c, rtol=1e-3, atol=2.0 / coststore.FIXED_STEPS)
     sqrt8 = wp.zeros((n, h, w), dtype=coststore.dtype_of("sqrt8"), device=device)  # and the 8-bit code, by cell
     sweep.launch_matching(images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
@@ -715,11 +727,12 @@ def test_packed_storage_equals_fixed16(device, rng):
     volumes = {}
     for name in ("fixed16", "fixed16x4"):
         dt = coststore.dtype_of(name)
-        for order, bands_ in (("candidates", 1), ("cells", 1), ("candidates", 3), ("cells", 2)):
+        for order, bands_, direct in (("candidates", 1, 0), ("cells", 1, 0), ("candidates", 3, 0), ("cells", 2, 0),
+                                      ("cells", 2, 1), ("candidates", 1, 1)):
             c = coststore.empty(n, h, w, dt, device)
-            sweep.launch_matching(images, guide, sel, sweep_uv, 1.0 / scale, c, device, bands_, order)
-            volumes[name, order, bands_] = coststore.decode(c.numpy())
-    ref = volumes["fixed16", "candidates", 1]
+            sweep.launch_matching(images, guide, sel, sweep_uv, 1.0 / scale, c, device, bands_, order, direct=direct)
+            volumes[name, order, bands_, direct] = coststore.decode(c.numpy())
+    ref = volumes["fixed16", "candidates", 1, 0]
     assert (ref[:, 0, :3] == float(sweep.INVALID_COST)).all() and ref[3, 4, 5] == float(sweep.INVALID_COST)
     assert 0 < np.median(ref) < 80
     for key, v in volumes.items():

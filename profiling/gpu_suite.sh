@@ -68,10 +68,11 @@ cuda_tests() {
 }
 # new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
 new_path_tests() {
-  step "CUDA tests of the paths new since the last GPU run (the preparation into the textures, the texture sampler's guides and blend, the small levels in one launch, the costs addressed by offsets)"
+  step "CUDA tests of the paths new since the last GPU run (the preparation into the textures, the texture sampler's guides and blend, the small levels in one launch, the costs and the sweep grid addressed by offsets)"
   limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py \
     tests/uwkernels/test_coststore.py tests/uwkernels/test_remap_blend.py tests/pipeline/test_runtime.py \
-    -k "prepare or texture or pyramid or small or packed or store or blend or stitch_stage or fused_upsample"
+    -k "prepare or texture or pyramid or small or packed or store or blend or stitch_stage or fused_upsample \
+        or stacked or known_shift or downsample or upsample"
   limited 90 python -m pytest -q -p no:cacheprovider tests/pipeline/test_stitch_accuracy.py -k "texture_path or agree"
 }
 # old_profile SETTING [FRAMES]: the per-kernel profile of the baseline tree, on the same card (FRAMES tank or
@@ -91,24 +92,31 @@ accuracy() {
   limited 150 python -m profiling.eval_stitch --device cuda:0 $(precision_option "$precision") "$@" \
     --out "$OUT_DIR/stitch-accuracy-$precision${label:+-$label}-cuda.json"
 }
-# group_variants: the published frame with each compile-time size in turn (stitch.LARGE_QUAD_PX for the
-# rasteriser in three passes (0: one); stitch.OCCUPANCY_TILE for the inpainting's march map;
-# aggregate.ELEMENT_GROUP; the register caps *_REGISTERS), from copies of this tree with the constant
-# replaced (files *-CONST-G-*). Arguments CONST:FILE:G name the variants (default: the rasteriser's and the
-# march map's sizes).
+# group_variants [SETTING] VARIANT...: the frame of SETTING (published or full, default published) with
+# compile-time sizes replaced (stitch.LARGE_QUAD_PX for the rasteriser in three passes (0: one);
+# stitch.OCCUPANCY_TILE for the inpainting's march map; aggregate.SMALL_LEVEL_THREADS;
+# coststore.DIRECT_LOADS; the register caps *_REGISTERS), from copies of this tree (files
+# stitch-SETTING-CONST-G[+CONST-G...]-cuda.json). A VARIANT is CONST:FILE:G, or several joined by "+" to
+# replace them together (default: the rasteriser's and the march map's sizes).
 group_variants() {
-  local name file g copy
+  local setting=published name part file const g copy tag ok
+  case "${1:-}" in published|full) setting=$1; shift ;; esac
   [ $# -eq 0 ] && set -- LARGE_QUAD_PX:uwkernels/stitch.py:16 LARGE_QUAD_PX:uwkernels/stitch.py:8 \
     LARGE_QUAD_PX:uwkernels/stitch.py:32 OCCUPANCY_TILE:uwkernels/stitch.py:2 OCCUPANCY_TILE:uwkernels/stitch.py:8
   for name in "$@"; do
-    IFS=: read -r const file g <<< "$name"
-    copy=/tmp/uw360-$const-$g
+    tag=$(echo "$name" | sed -E 's/:[^:+]*:/-/g')
+    copy=/tmp/uw360-$tag
     rm -rf "$copy" && mkdir -p "$copy" && cp -r "$ROOT/uwkernels" "$ROOT/pipeline" "$ROOT/profiling" "$copy/"
-    sed -i "s/^$const = [0-9]*$/$const = $g/" "$copy/$file"
-    step "variant: $const = $g"
-    grep -q "^$const = $g$" "$copy/$file" || { echo "could not set $const in $file" | tee -a "$LOG"; continue; }
+    ok=1
+    for part in $(echo "$name" | tr + ' '); do
+      IFS=: read -r const file g <<< "$part"
+      sed -i "s/^$const = [0-9]*$/$const = $g/" "$copy/$file"
+      grep -q "^$const = $g$" "$copy/$file" || { echo "could not set $const in $file" | tee -a "$LOG"; ok=0; }
+    done
+    step "variant, $setting: ${tag//-/ = }"
+    [ "$ok" = 1 ] || continue
     (cd "$copy" && PYTHONPATH="$copy:${PYTHONPATH:-}" limited 60 python -m profiling.bench_stitch --device cuda:0 \
-      --setting published --repeats 30 --json "$OUT_DIR/stitch-published-$const-$g-cuda.json")
+      --setting "$setting" --repeats 30 --json "$OUT_DIR/stitch-$setting-$tag-cuda.json")
   done
 }
 costlayout() {
@@ -177,20 +185,23 @@ part3() {
   limited 60 python -m profiling.bench_raytables --device cuda:0 --repeats 50 --json "$OUT_DIR/raytables-cuda.json"
   limited 120 python -m profiling.bench_render --device cuda:0 --repeats 10 --json "$OUT_DIR/render-cuda.json"
 }
-# quick: the figures that decide the newest changes: the published frame against the same-card baseline,
-# the CUDA tests of the newest paths, the full frame against the baseline, the accuracy; the compile-time
-# sizes around their defaults; the per-kernel profiles of both trees; the pyramid alone; then the remaining
-# CUDA tests, the live pipeline and Nsight Compute's view of the frame.
+# quick: the figures that decide the newest changes: the published and the full frame against the same-card
+# baseline, each with the compile-time switches around their defaults; the CUDA tests of the newest paths;
+# the accuracy; the per-kernel profiles of both trees; the pyramid alone; then the remaining CUDA tests, the
+# live pipeline and Nsight Compute's view of the frame.
 partquick() {
   stitch_bench published default 60
   old_bench published
-  new_path_tests 120
-  stitch_bench full default 40
-  old_bench full
-  accuracy default
-  group_variants SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024 DIRECT_LOADS:uwkernels/aggregate.py:1 \
+  group_variants published DIRECT_LOADS:uwkernels/coststore.py:1 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024 \
+    DIRECT_LOADS:uwkernels/coststore.py:1+SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024 \
     SMALL_LEVEL_THREADS:uwkernels/aggregate.py:512 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:256 \
     INPAINT_REGISTERS:uwkernels/stitch.py:56
+  stitch_bench full default 40
+  old_bench full
+  group_variants full DIRECT_LOADS:uwkernels/coststore.py:1 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024 \
+    DIRECT_LOADS:uwkernels/coststore.py:1+SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024
+  new_path_tests 150
+  accuracy default
   step "per-kernel profile, published, tank frames"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"

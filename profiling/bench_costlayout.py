@@ -73,8 +73,8 @@ def run(device: str, matching: int, candidates: int, references: int, repeats: i
         group = coststore.elements(n, dtype)  # one thread per reference and cell
         launches[f"downsample, {name}"] = (
             lambda c=c, coarse=coarse, cg=cg, group=group: wp.launch(
-                aggregate.downsample_cost, dim=(R, mc, mc), device=device,
-                inputs=[c, g, inv_i, coststore.DIRECT_LOADS, group, 0], outputs=[coarse, cg]), down_bytes)
+                aggregate.downsample_cost[coststore.DIRECT_LOADS], dim=(R, mc, mc), device=device,
+                inputs=[c, g, inv_i, group, 0], outputs=[coarse, cg]), down_bytes)
         launches[f"read, {name}"] = (lambda c=c, sums=sums: wp.launch(read_elements, dim=R * m * m, device=device,
                                                                       inputs=[c, m * m], outputs=[sums]), read_bytes)
         if name == "fixed16":

@@ -20,6 +20,8 @@ whose launches leave the device mostly idle, run once for all references. Each t
 time (four candidates of a packed volume in one load): every candidate's arithmetic is the same whatever
 the element holds, so fixed16x4 gives fixed16's volumes bit for bit. The small levels, down and back up, can
 run as one launch (``small_levels``: a block per element, a barrier between levels; SMALL_LEVEL_THREADS).
+Each kernel is compiled once per addressing of a cell's elements, indexed or by offsets from one address
+(``coststore.DIRECT_LOADS``): ``downsample_cost[direct]``, ``upsample_mix[direct]``, ``small_levels[direct]``.
 """
 
 from typing import Any
@@ -52,9 +54,10 @@ PYRAMID_REGISTERS = 64
 # ones, below SLICE_PARALLEL_CELLS) in one launch, a block of this many threads per element taking them all
 # in turn, down and up, with a block barrier between levels, in place of a launch per level and direction
 # (each of those a few microseconds of one thread's dependent loads). 0: a launch per level, as on the
-# CPU. Off until it is timed and tested on a GPU: its arithmetic is the per-level kernels' to the bit on the
-# CPU (one thread per element) and it compiles for CUDA, but its barriers have not run on a device
-# (gpu_suite.sh PART=quick times 256, 512 and 1024).
+# CPU. Its volumes are the per-level kernels' (test_sweep, on the CPU and on an H200), but it is slower:
+# one block per element is 16 blocks at the published setting (two references' eight packed words) for an
+# H200's 132 SMs. Published frame, H200 (profiling/results/2026-12-23-h200): 1.338 ms with a launch per
+# level, 1.357 at 1024 threads, 1.372 at 512, 1.413 at 256; full setting 1.886 against 1.900 at 1024.
 SMALL_LEVEL_THREADS = 0
 
 
@@ -154,29 +157,6 @@ def _down_cell(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), pl
     else:
         for k in range(k0, k0 + group):
             store_element(coarse, k, y, x, _down_element(fine, k, cy, cx, wgt, inv_tau))
-
-
-@wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None)
-def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
-                    direct: int, group: int, row0: int, coarse: wp.array3d(dtype=Any),
-                    coarse_guide: wp.array3d(dtype=wp.vec3)):
-    """eq. 19 on every cost slice: (R * E, h, w) -> (R * E, ceil(h/2), ceil(w/2)), and on the guidance
-    images (R, h, w) (the next level's guides, with the same weights). One thread per coarse cell and
-    ``group`` consecutive elements of a reference (``group`` divides E), launched (R * E / group,
-    ceil(h/2), ceil(w/2)), computes the nine weights once and applies them to its elements in turn; the
-    thread of a reference's first group also to the guide. group = E: one thread per reference and cell.
-    Cost arrays in any ``coststore`` storage, the same number of candidates an element (accumulation in
-    float32 either way). direct: ``coststore.DIRECT_LOADS`` (contiguous volumes only). row0: the first row of the launch
-    (``bands.launch_rows``, rows on axis 1)."""
-    g, y, x = wp.tid()
-    y = y + row0
-    e = fine.shape[0] / guide.shape[0]
-    k0 = g * group
-    r = k0 / e
-    guide_plane = int(-1)
-    if k0 == r * e:
-        guide_plane = r
-    _down_cell(fine, guide, r, k0, group, y, x, inv_two_sigma2, direct, coarse, coarse_guide, guide_plane)
 
 
 @wp.func
@@ -279,24 +259,6 @@ def _up_cell(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
             store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))
 
 
-@wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None)
-def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
-                 coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
-                 inv_two_sigma_i2: float, inv_two_sigma_s2: float, direct: int, group: int, row0: int,
-                 out: wp.array3d(dtype=Any)):
-    """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
-    One thread per fine cell and ``group`` consecutive elements of a reference (launched
-    (R * E / group, h, w), as ``downsample_cost``): the four guidance weights and the scale weight once,
-    then its elements in turn. direct: ``coststore.DIRECT_LOADS`` (contiguous volumes only). row0: the first row of the
-    launch (rows on axis 1)."""
-    g, y, x = wp.tid()
-    y = y + row0
-    e = fine.shape[0] / fine_guide.shape[0]
-    k0 = g * group
-    _up_cell(fine, fine_guide, coarse, coarse_guide, k0 / e, k0, group, y, x, inv_two_sigma_i2, inv_two_sigma_s2,
-             direct, out)
-
-
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
 __syncthreads();
@@ -339,40 +301,94 @@ def _up_cells(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3)
                  direct, out)
 
 
-@wp.kernel(enable_backward=False, cuda_max_registers=PYRAMID_REGISTERS or None, module="unique")
-def small_levels(top: wp.array3d(dtype=Any), top_guide: wp.array3d(dtype=wp.vec3), inv_two_sigma_i2: float,
-                 inv_two_sigma_s2: float, geom: wp.array(dtype=wp.vec4i), threads: int, direct: int,
-                 first: wp.array3d(dtype=Any),
-                 costs: wp.uint64, guides: wp.uint64, mixed: wp.uint64):
-    """The small levels of the pyramid in one launch: eq. 19 from ``top`` (the level above them, (R * E, h,
-    w) volumes and (R, h, w) guides) down through every small level, then the guided upsampling and mix back
-    up to the first small level, whose mixed volume the next upsampling reads. One block of ``threads``
-    threads per element (launched R * E * threads, block size ``threads``; on the CPU, 1), its threads taking
-    a level's cells in turn, a block barrier between levels. Each element's block keeps its own copy of the
-    guides (plane k of a level's (R * E, h, w) guides: the same values in every element of a reference), so
-    that no block waits for another; ``Pyramid`` sees plane r * E as reference r's guide. The levels'
-    volumes, mixed volumes and guides lie in three buffers at the byte offsets of ``geom`` (h, w, volume
-    offset, guide offset), the mixed volumes laid out as the volumes, in the storage of ``first`` (the first
-    small level's volume: the coarse levels' storage, which ``top``'s may differ from); the same per-cell
-    arithmetic as ``downsample_cost`` and ``upsample_mix`` (direct: ``coststore.DIRECT_LOADS``)."""
-    i = wp.tid()
-    k = i / threads
-    t = i - k * threads
-    n = top.shape[0]
-    r = k / (n / top_guide.shape[0])
-    levels = geom.shape[0]
-    _down_cells(top, top_guide, r, k, t, threads, inv_two_sigma_i2, direct, _level(costs, geom[0], n, first),
-                _guide_level(guides, geom[0], n))
-    for j in range(1, levels):
-        _block_barrier()
-        _down_cells(_level(costs, geom[j - 1], n, first), _guide_level(guides, geom[j - 1], n), k, k, t, threads,
-                    inv_two_sigma_i2, direct, _level(costs, geom[j], n, first), _guide_level(guides, geom[j], n))
-    for j in range(levels - 2, -1, -1):
-        _block_barrier()
-        coarse = wp.where(j == levels - 2, costs, mixed)  # the last level's volume, else the mix above
-        _up_cells(_level(costs, geom[j], n, first), _guide_level(guides, geom[j], n),
-                  _level(coarse, geom[j + 1], n, first), _guide_level(guides, geom[j + 1], n), k, t, threads,
-                  inv_two_sigma_i2, inv_two_sigma_s2, direct, _level(mixed, geom[j], n, first))
+def _kernels(direct: int):
+    """The pyramid's kernels with each cell's elements addressed by offsets from one address (direct 1:
+    ``coststore.DIRECT_LOADS``, contiguous volumes only) or indexed (0), the choice compiled in."""
+
+    @wp.kernel(enable_backward=False, name="downsample_cost", module="unique",
+               cuda_max_registers=PYRAMID_REGISTERS or None)
+    def downsample_cost(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), inv_two_sigma2: float,
+                        group: int, row0: int, coarse: wp.array3d(dtype=Any),
+                        coarse_guide: wp.array3d(dtype=wp.vec3)):
+        """eq. 19 on every cost slice: (R * E, h, w) -> (R * E, ceil(h/2), ceil(w/2)), and on the guidance
+        images (R, h, w) (the next level's guides, with the same weights). One thread per coarse cell and
+        ``group`` consecutive elements of a reference (``group`` divides E), launched (R * E / group,
+        ceil(h/2), ceil(w/2)), computes the nine weights once and applies them to its elements in turn; the
+        thread of a reference's first group also to the guide. group = E: one thread per reference and cell.
+        Cost arrays in any ``coststore`` storage, the same number of candidates an element (accumulation in
+        float32 either way). row0: the first row of the launch (``bands.launch_rows``, rows on axis
+        1)."""
+        g, y, x = wp.tid()
+        y = y + row0
+        e = fine.shape[0] / guide.shape[0]
+        k0 = g * group
+        r = k0 / e
+        guide_plane = int(-1)
+        if k0 == r * e:
+            guide_plane = r
+        _down_cell(fine, guide, r, k0, group, y, x, inv_two_sigma2, wp.static(direct), coarse, coarse_guide,
+                   guide_plane)
+
+    @wp.kernel(enable_backward=False, name="upsample_mix", module="unique",
+               cuda_max_registers=PYRAMID_REGISTERS or None)
+    def upsample_mix(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
+                     coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
+                     inv_two_sigma_i2: float, inv_two_sigma_s2: float, group: int, row0: int,
+                     out: wp.array3d(dtype=Any)):
+        """Guided upsampling of the aggregated coarse cost and the scale-weighted mix with the fine cost.
+        One thread per fine cell and ``group`` consecutive elements of a reference (launched
+        (R * E / group, h, w), as ``downsample_cost``): the four guidance weights and the scale weight once,
+        then its elements in turn. row0: the first row of the launch (rows on axis 1)."""
+        g, y, x = wp.tid()
+        y = y + row0
+        e = fine.shape[0] / fine_guide.shape[0]
+        k0 = g * group
+        _up_cell(fine, fine_guide, coarse, coarse_guide, k0 / e, k0, group, y, x, inv_two_sigma_i2,
+                 inv_two_sigma_s2, wp.static(direct), out)
+
+    @wp.kernel(enable_backward=False, name="small_levels", module="unique",
+               cuda_max_registers=PYRAMID_REGISTERS or None)
+    def small_levels(top: wp.array3d(dtype=Any), top_guide: wp.array3d(dtype=wp.vec3), inv_two_sigma_i2: float,
+                     inv_two_sigma_s2: float, geom: wp.array(dtype=wp.vec4i), threads: int,
+                     first: wp.array3d(dtype=Any), costs: wp.uint64, guides: wp.uint64, mixed: wp.uint64):
+        """The small levels of the pyramid in one launch: eq. 19 from ``top`` (the level above them, (R * E,
+        h, w) volumes and (R, h, w) guides) down through every small level, then the guided upsampling and mix
+        back up to the first small level, whose mixed volume the next upsampling reads. One block of
+        ``threads`` threads per element (launched R * E * threads, block size ``threads``; on the CPU, 1), its
+        threads taking a level's cells in turn, a block barrier between levels. Each element's block keeps
+        its own copy of the guides (plane k of a level's (R * E, h, w) guides: the same values in every
+        element of a reference), so that no block waits for another; ``Pyramid`` sees plane r * E as reference
+        r's guide. The levels' volumes, mixed volumes and guides lie in three buffers at the byte offsets of
+        ``geom`` (h, w, volume offset, guide offset), the mixed volumes laid out as the volumes, in the storage
+        of ``first`` (the first small level's volume: the coarse levels' storage, which ``top``'s may differ
+        from); the same per-cell arithmetic as ``downsample_cost`` and ``upsample_mix``."""
+        i = wp.tid()
+        k = i / threads
+        t = i - k * threads
+        n = top.shape[0]
+        r = k / (n / top_guide.shape[0])
+        levels = geom.shape[0]
+        _down_cells(top, top_guide, r, k, t, threads, inv_two_sigma_i2, wp.static(direct),
+                    _level(costs, geom[0], n, first), _guide_level(guides, geom[0], n))
+        for j in range(1, levels):
+            _block_barrier()
+            _down_cells(_level(costs, geom[j - 1], n, first), _guide_level(guides, geom[j - 1], n), k, k, t,
+                        threads, inv_two_sigma_i2, wp.static(direct), _level(costs, geom[j], n, first),
+                        _guide_level(guides, geom[j], n))
+        for j in range(levels - 2, -1, -1):
+            _block_barrier()
+            coarse = wp.where(j == levels - 2, costs, mixed)  # the last level's volume, else the mix above
+            _up_cells(_level(costs, geom[j], n, first), _guide_level(guides, geom[j], n),
+                      _level(coarse, geom[j + 1], n, first), _guide_level(guides, geom[j + 1], n), k, t, threads,
+                      inv_two_sigma_i2, inv_two_sigma_s2, wp.static(direct), _level(mixed, geom[j], n, first))
+
+    return downsample_cost, upsample_mix, small_levels
+
+
+# Each kernel compiled for one addressing, indexed [0] or by offsets [1] (``coststore.DIRECT_LOADS``), each
+# in its own module: with the choice a kernel argument, both paths were in one kernel and its registers
+# were the larger path's (sm_90: the fused selection 72 against 56; H200: 0.155 against 0.115 ms).
+downsample_cost, upsample_mix, small_levels = zip(*(_kernels(direct) for direct in (0, 1)))
 
 
 class Pyramid:
@@ -510,7 +526,7 @@ class Pyramid:
             inputs = [self.costs[l - 1], self.guides[l - 1], self.inv_i]
             outputs = [self.costs[l], self.guides[l]]
             group = self._group(l)
-            launch_rows(downsample_cost, self._grouped(l, group), inputs + [self.direct_for(l - 1), group], outputs,
+            launch_rows(downsample_cost[self.direct_for(l - 1)], self._grouped(l, group), inputs + [group], outputs,
                         self.device, self.row_bands, row_axis=1)
         upper = self.costs[-1]
         top = last - 1
@@ -519,24 +535,25 @@ class Pyramid:
             f = self.first_small
             elements = self.costs[0].shape[0]
             block = {"block_dim": self.small_threads} if wp.get_device(self.device).is_cuda else {}
-            wp.launch(small_levels, dim=elements * self.small_threads, device=self.device, **block,
-                      inputs=[self.costs[f - 1], self.guides[f - 1], self.inv_i, self.inv_s, self.small_geometry,
-                              self.small_threads, self.direct_for(f - 1), self.costs[f],
-                              wp.uint64(self._small_costs.ptr), wp.uint64(self._small_guides.ptr),
-                              wp.uint64(self._small_mixed.ptr)])
+            wp.launch(small_levels[self.direct_for(f - 1)], dim=elements * self.small_threads, device=self.device,
+                      **block, inputs=[self.costs[f - 1], self.guides[f - 1], self.inv_i, self.inv_s,
+                                       self.small_geometry, self.small_threads, self.costs[f],
+                                       wp.uint64(self._small_costs.ptr), wp.uint64(self._small_guides.ptr),
+                                       wp.uint64(self._small_mixed.ptr)])
             if f < last:
                 upper = self.mixed[f]
         for l in range(top, 0, -1):
             inputs = [self.costs[l], self.guides[l], upper, self.guides[l + 1], self.inv_i, self.inv_s]
             group = self._group(l)
-            launch_rows(upsample_mix, self._grouped(l, group), inputs + [self.direct, group], [self.mixed[l]],
+            launch_rows(upsample_mix[self.direct], self._grouped(l, group), inputs + [group], [self.mixed[l]],
                         self.device, self.row_bands, row_axis=1)
             upper = self.mixed[l]
         return upper
 
     def direct_for(self, level: int) -> int:
-        """``direct`` for the kernels that read level ``level``'s volume: the pyramid's own levels are
-        contiguous; level 0 is the caller's, addressed by offsets only where it is contiguous."""
+        """The addressing (the index into ``downsample_cost`` and the other kernels' pairs) of the kernels
+        that read level ``level``'s volume: the pyramid's own levels are contiguous; level 0 is the caller's,
+        addressed by offsets only where it is contiguous."""
         return self.direct if level > 0 or self.costs[0].is_contiguous else 0
 
     def _group(self, level: int) -> int:
@@ -559,7 +576,7 @@ class Pyramid:
         upper = self.run_to_level1(cost, guide)
         if self.mixed[0] is None:
             self.mixed[0] = wp.empty(cost.shape, dtype=self.dtype, device=self.device)  # as many elements
-        launch_rows(upsample_mix, self._grouped(0, self.group),
-                    [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s, self.direct_for(0),
-                     self.group], [self.mixed[0]], self.device, self.row_bands, row_axis=1)
+        launch_rows(upsample_mix[self.direct_for(0)], self._grouped(0, self.group),
+                    [cost, self.guides[0], upper, self.guides[1], self.inv_i, self.inv_s, self.group],
+                    [self.mixed[0]], self.device, self.row_bands, row_axis=1)
         return self.mixed[0]

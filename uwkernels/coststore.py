@@ -42,10 +42,13 @@ _SQRT_MAX = wp.constant(255.0)
 # 1: the kernels that read or write many elements around one cell (the matching, the pyramid, the fused
 # selection) address them by offsets from one address (a row, a plane, an element: ``element_address``),
 # in place of the index arithmetic of each ``a[k, y, x]`` (Warp's indexing wraps negative indices and
-# multiplies in 64 bits per axis: about eight integer instructions a load); contiguous arrays only. The
-# same values to the bit (test_sweep). 0: every access indexed. The default of ``Pyramid(direct_loads=...)``
-# and ``sweep.launch_matching(direct=...)`` on every device; off until it is timed on a GPU.
-DIRECT_LOADS = 0
+# multiplies in 64 bits per axis: about eight integer instructions a load); contiguous arrays only (the
+# others indexed whatever this says). The same values to the bit on the CPU (test_sweep). 0: every access
+# indexed. The default of ``Pyramid(direct_loads=...)`` and ``sweep.launch_matching(direct=...)`` on every
+# device. Each kernel is compiled for one addressing (``aggregate.downsample_cost[direct]``). H200, the
+# choice then a kernel argument: published frame 1.306 ms against 1.338, full 1.825 against 1.886
+# (profiling/results/2026-12-23-h200).
+DIRECT_LOADS = 1
 PRECISIONS = {"single": wp.float32, "half": wp.float16, "fixed16": wp.uint16, "sqrt8": wp.uint8,
               "fixed16x4": wp.uint64}
 PACK = 4  # fixed16x4 candidates per uint64 word; every element's costs fit a wp.vec4

@@ -96,63 +96,74 @@ def winner_takes_all(cost: wp.array3d(dtype=Any), raw: wp.array3d(dtype=Any), se
     distance[r, y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
 
 
-@wp.kernel(enable_backward=False, cuda_max_registers=SELECT_REGISTERS or None)
-def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
-                              coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
-                              inv_two_sigma_i2: float, inv_two_sigma_s2: float, selected: wp.array3d(dtype=wp.int32),
-                              valid: wp.array3d(dtype=wp.uint8), inv_near: float, inv_far: float, direct: int,
-                              row0: int, distance: wp.array3d(dtype=wp.float32)):
-    """The last guided upsampling (``aggregate.upsample_mix``) and the winner-takes-all in one pass: each
-    candidate's aggregated cost is formed in registers and only the winner and its two neighbours are
-    kept, with the same result as the two kernels in sequence (``fine`` is the raw cost, which tells whether a
-    camera saw the cell). R references at once, stacked as for ``winner_takes_all``. direct:
-    ``coststore.DIRECT_LOADS`` (contiguous volumes only). row0: the first row of the launch (rows on axis 1)."""
-    r, y, x = wp.tid()
-    y = y + row0
-    e = fine.shape[0] / fine_guide.shape[0]
-    per = element_slices(fine)
-    n = e * per
-    if selected[r, y, x] < 0 or valid[r, y, x] == wp.uint8(0):
-        distance[r, y, x] = 0.0
-        return
-    cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
-    best = int(-1)
-    cbest = float(0.0)
-    c_minus = float(0.0)
-    c_plus = float(0.0)
-    prev = float(0.0)
-    want_plus = bool(False)
-    seen = bool(False)
-    src = element_address(fine, r * e, y, x)
-    first = element_address(coarse, r * e, cells[0], cells[1])
-    dx, dy = stencil_offsets(coarse, cells)
-    for k in range(e):
-        # An element's costs (one candidate, or a packed word's four) are read once: the mix and whether a
-        # camera saw the candidate; then its candidates in turn.
-        f = wp.vec4(0.0)
-        values = wp.vec4(0.0)
-        if direct != 0:
-            f = load_element_at(fine, src + wp.uint64(k) * plane_bytes(fine))
-            values = mix_with_coarse_at(f, coarse, first + wp.uint64(k) * plane_bytes(coarse), dx, dy, w, lam,
-                                        use_up)
-        else:
-            f = load_element(fine, r * e + k, y, x)
-            values = mix_with_coarse(f, coarse, r * e + k, cells, w, lam, use_up)
-        for j in range(PACK):
-            if j < per:
-                if seen_cost(f[j]):
-                    seen = True
-                v = values[j]
-                if want_plus:
-                    c_plus = v
-                    want_plus = False
-                if best < 0 or v < cbest:
-                    best = k * per + j
-                    cbest = v
-                    c_minus = prev
-                    want_plus = True
-                prev = v
-    distance[r, y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
+def _select_kernel(direct: int):
+    """The fused selection with each cell's elements addressed by offsets from one address (direct 1:
+    ``coststore.DIRECT_LOADS``, contiguous volumes only) or indexed (0), the choice compiled in."""
+
+    @wp.kernel(enable_backward=False, name="upsample_winner_takes_all", module="unique",
+               cuda_max_registers=SELECT_REGISTERS or None)
+    def upsample_winner_takes_all(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
+                                  coarse: wp.array3d(dtype=Any), coarse_guide: wp.array3d(dtype=wp.vec3),
+                                  inv_two_sigma_i2: float, inv_two_sigma_s2: float,
+                                  selected: wp.array3d(dtype=wp.int32), valid: wp.array3d(dtype=wp.uint8),
+                                  inv_near: float, inv_far: float, row0: int, distance: wp.array3d(dtype=wp.float32)):
+        """The last guided upsampling (``aggregate.upsample_mix``) and the winner-takes-all in one pass:
+        each candidate's aggregated cost is formed in registers and only the winner and its two neighbours
+        are kept, with the same result as the two kernels in sequence (``fine`` is the raw cost, which tells
+        whether a camera saw the cell). R references at once, stacked as for ``winner_takes_all``. row0: the
+        first row of the launch (rows on axis 1)."""
+        r, y, x = wp.tid()
+        y = y + row0
+        e = fine.shape[0] / fine_guide.shape[0]
+        per = element_slices(fine)
+        n = e * per
+        if selected[r, y, x] < 0 or valid[r, y, x] == wp.uint8(0):
+            distance[r, y, x] = 0.0
+            return
+        cells, w, lam, use_up = upsample_stencil(fine_guide, coarse_guide, r, y, x, inv_two_sigma_i2, inv_two_sigma_s2)
+        best = int(-1)
+        cbest = float(0.0)
+        c_minus = float(0.0)
+        c_plus = float(0.0)
+        prev = float(0.0)
+        want_plus = bool(False)
+        seen = bool(False)
+        src = element_address(fine, r * e, y, x)  # unused, and compiled out, where indexed
+        first = element_address(coarse, r * e, cells[0], cells[1])
+        dx, dy = stencil_offsets(coarse, cells)
+        for k in range(e):
+            # An element's costs (one candidate, or a packed word's four) are read once: the mix and whether a
+            # camera saw the candidate; then its candidates in turn.
+            f = wp.vec4(0.0)
+            values = wp.vec4(0.0)
+            if wp.static(direct != 0):
+                f = load_element_at(fine, src + wp.uint64(k) * plane_bytes(fine))
+                values = mix_with_coarse_at(f, coarse, first + wp.uint64(k) * plane_bytes(coarse), dx, dy, w, lam,
+                                            use_up)
+            else:
+                f = load_element(fine, r * e + k, y, x)
+                values = mix_with_coarse(f, coarse, r * e + k, cells, w, lam, use_up)
+            for j in range(PACK):
+                if j < per:
+                    if seen_cost(f[j]):
+                        seen = True
+                    v = values[j]
+                    if want_plus:
+                        c_plus = v
+                        want_plus = False
+                    if best < 0 or v < cbest:
+                        best = k * per + j
+                        cbest = v
+                        c_minus = prev
+                        want_plus = True
+                    prev = v
+        distance[r, y, x] = winner_distance(seen, best, cbest, c_minus, c_plus, n, inv_near, inv_far)
+
+    return upsample_winner_takes_all
+
+
+# Compiled for one addressing each, indexed [0] or by offsets [1], as ``aggregate.downsample_cost``.
+upsample_winner_takes_all = tuple(_select_kernel(direct) for direct in (0, 1))
 
 
 def aggregate_and_select(pyramid: Pyramid, cost: wp.array, guide: wp.array, selected: wp.array, valid: wp.array,
@@ -173,6 +184,6 @@ def aggregate_and_select(pyramid: Pyramid, cost: wp.array, guide: wp.array, sele
                   inputs=[cost, cost, selected, valid, inv_near, inv_far], outputs=[distance])
         return
     upper = pyramid.run_to_level1(cost, guide)
-    launch_rows(upsample_winner_takes_all, planes,
+    launch_rows(upsample_winner_takes_all[pyramid.direct_for(0)], planes,
                 [cost, pyramid.guides[0], upper, pyramid.guides[1], pyramid.inv_i, pyramid.inv_s, selected, valid,
-                 inv_near, inv_far, pyramid.direct_for(0)], [distance], dev, row_bands, row_axis=1)
+                 inv_near, inv_far], [distance], dev, row_bands, row_axis=1)

@@ -256,66 +256,75 @@ def element_costs_at(images: Any, cam: int, uv_address: wp.uint64, uv_plane: wp.
     return values
 
 
-@wp.kernel(enable_backward=False)
-def matching_cost(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
-                  sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, direct: int, row0: int,
-                  cost: wp.array3d(dtype=Any)):
-    """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale), one
-    thread per element of the volume and cell (launched like the volume: a candidate, or four of a packed
-    word). R references at once: reference r's candidates are [r * N, (r + 1) * N) of the stacked sweep
-    grid (R * N, M, M) and volume (``coststore``), its cells plane r of ``guide`` and ``selected`` (R, M, M).
-    images: the prepared images (``sample.IMAGE_PRECISIONS``) or ``sample.CameraTextures``; sweep_uv: the
-    packed sweep grids (pack_pixel with 1 / inv_scale); cost in any ``coststore`` storage; direct:
-    ``coststore.DIRECT_LOADS`` (contiguous grid and volume only); row0: the first row of the launch
-    (``bands.launch_rows``, rows on axis 1)."""
-    k, y, x = wp.tid()
-    y = y + row0
-    r = k / (cost.shape[0] / selected.shape[0])
-    cam = selected[r, y, x]
-    if cam < 0:  # no camera sees the cell
-        store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
-        return
-    per = element_slices(cost)
-    if direct != 0:
-        uv = element_address(sweep_uv, k * per, y, x)
-        store_element_at(cost, element_address(cost, k, y, x),
-                         element_costs_at(images, cam, uv, plane_bytes(sweep_uv), inv_scale, guide[r, y, x], per))
-    else:
-        store_element(cost, k, y, x,
-                      element_costs(images, cam, sweep_uv, inv_scale, guide[r, y, x], k * per, per, y, x))
+def _matching_kernels(direct: int):
+    """The matching kernels with the sweep grid's and the volume's elements addressed by offsets from each
+    cell's (direct 1: ``coststore.DIRECT_LOADS``, contiguous arrays only) or indexed (0), the choice
+    compiled in."""
 
-
-@wp.kernel(enable_backward=False)
-def matching_cost_cells(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
-                        sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, direct: int, row0: int,
-                        cost: wp.array3d(dtype=Any)):
-    """``matching_cost`` with one thread per cell for all its candidates (launched (R, M, M), rows on axis 1):
-    the cell's camera and reference colour are read once, and its candidates, in turn, sample neighbouring
-    texels along the epipolar curve (cache hits), where ``matching_cost``, whose candidate index varies
-    slowest, sweeps the whole image once per element. The same values. The candidates are taken an element
-    at a time (``coststore``)."""
-    r, y, x = wp.tid()
-    y = y + row0
-    e = cost.shape[0] / selected.shape[0]
-    cam = selected[r, y, x]
-    if cam < 0:  # no camera sees the cell
-        for k in range(r * e, (r + 1) * e):
+    @wp.kernel(enable_backward=False, name="matching_cost", module="unique")
+    def matching_cost(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
+                      sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int,
+                      cost: wp.array3d(dtype=Any)):
+        """eq. 17 of UWA360CAM: C(p, i) = |V_{c_s -> c_0}(p, i) - I(p)|_1, averaged over RGB (0-255 scale), one
+        thread per element of the volume and cell (launched like the volume: a candidate, or four of a packed
+        word). R references at once: reference r's candidates are [r * N, (r + 1) * N) of the stacked sweep
+        grid (R * N, M, M) and volume (``coststore``), its cells plane r of ``guide`` and ``selected`` (R, M, M).
+        images: the prepared images (``sample.IMAGE_PRECISIONS``) or ``sample.CameraTextures``; sweep_uv: the
+        packed sweep grids (pack_pixel with 1 / inv_scale); cost in any ``coststore`` storage; row0: the first
+        row of the launch (``bands.launch_rows``, rows on axis 1)."""
+        k, y, x = wp.tid()
+        y = y + row0
+        r = k / (cost.shape[0] / selected.shape[0])
+        cam = selected[r, y, x]
+        if cam < 0:  # no camera sees the cell
             store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
-        return
-    per = element_slices(cost)
-    g = guide[r, y, x]
-    if direct != 0:
-        uv_plane = plane_bytes(sweep_uv)
-        uv = element_address(sweep_uv, r * e * per, y, x)
-        out = element_address(cost, r * e, y, x)
-        out_plane = plane_bytes(cost)
-        for k in range(e):
-            store_element_at(cost, out + wp.uint64(k) * out_plane,
-                             element_costs_at(images, cam, uv + wp.uint64(k * per) * uv_plane, uv_plane, inv_scale,
-                                              g, per))
-    else:
-        for k in range(r * e, (r + 1) * e):
-            store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
+            return
+        per = element_slices(cost)
+        if wp.static(direct != 0):
+            uv = element_address(sweep_uv, k * per, y, x)
+            store_element_at(cost, element_address(cost, k, y, x),
+                             element_costs_at(images, cam, uv, plane_bytes(sweep_uv), inv_scale, guide[r, y, x], per))
+        else:
+            store_element(cost, k, y, x,
+                          element_costs(images, cam, sweep_uv, inv_scale, guide[r, y, x], k * per, per, y, x))
+
+    @wp.kernel(enable_backward=False, name="matching_cost_cells", module="unique")
+    def matching_cost_cells(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
+                            sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int,
+                            cost: wp.array3d(dtype=Any)):
+        """``matching_cost`` with one thread per cell for all its candidates (launched (R, M, M), rows on axis 1):
+        the cell's camera and reference colour are read once, and its candidates, in turn, sample neighbouring
+        texels along the epipolar curve (cache hits), where ``matching_cost``, whose candidate index varies
+        slowest, sweeps the whole image once per element. The same values. The candidates are taken an element
+        at a time (``coststore``)."""
+        r, y, x = wp.tid()
+        y = y + row0
+        e = cost.shape[0] / selected.shape[0]
+        cam = selected[r, y, x]
+        if cam < 0:  # no camera sees the cell
+            for k in range(r * e, (r + 1) * e):
+                store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
+            return
+        per = element_slices(cost)
+        g = guide[r, y, x]
+        if wp.static(direct != 0):
+            uv_plane = plane_bytes(sweep_uv)
+            uv = element_address(sweep_uv, r * e * per, y, x)
+            out = element_address(cost, r * e, y, x)
+            out_plane = plane_bytes(cost)
+            for k in range(e):
+                store_element_at(cost, out + wp.uint64(k) * out_plane,
+                                 element_costs_at(images, cam, uv + wp.uint64(k * per) * uv_plane, uv_plane, inv_scale,
+                                                  g, per))
+        else:
+            for k in range(r * e, (r + 1) * e):
+                store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
+
+    return matching_cost, matching_cost_cells
+
+
+# Each compiled for one addressing, indexed [0] or by offsets [1], as ``aggregate.downsample_cost``.
+matching_cost, matching_cost_cells = zip(*(_matching_kernels(direct) for direct in (0, 1)))
 
 
 MATCHING_ORDERS = ("candidates", "cells")  # matching_cost, matching_cost_cells
@@ -346,11 +355,12 @@ def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.ar
                          f"{references} reference(s) of guides {tuple(guide.shape)} and selections "
                          f"{tuple(selected.shape)}")
     direct = coststore.DIRECT_LOADS if direct is None else direct
-    inputs.append(int(bool(direct) and sweep_uv.is_contiguous and cost.is_contiguous))
+    direct = int(bool(direct) and sweep_uv.is_contiguous and cost.is_contiguous)
     if order == "candidates":
-        launch_rows(matching_cost, (elements, m_rows, m_cols), inputs, [cost], device, row_bands, row_axis=1)
+        launch_rows(matching_cost[direct], (elements, m_rows, m_cols), inputs, [cost], device, row_bands,
+                    row_axis=1)
     else:
-        launch_rows(matching_cost_cells, (references, m_rows, m_cols), inputs, [cost], device, row_bands,
+        launch_rows(matching_cost_cells[direct], (references, m_rows, m_cols), inputs, [cost], device, row_bands,
                     row_axis=1)
 
 

@@ -11,6 +11,7 @@ loads their modules and instantiates the generic kernels' overloads, then compil
 module it loaded (each with all its kernels, launched or not). In a fresh process, so that the
 set of modules does not depend on which tests ran before.
 """
+import itertools
 import json
 import os
 import subprocess
@@ -58,14 +59,24 @@ def _exercise():
         camera.ray_table(cam, "cpu", "float32")
         if shape != housing.NONE:  # the projection through the housing (each shape's from_water)
             camera.project(cam, wp.array(np.array([[0.1, 0.05, 2.0]]), dtype=wp.vec3, device="cpu"))
+    # The cost kernels compiled for the other addressing (coststore.DIRECT_LOADS: the default's in the runs above).
+    default = coststore.DIRECT_LOADS
+    try:
+        coststore.DIRECT_LOADS = 1 - default
+        bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
+                         matching_order="cells")
+        bench_stitch.run("cpu", "tiny", repeats=1, warmup=1)
+    finally:
+        coststore.DIRECT_LOADS = default
     # The pyramid's per-slice kernels and its small levels in one launch, which only CUDA runs by default, in
-    # every cost storage.
+    # every cost storage and both addressings.
     from uwkernels import aggregate
 
     for precision in coststore.PRECISIONS:
         dtype = coststore.dtype_of(precision)
-        for small_threads in (0, 1):
-            pyr = aggregate.Pyramid(4, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30, small_threads=small_threads)
+        for small_threads, direct in itertools.product((0, 1), (0, 1)):
+            pyr = aggregate.Pyramid(4, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30, small_threads=small_threads,
+                                    direct_loads=direct)
             cost = coststore.empty(4, 12, 12, dtype, "cpu")
             cost.zero_()
             pyr.run(cost, wp.zeros((12, 12), dtype=wp.vec3, device="cpu"))
@@ -102,9 +113,12 @@ def test_kernels_compile_for_cuda(tmp_path):
     result = json.loads(report.read_text())
     names = set(result)
     # The exercise reached what it is meant to cover (else the check would pass on nothing).
-    for expected in ("uwkernels.stitch", "uwkernels.aggregate", "uwkernels.sweep", "uwkernels.depth",
-                     "uwkernels.render", "render_camera", "blend_table", "small_levels"):
+    for expected in ("uwkernels.stitch", "uwkernels.sweep", "uwkernels.render", "render_camera", "blend_table"):
         assert any(expected in n for n in names), f"{expected} was not loaded by the exercise: {sorted(names)}"
+    # The cost kernels, one module for each addressing (indexed, by offsets).
+    for expected in ("matching_cost_cells", "downsample_cost", "upsample_mix", "small_levels",
+                     "upsample_winner_takes_all"):
+        assert sum(n.startswith(expected + "_") for n in names) == 2, (expected, sorted(names))
     pairs = len(MODELS) + len(housing.SHAPES)  # every lens in air, the fisheye in every housing shape
     assert sum("ray_table" in n for n in names) == pairs, sorted(names)
     assert sum("project_points" in n for n in names) >= len(housing.SHAPES), sorted(names)

@@ -264,9 +264,9 @@ def test_matching_cost_of_a_known_shift(device, rng):
     cost = wp.zeros((n, h, w), dtype=wp.float32, device=device)
     # in three row bands (threads on the CPU, one launch on CUDA): the same cells as one launch
     planes = (1, h, w)  # the kernels take R references' planes
-    bands.launch_rows(sweep.matching_cost, (n, h, w),
+    bands.launch_rows(sweep.matching_cost[0], (n, h, w),
                       [images.to(device), wp.array(guide.reshape(*planes, 3), dtype=wp.vec3, device=device),
-                       wp.array(selected.reshape(planes), dtype=wp.int32, device=device), packed, 1.0 / scale, 0],
+                       wp.array(selected.reshape(planes), dtype=wp.int32, device=device), packed, 1.0 / scale],
                       [cost], device, 3, row_axis=1)
     c = cost.numpy()
     # One thread per cell for all candidates, in row bands: the same costs.
@@ -289,10 +289,10 @@ def test_matching_cost_of_a_known_shift(device, rng):
         sweep.launch_matching(images.to(device), None, None, packed, 1.0, cells, device, order="rows")
     for precision in ("half", "fixed16"):  # the 16-bit storages hold the float32 cost as coststore encodes it
         stored = wp.zeros((n, h, w), dtype=coststore.dtype_of(precision), device=device)
-        wp.launch(sweep.matching_cost, dim=(n, h, w), device=device,
+        wp.launch(sweep.matching_cost[0], dim=(n, h, w), device=device,
                   inputs=[images.to(device), wp.array(guide.reshape(*planes, 3), dtype=wp.vec3, device=device),
-                          wp.array(selected.reshape(planes), dtype=wp.int32, device=device), packed, 1.0 / scale, 0,
-                          0], outputs=[stored])
+                          wp.array(selected.reshape(planes), dtype=wp.int32, device=device), packed, 1.0 / scale, 0],
+                  outputs=[stored])
         np.testing.assert_allclose(coststore.decode(stored.numpy()), c, rtol=1e-3, atol=2.0 / coststore.FIXED_STEPS)
     sqrt8 = wp.zeros((n, h, w), dtype=coststore.dtype_of("sqrt8"), device=device)  # and the 8-bit code, by cell
     sweep.launch_matching(images.to(device), wp.array(guide, dtype=wp.vec3, device=device),
@@ -395,7 +395,7 @@ def test_pyramid_downsample_matches_reference(device, rng, precision):
     for group, direct in itertools.product((n, 1), (0, 1)):
         out = wp.zeros((R * n, hc, wc), dtype=level_dtype, device=device)
         g = wp.zeros((R, hc, wc), dtype=wp.vec3, device=device)
-        bands.launch_rows(aggregate.downsample_cost, (R * n // group, hc, wc), inputs + [direct, group], [out, g],
+        bands.launch_rows(aggregate.downsample_cost[direct], (R * n // group, hc, wc), inputs + [group], [out, g],
                           device, 2, row_axis=1)
         results[group, direct] = out.numpy(), g.numpy()
         for r in range(R):
@@ -523,7 +523,7 @@ def test_pyramid_upsample_matches_reference(device, rng, precision):
     results = {}
     for group, direct in itertools.product((n, 1), (0, 1)):  # as in test_pyramid_downsample_matches_reference
         out = wp.zeros((R * n, h, w), dtype=level_dtype, device=device)
-        bands.launch_rows(aggregate.upsample_mix, (R * n // group, h, w), inputs + [direct, group], [out], device, 2,
+        bands.launch_rows(aggregate.upsample_mix[direct], (R * n // group, h, w), inputs + [group], [out], device, 2,
                           row_axis=1)
         results[group, direct] = out.numpy()
         for r in range(R):

@@ -36,9 +36,10 @@ FAR_SENTINEL = wp.constant(3.0e38)  # "no distance yet" in the depth buffer (ato
 # occupancy), the inpainting 68 (37.5 %), the blend 48 (62.5 %). The frame (graph replay, same card): the
 # inpainting capped at 56 1.316 ms, at 64 1.328, uncapped 1.365; the rasteriser at 48 1.365, at 40 1.387.
 # Written as one step function for both sides (``_march_step``), the uncapped inpainting alone made the frame
-# 1.323 ms; the cap was not timed on that kernel, so it stays uncapped.
+# 1.323 ms; capped at 56 that kernel made it 1.319 ms against 1.338 uncapped (another H200, the same run:
+# profiling/results/2026-12-23-h200).
 RASTER_REGISTERS = 0
-INPAINT_REGISTERS = 0
+INPAINT_REGISTERS = 56
 BLEND_REGISTERS = 0
 
 

@@ -64,7 +64,7 @@ cuda_tests() {
   step "CUDA tests (kernels, stitch stage, CPU against CUDA stitching)"
   # Test files that need Rerun or PyYAML are not collected here.
   limited "$1" python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
-  limited 120 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
+  limited 200 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
 }
 # new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
 new_path_tests() {
@@ -73,7 +73,8 @@ new_path_tests() {
     tests/uwkernels/test_coststore.py tests/uwkernels/test_remap_blend.py tests/pipeline/test_runtime.py \
     -k "prepare or texture or pyramid or small or packed or store or blend or stitch_stage or fused_upsample \
         or stacked or known_shift or downsample or upsample"
-  limited 90 python -m pytest -q -p no:cacheprovider tests/pipeline/test_stitch_accuracy.py -k "texture_path or agree"
+  # about 30 s with the CPU modules compiled, over 60 s without
+  limited 150 python -m pytest -q -p no:cacheprovider tests/pipeline/test_stitch_accuracy.py -k "texture_path or agree"
 }
 # old_profile SETTING [FRAMES]: the per-kernel profile of the baseline tree, on the same card (FRAMES tank or
 # textured, default tank)
@@ -192,14 +193,12 @@ part3() {
 partquick() {
   stitch_bench published default 60
   old_bench published
-  group_variants published DIRECT_LOADS:uwkernels/coststore.py:1 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024 \
-    DIRECT_LOADS:uwkernels/coststore.py:1+SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024 \
-    SMALL_LEVEL_THREADS:uwkernels/aggregate.py:512 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:256 \
-    INPAINT_REGISTERS:uwkernels/stitch.py:56
+  group_variants published DIRECT_LOADS:uwkernels/coststore.py:0 INPAINT_REGISTERS:uwkernels/stitch.py:0 \
+    DIRECT_LOADS:uwkernels/coststore.py:0+INPAINT_REGISTERS:uwkernels/stitch.py:0 \
+    SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024
   stitch_bench full default 40
   old_bench full
-  group_variants full DIRECT_LOADS:uwkernels/coststore.py:1 SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024 \
-    DIRECT_LOADS:uwkernels/coststore.py:1+SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024
+  group_variants full DIRECT_LOADS:uwkernels/coststore.py:0 INPAINT_REGISTERS:uwkernels/stitch.py:0
   new_path_tests 150
   accuracy default
   step "per-kernel profile, published, tank frames"

@@ -449,7 +449,7 @@ class Pyramid:
         if small_threads is None:
             small_threads = SMALL_LEVEL_THREADS if cuda else 0
         self.small_threads = int(small_threads) if self.first_small < len(self.shapes) else 0
-        self.direct = int(bool(coststore.DIRECT_LOADS if direct_loads is None else direct_loads))
+        self.direct = coststore.addressing(direct_loads)
         if not cuda and self.small_threads > 1:
             raise ValueError(f"on the CPU the small levels' kernel runs one thread per element (its threads do not "
                              f"wait for each other): small_threads must be 0 or 1, got {small_threads}")
@@ -554,7 +554,7 @@ class Pyramid:
         """The addressing (the index into ``downsample_cost`` and the other kernels' pairs) of the kernels
         that read level ``level``'s volume: the pyramid's own levels are contiguous; level 0 is the caller's,
         addressed by offsets only where it is contiguous."""
-        return self.direct if level > 0 or self.costs[0].is_contiguous else 0
+        return self.direct if level > 0 else coststore.addressing(self.direct, self.costs[0])
 
     def _group(self, level: int) -> int:
         """The elements a thread of the level's kernels takes: one at the levels run by slice, else

@@ -69,6 +69,14 @@ def dtype_of(precision: str):
         raise ValueError(f"cost precision must be one of {', '.join(PRECISIONS)}, got {precision!r}") from None
 
 
+def addressing(direct, *arrays) -> int:
+    """The addressing a cost kernel takes for ``arrays`` (the index into its pair, ``aggregate.downsample_cost``
+    and the others): by offsets (1) where ``direct`` (default DIRECT_LOADS) asks for it and every array is
+    contiguous, else indexed (0)."""
+    direct = DIRECT_LOADS if direct is None else direct
+    return int(bool(direct) and all(a.is_contiguous for a in arrays))
+
+
 def default_precision(candidates: int) -> str:
     """The default storage of a volume of ``candidates`` candidates: DEFAULT_PRECISION where they fill whole
     words, UNPACKED_DEFAULT (the same costs) otherwise."""

@@ -354,8 +354,7 @@ def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.ar
         raise ValueError(f"the cost volume's {elements} elements over {m_rows}x{m_cols} cells do not stack "
                          f"{references} reference(s) of guides {tuple(guide.shape)} and selections "
                          f"{tuple(selected.shape)}")
-    direct = coststore.DIRECT_LOADS if direct is None else direct
-    direct = int(bool(direct) and sweep_uv.is_contiguous and cost.is_contiguous)
+    direct = coststore.addressing(direct, sweep_uv, cost)
     if order == "candidates":
         launch_rows(matching_cost[direct], (elements, m_rows, m_cols), inputs, [cost], device, row_bands,
                     row_axis=1)

@@ -143,3 +143,15 @@ def test_command_line_names_agree_with_the_storages():
     for choice in DEVICE_KERNEL_DEFAULTS.values():
         assert choice["image_precision"] in argtypes.IMAGE_PRECISIONS
         assert choice["sampler"] in argtypes.SAMPLERS and choice["matching_order"] in argtypes.MATCHING_ORDERS
+
+
+def test_addressing_by_offsets_only_where_asked_and_contiguous(monkeypatch):
+    whole = coststore.empty(8, 6, 5, wp.uint16, "cpu")
+    part = coststore.candidate_view(whole, 2, 4)  # a candidate range: contiguous planes
+    strided = whole[:, ::2]  # every other row: not contiguous
+    assert part.is_contiguous and not strided.is_contiguous
+    assert coststore.addressing(1, whole, part) == 1 and coststore.addressing(1) == 1
+    assert coststore.addressing(1, whole, strided) == 0 and coststore.addressing(0, whole) == 0
+    for default in (0, 1):
+        monkeypatch.setattr(coststore, "DIRECT_LOADS", default)
+        assert coststore.addressing(None, whole) == default

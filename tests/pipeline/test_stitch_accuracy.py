@@ -5,26 +5,16 @@ the exact refractive model and with a Double Sphere lens fitted to each camera i
 The physical model must win on every published metric.
 """
 
-import numpy as np
 import pytest
 
-from pipeline.presets import make
 from pipeline.rig import Rig
 from pipeline.stitching import StitchConfig
-from profiling import eval_stitch
+from profiling import compare_devices, eval_stitch
 
 
 @pytest.fixture(scope="module")
 def underwater():
-    from pipeline.synth import scenes
-    from pipeline.synth.render import SynthSettings
-
-    rig = Rig([c.scaled(0.12) for c in make("uwa360").cameras], name="uwa360")
-    renderer, frames = eval_stitch.render(rig, scenes.tank(), SynthSettings(supersample=2, water="clear"), "cpu",
-                                          np.eye(4))
-    centre = rig.panorama_centre()
-    truth = eval_stitch.truth_panorama(renderer, centre, 256, 128, "cpu")
-    return rig, frames, truth
+    return compare_devices.scene(0.12, (256, 128))  # the rig, its frames and the truth panorama
 
 
 def test_physical_model_beats_inair_double_sphere(underwater):
@@ -53,11 +43,10 @@ def test_cpu_and_cuda_agree(underwater):
                        sampler="kernel", matching_order="candidates")
     _, cpu, _ = eval_stitch.evaluate(rig, frames, *truth, cfg, "cpu", "cpu")
     _, gpu, _ = eval_stitch.evaluate(rig, frames, *truth, cfg, "cuda:0", "cuda")
-    both = (cpu["distance"] > 0) & (gpu["distance"] > 0)
-    assert both.mean() > 0.5
-    rel = np.abs(cpu["distance"][both] - gpu["distance"][both]) / cpu["distance"][both]
-    assert np.mean(rel < 1e-3) > 0.99
-    assert np.mean(np.abs(cpu["rgb"].astype(int) - gpu["rgb"].astype(int)) <= 1) > 0.99
+    agree = compare_devices.agreement(cpu, gpu)
+    assert agree["both"] > 0.5
+    assert agree["within_0.001"] > 0.99
+    assert agree["rgb_within_1"] > 0.99
 
 
 def test_cuda_texture_path_prepares_no_image_array_and_keeps_the_panorama(underwater):
@@ -79,17 +68,14 @@ def test_cuda_texture_path_prepares_no_image_array_and_keeps_the_panorama(underw
     m_cpu, cpu, st_cpu = eval_stitch.evaluate(rig, frames, *truth, st_gpu.config, "cpu", "cpu")
     assert st_gpu.config.sampler == "texture" and st_gpu.images is None and st_gpu.sampled is not None
     assert st_cpu.images is not None and st_cpu.sampled is not st_cpu.images
-    both = (cpu["distance"] > 0) & (gpu["distance"] > 0)
-    assert both.mean() > 0.5 and np.mean((cpu["distance"] > 0) != (gpu["distance"] > 0)) < 0.005
-    rel = np.abs(cpu["distance"][both] - gpu["distance"][both]) / cpu["distance"][both]
+    agree = compare_devices.agreement(cpu, gpu)
+    assert agree["both"] > 0.5 and agree["only_one"] < 0.005, agree
     # On an H200: 54 % within 0.1 %, 96.4 % within 1 %, 98.2 % within 5 %.
-    assert np.median(rel) < 2e-3 and np.mean(rel < 1e-2) > 0.95 and np.mean(rel < 5e-2) > 0.97, \
-        (np.median(rel), np.mean(rel < 1e-2), np.mean(rel < 5e-2))
+    assert agree["rel_median"] < 2e-3 and agree["within_0.01"] > 0.95 and agree["within_0.05"] > 0.97, agree
     # As accurate: the issue's "metrics within 1 %" on the inverse distance and the colours (on an H200 the
     # texture units' panorama is the better by 0.5 % in inverse-distance MAE; bad_0.1, 76 of 31750 cells
     # here, by 1 %).
     assert abs(m_gpu["inv_mae"] - m_cpu["inv_mae"]) < 0.01 * m_cpu["inv_mae"], (m_gpu["inv_mae"], m_cpu["inv_mae"])
     assert abs(m_gpu["bad_0.1"] - m_cpu["bad_0.1"]) < 0.02 * m_cpu["bad_0.1"], (m_gpu["bad_0.1"], m_cpu["bad_0.1"])
     assert abs(m_gpu["psnr"] - m_cpu["psnr"]) < 0.05 and abs(m_gpu["ssim"] - m_cpu["ssim"]) < 1e-3
-    diff = np.abs(cpu["rgb"].astype(int) - gpu["rgb"].astype(int))
-    assert np.mean(diff <= 1) > 0.99 and np.mean(diff <= 3) > 0.999, (np.mean(diff <= 1), diff.max())
+    assert agree["rgb_within_1"] > 0.99 and agree["rgb_within_3"] > 0.999, agree

@@ -78,32 +78,44 @@ def _spatial(m: int, n: int):
 
 
 @wp.func
+def _neighbour(cy: int, cx: int, n9: int, h: int, w: int):
+    """Neighbour n9 (row-major over the 3x3 stencil) of cell (cy, cx), clamped into an h x w grid, and
+    whether it lies inside unclamped."""
+    yy = cy + n9 / 3 - 1
+    xx = cx + n9 % 3 - 1
+    inside = yy >= 0 and yy < h and xx >= 0 and xx < w
+    return wp.clamp(yy, 0, h - 1), wp.clamp(xx, 0, w - 1), inside
+
+
+@wp.func
 def _down_weights(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int, inv_two_sigma2: float):
     """eq. 19's nine weights around fine cell (cy, cx) of reference r (0 outside the grid) and 1 / their
-    sum."""
+    sum. Every neighbour's colour is loaded, clamped into the grid, and an outside weight zeroed after: no
+    load waits behind a branch, so the nine are in flight at once (the sums are those of adding the inside
+    weights alone)."""
     hf = guide.shape[1]
     wf = guide.shape[2]
     centre = guide[r, cy, cx]
     wgt = wp.vector(dtype=wp.float32, length=9)
     tau = float(0.0)
     for n9 in range(9):
-        yy = cy + n9 / 3 - 1
-        xx = cx + n9 % 3 - 1
-        if yy >= 0 and yy < hf and xx >= 0 and xx < wf:
-            wv = _spatial(n9 % 3 - 1, n9 / 3 - 1) * _colour_weight(centre, guide[r, yy, xx], inv_two_sigma2)
-            wgt[n9] = wv
-            tau = tau + wv
+        yy, xx, inside = _neighbour(cy, cx, n9, hf, wf)
+        wv = _spatial(n9 % 3 - 1, n9 / 3 - 1) * _colour_weight(centre, guide[r, yy, xx], inv_two_sigma2)
+        wv = wp.where(inside, wv, 0.0)
+        wgt[n9] = wv
+        tau = tau + wv
     return wgt, 1.0 / tau
 
 
 @wp.func
 def _down_element(fine: wp.array3d(dtype=Any), k: int, cy: int, cx: int,
                   wgt: wp.types.vector(length=9, dtype=wp.float32), inv_tau: float):
-    """eq. 19 on element k's candidates around fine cell (cy, cx)."""
+    """eq. 19 on element k's candidates around fine cell (cy, cx): the nine neighbours loaded clamped into
+    the grid, an outside one's zero weight adding nothing (finite costs)."""
     acc = wp.vec4(0.0)
     for n9 in range(9):
-        if wgt[n9] > 0.0:
-            acc = acc + wgt[n9] * load_element(fine, k, cy + n9 / 3 - 1, cx + n9 % 3 - 1)
+        yy, xx, inside = _neighbour(cy, cx, n9, fine.shape[1], fine.shape[2])
+        acc = acc + wgt[n9] * load_element(fine, k, yy, xx)
     return acc * inv_tau
 
 
@@ -123,11 +135,12 @@ def _down_element_at(fine: wp.array3d(dtype=Any), centre: wp.uint64, row: wp.int
 @wp.func
 def _down_guide(guide: wp.array3d(dtype=wp.vec3), r: int, cy: int, cx: int,
                 wgt: wp.types.vector(length=9, dtype=wp.float32), inv_tau: float):
-    """The guidance image downsampled by the filter of its own weights (eq. 19 applied to the colours)."""
+    """The guidance image downsampled by the filter of its own weights (eq. 19 applied to the colours;
+    neighbours loaded clamped, as ``_down_element``)."""
     acc = wp.vec3(0.0)
     for n9 in range(9):
-        if wgt[n9] > 0.0:
-            acc = acc + wgt[n9] * guide[r, cy + n9 / 3 - 1, cx + n9 % 3 - 1]
+        yy, xx, inside = _neighbour(cy, cx, n9, guide.shape[1], guide.shape[2])
+        acc = acc + wgt[n9] * guide[r, yy, xx]
     return acc * inv_tau
 
 
@@ -151,7 +164,16 @@ def _down_cell(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), pl
         plane_out = wp.uint64(coarse.shape[1] * coarse.shape[2] * element_bytes(coarse))
         src = element_address(fine, k0, cy, cx)
         dst = element_address(coarse, k0, y, x)
-        for k in range(group):
+        # Two elements at a time: both elements' eighteen loads are issued before either store (a store may
+        # alias the next loads, so the compiler would not move those above it).
+        k = int(0)
+        while k + 1 < group:
+            a = _down_element_at(fine, src + wp.uint64(k) * plane_in, row, wgt, inv_tau)
+            b = _down_element_at(fine, src + wp.uint64(k + 1) * plane_in, row, wgt, inv_tau)
+            store_element_at(coarse, dst + wp.uint64(k) * plane_out, a)
+            store_element_at(coarse, dst + wp.uint64(k + 1) * plane_out, b)
+            k = k + 2
+        if k < group:
             store_element_at(coarse, dst + wp.uint64(k) * plane_out,
                              _down_element_at(fine, src + wp.uint64(k) * plane_in, row, wgt, inv_tau))
     else:
@@ -201,12 +223,12 @@ def upsample_stencil(fine_guide: wp.array3d(dtype=wp.vec3), coarse_guide: wp.arr
 def mix_with_coarse(f: wp.vec4, coarse: wp.array3d(dtype=Any), k: int, cells: wp.vec4i, w: wp.vec4, lam: float,
                     use_up: bool):
     """C'(p) = (1 - lambda) C(p) + lambda U(p) for the candidates of element k, C(p) = f (see the module
-    docstring)."""
-    up = f
-    if use_up:
-        up = (w[0] * load_element(coarse, k, cells[0], cells[1]) + w[1] * load_element(coarse, k, cells[0], cells[3])
-              + w[2] * load_element(coarse, k, cells[2], cells[1]) + w[3] * load_element(coarse, k, cells[2], cells[3]))
-    return (1.0 - lam) * f + lam * up
+    docstring); U(p) = C(p) where no coarse cell resembles the pixel (``use_up`` false). The four coarse
+    elements are loaded either way (the stencil's cells are inside the grid), so that no branch stands
+    between their loads and the fine element's."""
+    up = (w[0] * load_element(coarse, k, cells[0], cells[1]) + w[1] * load_element(coarse, k, cells[0], cells[3])
+          + w[2] * load_element(coarse, k, cells[2], cells[1]) + w[3] * load_element(coarse, k, cells[2], cells[3]))
+    return (1.0 - lam) * f + lam * wp.where(use_up, up, f)
 
 
 @wp.func
@@ -229,12 +251,10 @@ def mix_with_coarse_at(f: wp.vec4, coarse: wp.array3d(dtype=Any), first: wp.uint
                        w: wp.vec4, lam: float, use_up: bool):
     """``mix_with_coarse`` with the stencil's four elements at byte addresses first, first + dx, first + dy,
     first + dy + dx (``stencil_offsets``): the same arithmetic."""
-    up = f
-    if use_up:
-        up = (w[0] * load_element_at(coarse, first) + w[1] * load_element_at(coarse, offset_address(first, dx))
-              + w[2] * load_element_at(coarse, offset_address(first, dy))
-              + w[3] * load_element_at(coarse, offset_address(first, dy + dx)))
-    return (1.0 - lam) * f + lam * up
+    up = (w[0] * load_element_at(coarse, first) + w[1] * load_element_at(coarse, offset_address(first, dx))
+          + w[2] * load_element_at(coarse, offset_address(first, dy))
+          + w[3] * load_element_at(coarse, offset_address(first, dy + dx)))
+    return (1.0 - lam) * f + lam * wp.where(use_up, up, f)
 
 
 @wp.func
@@ -249,11 +269,22 @@ def _up_cell(fine: wp.array3d(dtype=Any), fine_guide: wp.array3d(dtype=wp.vec3),
         first = element_address(coarse, k0, cells[0], cells[1])
         dst = element_address(out, k0, y, x)
         dx, dy = stencil_offsets(coarse, cells)
-        for k in range(group):
-            f = load_element_at(fine, src + wp.uint64(k) * plane_bytes(fine))
-            store_element_at(out, dst + wp.uint64(k) * plane_bytes(out),
-                             mix_with_coarse_at(f, coarse, first + wp.uint64(k) * plane_bytes(coarse), dx, dy, w,
-                                                lam, use_up))
+        pf = plane_bytes(fine)
+        pc = plane_bytes(coarse)
+        po = plane_bytes(out)
+        k = int(0)
+        while k + 1 < group:  # two elements' loads before either store, as ``_down_cell``
+            a = mix_with_coarse_at(load_element_at(fine, src + wp.uint64(k) * pf), coarse, first + wp.uint64(k) * pc,
+                                   dx, dy, w, lam, use_up)
+            b = mix_with_coarse_at(load_element_at(fine, src + wp.uint64(k + 1) * pf), coarse,
+                                   first + wp.uint64(k + 1) * pc, dx, dy, w, lam, use_up)
+            store_element_at(out, dst + wp.uint64(k) * po, a)
+            store_element_at(out, dst + wp.uint64(k + 1) * po, b)
+            k = k + 2
+        if k < group:
+            store_element_at(out, dst + wp.uint64(k) * po,
+                             mix_with_coarse_at(load_element_at(fine, src + wp.uint64(k) * pf), coarse,
+                                                first + wp.uint64(k) * pc, dx, dy, w, lam, use_up))
     else:
         for k in range(k0, k0 + group):
             store_element(out, k, y, x, mixed_cost(fine, coarse, k, y, x, cells, w, lam, use_up))

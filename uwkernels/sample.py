@@ -122,19 +122,12 @@ def bilinear(img: CameraTextures, cam: int, uv: wp.vec2):
 
 
 @wp.func
-def bilinear(img: wp.array3d(dtype=Any), cam: int, uv: wp.vec2):
-    """Bilinear sample of camera ``cam`` of a stacked (ncam, H, W) image (``IMAGE_PRECISIONS``) at pixel uv
-    (centres at integers). Returns (colour, valid); valid is False outside [0, W-1] x [0, H-1]."""
-    h = img.shape[1]
-    w = img.shape[2]
+def _bilinear_inside(img: wp.array3d(dtype=Any), cam: int, uv: wp.vec2):
+    """``bilinear``'s colour at a pixel inside the image, without the test."""
     x = uv[0]
     y = uv[1]
-    if not (x >= 0.0 and y >= 0.0 and x <= float(w - 1) and y <= float(h - 1)):
-        return wp.vec3(0.0), False
-    x0 = wp.min(int(x), w - 2)
-    y0 = wp.min(int(y), h - 2)
-    x0 = wp.max(x0, 0)
-    y0 = wp.max(y0, 0)
+    x0 = wp.max(wp.min(int(x), img.shape[2] - 2), 0)
+    y0 = wp.max(wp.min(int(y), img.shape[1] - 2), 0)
     fx = x - float(x0)
     fy = y - float(y0)
     c00 = texel(img, cam, y0, x0)
@@ -143,7 +136,68 @@ def bilinear(img: wp.array3d(dtype=Any), cam: int, uv: wp.vec2):
     c11 = texel(img, cam, y0 + 1, x0 + 1)
     top = c00 + fx * (c01 - c00)
     bot = c10 + fx * (c11 - c10)
-    return top + fy * (bot - top), True
+    return top + fy * (bot - top)
+
+
+@wp.func
+def bilinear(img: wp.array3d(dtype=Any), cam: int, uv: wp.vec2):
+    """Bilinear sample of camera ``cam`` of a stacked (ncam, H, W) image (``IMAGE_PRECISIONS``) at pixel uv
+    (centres at integers). Returns (colour, valid); valid is False outside [0, W-1] x [0, H-1]."""
+    x = uv[0]
+    y = uv[1]
+    if not (x >= 0.0 and y >= 0.0 and x <= float(img.shape[2] - 1) and y <= float(img.shape[1] - 1)):
+        return wp.vec3(0.0), False
+    return _bilinear_inside(img, cam, uv), True
+
+
+@wp.func
+def image_size(img: CameraTextures):
+    """(width, height) of the cameras' images."""
+    return img.width, img.height
+
+
+@wp.func
+def image_size(img: wp.array3d(dtype=Any)):
+    return img.shape[2], img.shape[1]
+
+
+@wp.func
+def inside_image(uv: wp.vec2, width: int, height: int):
+    """uv within [0, W-1] x [0, H-1] (``bilinear``'s validity; False for NaN), and uv clamped there."""
+    inside = uv[0] >= 0.0 and uv[1] >= 0.0 and uv[0] <= float(width - 1) and uv[1] <= float(height - 1)
+    return inside, wp.vec2(wp.clamp(uv[0], 0.0, float(width - 1)), wp.clamp(uv[1], 0.0, float(height - 1)))
+
+
+@wp.func
+def _texture4(t: wp.Texture2D, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
+    """Four filtered samples of one texture at pixels a..d (texel centres at integers)."""
+    half = wp.vec2(0.5, 0.5)
+    sa = wp.texture_sample(t, a + half, dtype=wp.vec4)
+    sb = wp.texture_sample(t, b + half, dtype=wp.vec4)
+    sc = wp.texture_sample(t, c + half, dtype=wp.vec4)
+    sd = wp.texture_sample(t, d + half, dtype=wp.vec4)
+    return (wp.vec3(sa[0], sa[1], sa[2]), wp.vec3(sb[0], sb[1], sb[2]), wp.vec3(sc[0], sc[1], sc[2]),
+            wp.vec3(sd[0], sd[1], sd[2]))
+
+
+@wp.func
+def bilinear4(img: CameraTextures, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
+    """``bilinear`` of camera cam at four pixels inside the image (``inside_image``'s clamped pixels; no
+    validity test): the camera chosen once, the four samples issued together."""
+    if cam == 0:
+        return _texture4(img.t0, a, b, c, d)
+    if cam == 1:
+        return _texture4(img.t1, a, b, c, d)
+    if cam == 2:
+        return _texture4(img.t2, a, b, c, d)
+    return _texture4(img.t3, a, b, c, d)
+
+
+@wp.func
+def bilinear4(img: wp.array3d(dtype=Any), cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
+    """The image array's ``bilinear4``: the sixteen texel loads issued together."""
+    return (_bilinear_inside(img, cam, a), _bilinear_inside(img, cam, b), _bilinear_inside(img, cam, c),
+            _bilinear_inside(img, cam, d))
 
 
 def inverse_gains(gains) -> np.ndarray:

@@ -30,7 +30,7 @@ from . import camera as camera_mod
 from .bands import as_planes, launch_rows
 from . import coststore
 from .coststore import PACK, element_address, element_slices, plane_bytes, store_element, store_element_at
-from .sample import bilinear
+from .sample import bilinear, bilinear4, image_size, inside_image
 
 # Cost of a candidate the selected camera cannot see: a poor but bounded match on the 0-255 scale, so that
 # the aggregation treats it as evidence against the candidate without letting it swamp its neighbours.
@@ -214,6 +214,13 @@ def reference_colours(images: Any, cams: wp.array(dtype=wp.int32), grid_uv: wp.a
 
 
 @wp.func
+def _absolute_mean(c: wp.vec3, g: wp.vec3):
+    """eq. 17's mean absolute RGB difference."""
+    diff = c - g
+    return (wp.abs(diff[0]) + wp.abs(diff[1]) + wp.abs(diff[2])) / 3.0
+
+
+@wp.func
 def colour_cost(images: Any, cam: int, uv_packed: wp.uint32, inv_scale: float, g: wp.vec3):
     """eq. 17 for one candidate: the mean absolute RGB difference between reference colour g and camera
     cam's bilinear sample at the packed pixel; INVALID_COST where the camera does not see it."""
@@ -221,21 +228,42 @@ def colour_cost(images: Any, cam: int, uv_packed: wp.uint32, inv_scale: float, g
     if seen:
         c, ok = bilinear(images, cam, uv)
         if ok:
-            diff = c - g
-            return (wp.abs(diff[0]) + wp.abs(diff[1]) + wp.abs(diff[2])) / 3.0
+            return _absolute_mean(c, g)
     return float(INVALID_COST)
+
+
+@wp.func
+def four_costs(images: Any, cam: int, q0: wp.uint32, q1: wp.uint32, q2: wp.uint32, q3: wp.uint32, inv_scale: float,
+               g: wp.vec3):
+    """``colour_cost`` of four packed pixels, the same values: each pixel's validity is worked out apart, the
+    pixel clamped into the image, and the four samples issued together (``sample.bilinear4``) with no branch
+    between them, so that a thread waits once for four samples instead of once for each."""
+    width, height = image_size(images)
+    p0, seen0 = unpack_pixel(q0, inv_scale)
+    p1, seen1 = unpack_pixel(q1, inv_scale)
+    p2, seen2 = unpack_pixel(q2, inv_scale)
+    p3, seen3 = unpack_pixel(q3, inv_scale)
+    in0, p0 = inside_image(p0, width, height)
+    in1, p1 = inside_image(p1, width, height)
+    in2, p2 = inside_image(p2, width, height)
+    in3, p3 = inside_image(p3, width, height)
+    c0, c1, c2, c3 = bilinear4(images, cam, p0, p1, p2, p3)
+    bad = float(INVALID_COST)
+    return wp.vec4(wp.where(seen0 and in0, _absolute_mean(c0, g), bad),
+                   wp.where(seen1 and in1, _absolute_mean(c1, g), bad),
+                   wp.where(seen2 and in2, _absolute_mean(c2, g), bad),
+                   wp.where(seen3 and in3, _absolute_mean(c3, g), bad))
 
 
 @wp.func
 def element_costs(images: Any, cam: int, sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, g: wp.vec3,
                   first: int, count: int, y: int, x: int):
-    """eq. 17 for candidates first .. first + count - 1 (count <= 4) of cell (y, x) seen from camera cam
-    (>= 0), in a vec4's first entries: their samples are all issued before the element is stored."""
-    values = wp.vec4(0.0)
-    for j in range(PACK):
-        if j < count:
-            values[j] = colour_cost(images, cam, sweep_uv[first + j, y, x], inv_scale, g)
-    return values
+    """eq. 17 for candidates first .. first + count - 1 (count 1, or PACK: a packed word's) of cell (y, x) seen
+    from camera cam (>= 0), in a vec4's first entries (``four_costs`` for a word)."""
+    if count == PACK:
+        return four_costs(images, cam, sweep_uv[first, y, x], sweep_uv[first + 1, y, x], sweep_uv[first + 2, y, x],
+                          sweep_uv[first + 3, y, x], inv_scale, g)
+    return wp.vec4(colour_cost(images, cam, sweep_uv[first, y, x], inv_scale, g), 0.0, 0.0, 0.0)
 
 
 @wp.func
@@ -249,11 +277,11 @@ def element_costs_at(images: Any, cam: int, uv_address: wp.uint64, uv_plane: wp.
                      g: wp.vec3, count: int):
     """``element_costs`` with the element's first packed entry at byte ``uv_address`` of a contiguous sweep
     grid, its next ones a plane (``uv_plane`` bytes) apart: the same values."""
-    values = wp.vec4(0.0)
-    for j in range(PACK):
-        if j < count:
-            values[j] = colour_cost(images, cam, _packed_at(uv_address + wp.uint64(j) * uv_plane), inv_scale, g)
-    return values
+    if count == PACK:
+        return four_costs(images, cam, _packed_at(uv_address), _packed_at(uv_address + uv_plane),
+                          _packed_at(uv_address + wp.uint64(2) * uv_plane),
+                          _packed_at(uv_address + wp.uint64(3) * uv_plane), inv_scale, g)
+    return wp.vec4(colour_cost(images, cam, _packed_at(uv_address), inv_scale, g), 0.0, 0.0, 0.0)
 
 
 def _matching_kernels(direct: int):

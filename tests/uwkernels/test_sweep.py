@@ -184,6 +184,63 @@ def test_prepare_writes_the_textures_through_their_surfaces(device, rng):
             assert np.array_equal(back.numpy().view(np.uint16), texels[c].view(np.uint16)), c
 
 
+@wp.kernel
+def _four_costs_kernel(images: Any, cams: wp.array(dtype=wp.int32), packed: wp.array2d(dtype=wp.uint32),
+                       inv_scale: float, g: wp.array(dtype=wp.vec3), four: wp.array(dtype=wp.vec4),
+                       one: wp.array(dtype=wp.vec4)):
+    i = wp.tid()
+    four[i] = sweep.four_costs(images, cams[i], packed[i, 0], packed[i, 1], packed[i, 2], packed[i, 3], inv_scale, g[i])
+    one[i] = wp.vec4(sweep.colour_cost(images, cams[i], packed[i, 0], inv_scale, g[i]),
+                     sweep.colour_cost(images, cams[i], packed[i, 1], inv_scale, g[i]),
+                     sweep.colour_cost(images, cams[i], packed[i, 2], inv_scale, g[i]),
+                     sweep.colour_cost(images, cams[i], packed[i, 3], inv_scale, g[i]))
+
+
+def test_four_costs_are_each_candidates_colour_cost(device, rng):
+    """``four_costs`` (a packed word's four samples issued together, on pixels clamped into the image) gives
+    each candidate's ``colour_cost`` (to the bit on the CPU), for every sampler (float32 and float16 image arrays, the
+    texture units) and camera: over the whole image, past every edge (clamped there, and INVALID_COST), on
+    the last pixel, and for the invalid packed word; and the costs agree with a float64 reference."""
+    ncam, h, w = 4, 23, 37
+    texels = rng.uniform(0, 255, size=(ncam, h, w, 4)).astype(np.float16)
+    texels[..., 3] = 0
+    half = wp.array(texels, dtype=wp.vec4h, device=device)
+    textures, per_camera = sample.camera_textures(ncam, w, h, device)
+    sample.fill_textures(per_camera, half)
+    single = wp.array(texels[..., :3].astype(np.float32), dtype=wp.vec3, device=device)
+    m = 3000
+    uv = np.stack([rng.uniform(-3, w + 2, (m, 4)), rng.uniform(-3, h + 2, (m, 4))], -1)
+    uv[0] = [[0, 0], [w - 1, h - 1], [w - 1, 0], [0, h - 1]]
+    scale = sweep.pack_scale(w, h)
+    packed = sweep.pack_pixels(uv, scale)
+    packed[1, 2] = packed[5, :] = 0xFFFFFFFF
+    cams = rng.integers(0, ncam, m).astype(np.int32)
+    g = rng.uniform(0, 255, (m, 3)).astype(np.float32)
+    seen_px = sweep.unpack_pixels(packed, scale)
+    inside = (seen_px[..., 0] >= 0) & (seen_px[..., 0] <= w - 1) & (seen_px[..., 1] >= 0) & (seen_px[..., 1] <= h - 1)
+    assert inside[0].all() and not inside[5].any() and 0.6 < inside.mean() < 0.95
+    for name, images in (("single", single), ("half", half), ("texture", textures)):
+        four = wp.zeros(m, dtype=wp.vec4, device=device)
+        one = wp.zeros(m, dtype=wp.vec4, device=device)
+        wp.launch(_four_costs_kernel, dim=m, device=device,
+                  inputs=[images, wp.array(cams, device=device), wp.array(packed, dtype=wp.uint32, device=device),
+                          1.0 / scale, wp.array(g, dtype=wp.vec3, device=device), four, one])
+        got, want = four.numpy(), one.numpy()
+        if device == "cpu":
+            np.testing.assert_array_equal(got, want, err_msg=name)
+        else:  # the same arithmetic, which the compiler may contract differently in each place
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-4, err_msg=name)
+        assert (got[~inside] == float(sweep.INVALID_COST)).all(), name
+        ref = np.full((m, 4), float(sweep.INVALID_COST))
+        for c in range(ncam):
+            for j in range(4):
+                sel = (cams == c) & inside[:, j]
+                col = stitch_ref.bilinear(texels[c, ..., :3].astype(np.float64), seen_px[sel, j, 0], seen_px[sel, j, 1])
+                ref[sel, j] = np.abs(col - g[sel]).mean(axis=-1)
+        tol = 2e-3 if name != "texture" or device == "cpu" else 2 * 255.0 / 256.0 + 2e-3
+        np.testing.assert_allclose(got[inside], ref[inside], atol=tol, err_msg=name)
+
+
 @pytest.mark.parametrize("order", ["candidates", "cells"])
 def test_stacked_references_match_as_each_alone(device, rng, order):
     """Two references' matching in one launch (their sweep grids, guides, selections and volumes stacked, as

@@ -163,9 +163,10 @@ def image_size(img: wp.array3d(dtype=Any)):
 
 @wp.func
 def inside_image(uv: wp.vec2, width: int, height: int):
-    """uv within [0, W-1] x [0, H-1] (``bilinear``'s validity; False for NaN), and uv clamped there."""
+    """Whether uv lies within [0, W-1] x [0, H-1] (``bilinear``'s validity; False for NaN), and a pixel that
+    does: uv itself, else pixel (0, 0), which every sampler may read without a test."""
     inside = uv[0] >= 0.0 and uv[1] >= 0.0 and uv[0] <= float(width - 1) and uv[1] <= float(height - 1)
-    return inside, wp.vec2(wp.clamp(uv[0], 0.0, float(width - 1)), wp.clamp(uv[1], 0.0, float(height - 1)))
+    return inside, wp.where(inside, uv, wp.vec2(0.0, 0.0))
 
 
 @wp.func
@@ -182,7 +183,7 @@ def _texture4(t: wp.Texture2D, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
 
 @wp.func
 def bilinear4(img: CameraTextures, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
-    """``bilinear`` of camera cam at four pixels inside the image (``inside_image``'s clamped pixels; no
+    """``bilinear`` of camera cam at four pixels inside the image (``inside_image``'s pixels; no
     validity test): the camera chosen once, the four samples issued together."""
     if cam == 0:
         return _texture4(img.t0, a, b, c, d)

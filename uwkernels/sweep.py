@@ -235,9 +235,10 @@ def colour_cost(images: Any, cam: int, uv_packed: wp.uint32, inv_scale: float, g
 @wp.func
 def four_costs(images: Any, cam: int, q0: wp.uint32, q1: wp.uint32, q2: wp.uint32, q3: wp.uint32, inv_scale: float,
                g: wp.vec3):
-    """``colour_cost`` of four packed pixels, the same values: each pixel's validity is worked out apart, the
-    pixel clamped into the image, and the four samples issued together (``sample.bilinear4``) with no branch
-    between them, so that a thread waits once for four samples instead of once for each."""
+    """``colour_cost`` of four packed pixels, the same values: each pixel's validity is worked out apart, an
+    invalid pixel replaced by one inside the image (``sample.inside_image``), and the four samples issued
+    together (``sample.bilinear4``) with no branch between them, so that a thread waits once for four samples
+    instead of once for each."""
     width, height = image_size(images)
     p0, seen0 = unpack_pixel(q0, inv_scale)
     p1, seen1 = unpack_pixel(q1, inv_scale)

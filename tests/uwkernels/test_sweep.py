@@ -197,10 +197,11 @@ def _four_costs_kernel(images: Any, cams: wp.array(dtype=wp.int32), packed: wp.a
 
 
 def test_four_costs_are_each_candidates_colour_cost(device, rng):
-    """``four_costs`` (a packed word's four samples issued together, on pixels clamped into the image) gives
-    each candidate's ``colour_cost`` (to the bit on the CPU), for every sampler (float32 and float16 image arrays, the
-    texture units) and camera: over the whole image, past every edge (clamped there, and INVALID_COST), on
-    the last pixel, and for the invalid packed word; and the costs agree with a float64 reference."""
+    """``four_costs`` (a packed word's four samples issued together, an invalid pixel replaced by one inside the
+    image) gives each candidate's ``colour_cost`` (to the bit on the CPU), for every sampler (float32 and
+    float16 image arrays, the texture units) and camera: over the whole image, past every edge (INVALID_COST
+    there), on the last pixel, and for the invalid packed word; and the costs agree with a float64
+    reference."""
     ncam, h, w = 4, 23, 37
     texels = rng.uniform(0, 255, size=(ncam, h, w, 4)).astype(np.float16)
     texels[..., 3] = 0

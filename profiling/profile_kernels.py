@@ -6,7 +6,8 @@ inpainting see the holes and discontinuities of a real frame). Every kernel laun
 sequence is timed by Warp's CUDA activity timing over ``--repeats`` frames, with any copies and fills it
 records between the kernels (on the GPU runs of 2026-12-21 it recorded none: the texture fills are not
 among them); the table lists per kernel or copy the launches per frame and the median device time per
-frame (all its launches summed).
+frame (all its launches summed); the JSON adds each launch's median (``launch_ms``, in launch order: the
+pyramid's levels one by one).
 Run: python -m profiling.profile_kernels --setting published --frames tank --json out.json
 """
 
@@ -58,6 +59,31 @@ def frame_parser(doc: str, frames: str) -> argparse.ArgumentParser:
     return ap
 
 
+def kernel_rows(runs: list) -> tuple[list, float, float]:
+    """Per kernel (or copy) of the timed runs (``harness.launch_timings``: per run, its activities in launch
+    order): its launches per run, the median over runs of their summed time, and each launch's median in
+    launch order (``launch_ms``; from the runs that launched it as often as the first); largest first. Also
+    the median of a run's summed time, and of its copies' and fills'."""
+    per_run = []
+    copies = []
+    for results in runs:
+        each = defaultdict(list)
+        for r in results:
+            each[r.name].append(r.elapsed)
+        per_run.append(each)
+        copies.append(sum(r.elapsed for r in results if r.filter & (wp.TIMING_MEMCPY | wp.TIMING_MEMSET)))
+    rows = []
+    for name, first in per_run[0].items():
+        launches = len(first)
+        alike = [e[name] for e in per_run if len(e.get(name, ())) == launches]
+        rows.append(dict(kernel=name, launches=launches,
+                         median_ms=float(np.median([sum(e.get(name, ())) for e in per_run])),
+                         launch_ms=[float(v) for v in np.median(np.array(alike), axis=0)]))
+    rows.sort(key=lambda r: -r["median_ms"])
+    total = float(np.median([sum(sum(v) for v in e.values()) for e in per_run]))
+    return rows, total, float(np.median(copies))
+
+
 def profile(device: str, setting_name: str, frames_kind: str, repeats: int, config_overrides: dict | None = None):
     from pipeline.stitching import Stitcher
     from profiling.bench_stitch import setting_config
@@ -68,26 +94,10 @@ def profile(device: str, setting_name: str, frames_kind: str, repeats: int, conf
     for _ in range(3):
         stitcher(frames)
     wp.synchronize_device(device)
-    per_frame = []
-    copies = []  # per frame, the time of the copies and fills the timing records
-    for results in launch_timings(lambda: stitcher(frames), repeats, ACTIVITIES):
-        sums = defaultdict(float)
-        counts = defaultdict(int)
-        for r in results:
-            sums[r.name] += r.elapsed
-            counts[r.name] += 1
-        per_frame.append((sums, counts))
-        copies.append(sum(r.elapsed for r in results if r.filter & (wp.TIMING_MEMCPY | wp.TIMING_MEMSET)))
-    names = list(per_frame[0][0])
-    rows = []
-    for name in names:
-        times = [s.get(name, 0.0) for s, _ in per_frame]
-        rows.append(dict(kernel=name, launches=per_frame[0][1][name], median_ms=float(np.median(times))))
-    rows.sort(key=lambda r: -r["median_ms"])
-    total = float(np.median([sum(s.values()) for s, _ in per_frame]))
+    rows, total, copies = kernel_rows(launch_timings(lambda: stitcher(frames), repeats, ACTIVITIES))
     dist = stitcher.pano_distance.numpy()
     info = dict(setting=setting_name, frames=frames_kind, device=wp.get_device(device).name,
-                kernel_total_ms=total, copies_ms=float(np.median(copies)), pano_valid_fraction=float((dist > 0).mean()),
+                kernel_total_ms=total, copies_ms=copies, pano_valid_fraction=float((dist > 0).mean()),
                 config={k: v for k, v in (config_overrides or {}).items()},
                 **{f: getattr(stitcher.config, f) for f in KERNEL_FIELDS})
     return rows, info

@@ -83,22 +83,25 @@ def _exercise():
 
 
 def _compile_loaded(arch: int) -> dict:
-    """Compile for CUDA every module that has been loaded on the CPU; {module name: error or None}."""
+    """Compile for CUDA every module that has been loaded on the CPU; {module name: error or None}. The
+    modules compile in as many threads as the machine has cores: Warp generates their code one at a time
+    and leaves NVRTC, most of the time, to run in parallel."""
     import tempfile
+    from concurrent.futures import ThreadPoolExecutor
 
     from warp._src import context
 
-    out = {}
+    modules = [m for m in list(context.user_modules.values()) if getattr(m, "execs", None)]
     with tempfile.TemporaryDirectory() as folder:
-        for module in list(context.user_modules.values()):
-            if not getattr(module, "execs", None):
-                continue
+        def compile_one(module):
             try:
                 wp.compile_aot_module(module, arch=arch, module_dir=folder)
-                out[module.name] = None
+                return module.name, None
             except Exception as e:  # reported per module by the test
-                out[module.name] = f"{type(e).__name__}: {e}"
-    return out
+                return module.name, f"{type(e).__name__}: {e}"
+
+        with ThreadPoolExecutor(max_workers=max(1, os.cpu_count() or 1)) as pool:
+            return dict(pool.map(compile_one, modules))
 
 
 def test_kernels_compile_for_cuda(tmp_path):

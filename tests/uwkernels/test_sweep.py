@@ -24,6 +24,13 @@ def _sample_kernel(images: Any, cams: wp.array(dtype=wp.int32), uv: wp.array(dty
     ok[i] = wp.where(v, 1, 0)
 
 
+# The image storages the generic test kernels take, registered up front so that the test module compiles
+# once with all of them, not once more for each new one a test launches.
+_IMAGES = (wp.array3d(dtype=wp.vec3), wp.array3d(dtype=wp.vec4h), sample.CameraTextures)
+for _images in _IMAGES:
+    wp.overload(_sample_kernel, {"images": _images})
+
+
 def _sample(images, uv, device, cams=None):
     """``sample.bilinear`` of ``images`` (an image array or ``CameraTextures``) at pixels uv, of camera
     cams[i] (default 0): (colours, valid)."""
@@ -194,6 +201,10 @@ def _four_costs_kernel(images: Any, cams: wp.array(dtype=wp.int32), packed: wp.a
                      sweep.colour_cost(images, cams[i], packed[i, 1], inv_scale, g[i]),
                      sweep.colour_cost(images, cams[i], packed[i, 2], inv_scale, g[i]),
                      sweep.colour_cost(images, cams[i], packed[i, 3], inv_scale, g[i]))
+
+
+for _images in _IMAGES:
+    wp.overload(_four_costs_kernel, {"images": _images})
 
 
 def test_four_costs_are_each_candidates_colour_cost(device, rng):

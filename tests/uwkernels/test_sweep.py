@@ -82,17 +82,24 @@ def test_half_images_sample_the_float16_texels(device, rng):
     assert np.abs(results["half"][0][inside] - results["single"][0][inside]).max() <= 0.125
 
 
+def _random_textures(rng, ncam, h, w, device):
+    """Random float16 texels (pad 0) of ncam cameras, as a (ncam, h, w) vec4h image array and as
+    ``CameraTextures`` filled from it: (texels, images, textures)."""
+    texels = rng.uniform(0, 255, size=(ncam, h, w, 4)).astype(np.float16)
+    texels[..., 3] = 0
+    images = wp.array(texels, dtype=wp.vec4h, device=device)
+    textures, per_camera = sample.camera_textures(ncam, w, h, device)
+    sample.fill_textures(per_camera, images)
+    return texels, images, textures
+
+
 def test_texture_sampler_matches_the_float16_bilinear(device, rng):
     """``CameraTextures`` through ``bilinear``: the same validity as the array sampler, over the whole image and
     past its edges, for each of four cameras (each slot its own texture); the values are the bilinear sample
     of the float16 texels, to float32 rounding on the CPU (software filter) and within the 1/256 px steps of
     the texture units' weights on CUDA (at most 255/256 of a level per axis at a full-range texel step)."""
     ncam, h, w = 4, 29, 41
-    texels = rng.uniform(0, 255, size=(ncam, h, w, 4)).astype(np.float16)
-    texels[..., 3] = 0
-    images = wp.array(texels, dtype=wp.vec4h, device=device)
-    textures, per_camera = sample.camera_textures(ncam, w, h, device)
-    sample.fill_textures(per_camera, images)
+    texels, images, textures = _random_textures(rng, ncam, h, w, device)
     uv = np.column_stack([rng.uniform(-2, w + 1, 4000), rng.uniform(-2, h + 1, 4000)]).astype(np.float32)
     uv[:4] = [[0.0, 0.0], [w - 1, h - 1], [np.nan, 3.0], [w - 1 + 1e-3, 2.0]]
     cams = rng.integers(0, ncam, len(uv)).astype(np.int32)
@@ -214,11 +221,7 @@ def test_four_costs_are_each_candidates_colour_cost(device, rng):
     there), on the last pixel, and for the invalid packed word; and the costs agree with a float64
     reference."""
     ncam, h, w = 4, 23, 37
-    texels = rng.uniform(0, 255, size=(ncam, h, w, 4)).astype(np.float16)
-    texels[..., 3] = 0
-    half = wp.array(texels, dtype=wp.vec4h, device=device)
-    textures, per_camera = sample.camera_textures(ncam, w, h, device)
-    sample.fill_textures(per_camera, half)
+    texels, half, textures = _random_textures(rng, ncam, h, w, device)
     single = wp.array(texels[..., :3].astype(np.float32), dtype=wp.vec3, device=device)
     m = 3000
     uv = np.stack([rng.uniform(-3, w + 2, (m, 4)), rng.uniform(-3, h + 2, (m, 4))], -1)

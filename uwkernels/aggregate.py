@@ -151,8 +151,8 @@ def _down_cell(fine: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3), pl
     """eq. 19 at coarse cell (y, x) on elements k0 .. k0 + group - 1, with the weights of guide plane
     ``plane``; the downsampled guide into plane ``guide_plane`` of ``coarse_guide`` (none where negative).
     direct: address the elements by offsets (``coststore.DIRECT_LOADS``) where the neighbourhood is inside
-    the grid, the nine neighbours added without testing their weights (a weight is zero only outside the
-    grid or where exp underflows, and 0 * c adds nothing to a sum of finite costs)."""
+    the grid. Either way the nine neighbours are added without testing their weights (a weight is zero
+    only outside the grid or where exp underflows, and 0 * c adds nothing to a sum of finite costs)."""
     cy = wp.min(2 * y, fine.shape[1] - 1)
     cx = wp.min(2 * x, fine.shape[2] - 1)
     wgt, inv_tau = _down_weights(guide, plane, cy, cx, inv_two_sigma2)

@@ -101,24 +101,55 @@ def fill_textures(textures: list, images: wp.array) -> None:
 
 
 @wp.func
+def image_size(img: CameraTextures):
+    """(width, height) of the cameras' images."""
+    return img.width, img.height
+
+
+@wp.func
+def image_size(img: wp.array3d(dtype=Any)):
+    return img.shape[2], img.shape[1]
+
+
+@wp.func
+def in_bounds(uv: wp.vec2, width: int, height: int):
+    """Whether uv lies within [0, W-1] x [0, H-1]: ``bilinear``'s validity (False for NaN)."""
+    return uv[0] >= 0.0 and uv[1] >= 0.0 and uv[0] <= float(width - 1) and uv[1] <= float(height - 1)
+
+
+@wp.func
+def inside_image(uv: wp.vec2, width: int, height: int):
+    """``in_bounds``, and a pixel inside the image: uv itself, else pixel (0, 0), which every sampler may read
+    without a test."""
+    inside = in_bounds(uv, width, height)
+    return inside, wp.where(inside, uv, wp.vec2(0.0, 0.0))
+
+
+@wp.func
+def _texture_rgb(t: wp.Texture2D, q: wp.vec2):
+    """The filtered RGB of one texture at texture coordinate q (a pixel plus half a texel: the texel centres
+    at integers)."""
+    s = wp.texture_sample(t, q, dtype=wp.vec4)
+    return wp.vec3(s[0], s[1], s[2])
+
+
+@wp.func
 def bilinear(img: CameraTextures, cam: int, uv: wp.vec2):
     """``bilinear`` through the texture units: the same footprint and validity (texel centres at integers,
     invalid outside [0, W-1] x [0, H-1])."""
-    x = uv[0]
-    y = uv[1]
-    if not (x >= 0.0 and y >= 0.0 and x <= float(img.width - 1) and y <= float(img.height - 1)):
+    if not in_bounds(uv, img.width, img.height):
         return wp.vec3(0.0), False
-    p = wp.vec2(x + 0.5, y + 0.5)
-    s = wp.vec4(0.0)
+    q = wp.vec2(uv[0] + 0.5, uv[1] + 0.5)
+    c = wp.vec3(0.0)
     if cam == 0:
-        s = wp.texture_sample(img.t0, p, dtype=wp.vec4)
+        c = _texture_rgb(img.t0, q)
     elif cam == 1:
-        s = wp.texture_sample(img.t1, p, dtype=wp.vec4)
+        c = _texture_rgb(img.t1, q)
     elif cam == 2:
-        s = wp.texture_sample(img.t2, p, dtype=wp.vec4)
+        c = _texture_rgb(img.t2, q)
     else:
-        s = wp.texture_sample(img.t3, p, dtype=wp.vec4)
-    return wp.vec3(s[0], s[1], s[2]), True
+        c = _texture_rgb(img.t3, q)
+    return c, True
 
 
 @wp.func
@@ -143,42 +174,16 @@ def _bilinear_inside(img: wp.array3d(dtype=Any), cam: int, uv: wp.vec2):
 def bilinear(img: wp.array3d(dtype=Any), cam: int, uv: wp.vec2):
     """Bilinear sample of camera ``cam`` of a stacked (ncam, H, W) image (``IMAGE_PRECISIONS``) at pixel uv
     (centres at integers). Returns (colour, valid); valid is False outside [0, W-1] x [0, H-1]."""
-    x = uv[0]
-    y = uv[1]
-    if not (x >= 0.0 and y >= 0.0 and x <= float(img.shape[2] - 1) and y <= float(img.shape[1] - 1)):
+    if not in_bounds(uv, img.shape[2], img.shape[1]):
         return wp.vec3(0.0), False
     return _bilinear_inside(img, cam, uv), True
-
-
-@wp.func
-def image_size(img: CameraTextures):
-    """(width, height) of the cameras' images."""
-    return img.width, img.height
-
-
-@wp.func
-def image_size(img: wp.array3d(dtype=Any)):
-    return img.shape[2], img.shape[1]
-
-
-@wp.func
-def inside_image(uv: wp.vec2, width: int, height: int):
-    """Whether uv lies within [0, W-1] x [0, H-1] (``bilinear``'s validity; False for NaN), and a pixel that
-    does: uv itself, else pixel (0, 0), which every sampler may read without a test."""
-    inside = uv[0] >= 0.0 and uv[1] >= 0.0 and uv[0] <= float(width - 1) and uv[1] <= float(height - 1)
-    return inside, wp.where(inside, uv, wp.vec2(0.0, 0.0))
 
 
 @wp.func
 def _texture4(t: wp.Texture2D, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
     """Four filtered samples of one texture at pixels a..d (texel centres at integers)."""
     half = wp.vec2(0.5, 0.5)
-    sa = wp.texture_sample(t, a + half, dtype=wp.vec4)
-    sb = wp.texture_sample(t, b + half, dtype=wp.vec4)
-    sc = wp.texture_sample(t, c + half, dtype=wp.vec4)
-    sd = wp.texture_sample(t, d + half, dtype=wp.vec4)
-    return (wp.vec3(sa[0], sa[1], sa[2]), wp.vec3(sb[0], sb[1], sb[2]), wp.vec3(sc[0], sc[1], sc[2]),
-            wp.vec3(sd[0], sd[1], sd[2]))
+    return _texture_rgb(t, a + half), _texture_rgb(t, b + half), _texture_rgb(t, c + half), _texture_rgb(t, d + half)
 
 
 @wp.func

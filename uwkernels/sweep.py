@@ -30,7 +30,7 @@ from . import camera as camera_mod
 from .bands import as_planes, launch_rows
 from . import coststore
 from .coststore import PACK, element_address, element_slices, plane_bytes, store_element, store_element_at
-from .sample import bilinear, bilinear4, image_size, inside_image
+from .sample import bilinear, bilinear4, image_size, in_bounds, inside_image
 
 # Cost of a candidate the selected camera cannot see: a poor but bounded match on the 0-255 scale, so that
 # the aggregation treats it as evidence against the candidate without letting it swamp its neighbours.
@@ -109,9 +109,7 @@ def candidate_distance(i: int, n: int, inv_near: float, inv_far: float):
 
 @wp.func
 def in_image_mask(uv: wp.vec2, mask: wp.array3d(dtype=wp.uint8), cam: int):
-    h = mask.shape[1]
-    w = mask.shape[2]
-    if not (uv[0] >= 0.0 and uv[1] >= 0.0 and uv[0] <= float(w - 1) and uv[1] <= float(h - 1)):
+    if not in_bounds(uv, mask.shape[2], mask.shape[1]):
         return False
     return mask[cam, int(uv[1] + 0.5), int(uv[0] + 0.5)] != wp.uint8(0)
 

@@ -207,22 +207,26 @@ def _texture_rgb(t: wp.Texture2D, q: wp.vec2):
 
 
 @wp.func
+def _camera_texel(img: Any, cam: int, uv: wp.vec2):
+    """The filtered sample of camera cam's texture (``CameraTextures`` or ``FrameTextures``) at pixel uv
+    (texel centres at integers)."""
+    q = wp.vec2(uv[0] + 0.5, uv[1] + 0.5)
+    if cam == 0:
+        return _texture_rgb(img.t0, q)
+    if cam == 1:
+        return _texture_rgb(img.t1, q)
+    if cam == 2:
+        return _texture_rgb(img.t2, q)
+    return _texture_rgb(img.t3, q)
+
+
+@wp.func
 def bilinear(img: CameraTextures, cam: int, uv: wp.vec2):
     """``bilinear`` through the texture units: the same footprint and validity (texel centres at integers,
     invalid outside [0, W-1] x [0, H-1])."""
     if not in_bounds(uv, img.width, img.height):
         return wp.vec3(0.0), False
-    q = wp.vec2(uv[0] + 0.5, uv[1] + 0.5)
-    c = wp.vec3(0.0)
-    if cam == 0:
-        c = _texture_rgb(img.t0, q)
-    elif cam == 1:
-        c = _texture_rgb(img.t1, q)
-    elif cam == 2:
-        c = _texture_rgb(img.t2, q)
-    else:
-        c = _texture_rgb(img.t3, q)
-    return c, True
+    return _camera_texel(img, cam, uv), True
 
 
 @wp.func
@@ -257,18 +261,8 @@ def bilinear(img: FrameTextures, cam: int, uv: wp.vec2):
     footprint and validity as the other samplers."""
     if not in_bounds(uv, img.width, img.height):
         return wp.vec3(0.0), False
-    q = wp.vec2(uv[0] + 0.5, uv[1] + 0.5)
-    c = wp.vec3(0.0)
-    if cam == 0:
-        c = _texture_rgb(img.t0, q)
-    elif cam == 1:
-        c = _texture_rgb(img.t1, q)
-    elif cam == 2:
-        c = _texture_rgb(img.t2, q)
-    else:
-        c = _texture_rgb(img.t3, q)
     scale, vig, centre = _frame_correction(img, cam)
-    return _corrected(img, c, uv, scale, vig, centre), True
+    return _corrected(img, _camera_texel(img, cam, uv), uv, scale, vig, centre), True
 
 
 @wp.func
@@ -306,9 +300,9 @@ def _texture4(t: wp.Texture2D, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
 
 
 @wp.func
-def bilinear4(img: CameraTextures, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
-    """``bilinear`` of camera cam at four pixels inside the image (``inside_image``'s pixels; no
-    validity test): the camera chosen once, the four samples issued together."""
+def _camera_texels4(img: Any, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
+    """``_texture4`` of camera cam's texture (``CameraTextures`` or ``FrameTextures``): the camera chosen
+    once."""
     if cam == 0:
         return _texture4(img.t0, a, b, c, d)
     if cam == 1:
@@ -319,21 +313,17 @@ def bilinear4(img: CameraTextures, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2,
 
 
 @wp.func
+def bilinear4(img: CameraTextures, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
+    """``bilinear`` of camera cam at four pixels inside the image (``inside_image``'s pixels; no
+    validity test): the camera chosen once, the four samples issued together."""
+    return _camera_texels4(img, cam, a, b, c, d)
+
+
+@wp.func
 def bilinear4(img: FrameTextures, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
     """``bilinear`` of the frames' texels at four pixels inside the image: the four samples issued
     together, then corrected."""
-    sa = wp.vec3(0.0)
-    sb = wp.vec3(0.0)
-    sc = wp.vec3(0.0)
-    sd = wp.vec3(0.0)
-    if cam == 0:
-        sa, sb, sc, sd = _texture4(img.t0, a, b, c, d)
-    elif cam == 1:
-        sa, sb, sc, sd = _texture4(img.t1, a, b, c, d)
-    elif cam == 2:
-        sa, sb, sc, sd = _texture4(img.t2, a, b, c, d)
-    else:
-        sa, sb, sc, sd = _texture4(img.t3, a, b, c, d)
+    sa, sb, sc, sd = _camera_texels4(img, cam, a, b, c, d)
     scale, vig, centre = _frame_correction(img, cam)
     return (_corrected(img, sa, a, scale, vig, centre), _corrected(img, sb, b, scale, vig, centre),
             _corrected(img, sc, c, scale, vig, centre), _corrected(img, sd, d, scale, vig, centre))

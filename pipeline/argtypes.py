@@ -12,9 +12,9 @@ DEVICE_PATTERN = re.compile(r"^(cpu|cuda(:\d+)?)$")
 COST_PRECISIONS = ("single", "half", "fixed16", "sqrt8", "fixed16x4")
 DEFAULT_COST_PRECISION = "fixed16x4"  # where the candidates are a multiple of 4; fixed16 otherwise
 COST_PRECISION_DEFAULT_TEXT = "fixed16x4 where the candidates are a multiple of 4, fixed16 otherwise"
-# uwkernels.sample.PRECISIONS, sample.SAMPLERS and sweep.MATCHING_ORDERS (checked by the same test;
+# uwkernels.sample.IMAGE_PRECISIONS, sample.SAMPLERS and sweep.MATCHING_ORDERS (checked by the same test;
 # their defaults depend on the device: pipeline.stitching.stitcher.DEVICE_KERNEL_DEFAULTS).
-IMAGE_PRECISIONS = ("single", "half", "uint8")
+IMAGE_PRECISIONS = ("single", "half")
 SAMPLERS = ("kernel", "texture")
 MATCHING_ORDERS = ("candidates", "cells")
 SIZE_PATTERN = re.compile(r"^(\d+)[xX](\d+)$")

@@ -79,8 +79,7 @@ def run(device: str, setting_name: str, repeats: int = 30, frames_kind: str = "t
                 outside_kernels_ms=round(medians["frame"] - kernel_ms, 4),
                 per_empty_launch_us=round(1e3 * medians["empty_launches"] / launches, 3),
                 texture_fills_ms=medians["texture_fills"], prepare_ms=medians["prepare"],
-                texture_bytes=int(sum(t.width * t.height * t.num_channels * wp.types.type_size_in_bytes(t.dtype)
-                                  for t in stitcher.textures)))
+                texture_bytes=int(sum(t.width * t.height * 8 for t in stitcher.textures)))
     return timer, info
 
 

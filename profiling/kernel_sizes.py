@@ -90,8 +90,6 @@ def exercise() -> None:
 
     bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
                      matching_order="cells")
-    bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="uint8", sampler="texture",
-                     matching_order="cells")  # the frames' 8-bit texels
     dtype = coststore.dtype_of(coststore.DEFAULT_PRECISION)
     pyr = aggregate.Pyramid(8, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30, small_threads=1)
     cost = coststore.empty(8, 12, 12, dtype, "cpu")

@@ -10,14 +10,6 @@ texels; on the CPU Warp filters in software, in float32). Kernels that take ``im
 On CUDA ``prepare_textures`` writes the textures through their surfaces as it prepares the texels (a
 native snippet: Warp has no surface store), and no image array is needed; on the CPU ``fill_textures``
 copies prepared images in.
-
-``FrameTextures`` (image precision "uint8") holds the frames' own 8-bit texels instead, RGBA as they came
-(4 bytes a texel, which the texture units filter at twice the rate of float16's 8), with no correction
-stored: its ``bilinear`` multiplies the filtered sample by the camera's inverse gains and divides it by the
-vignetting polynomial at the sample's pixel. That is ``prepare_images``' correction moved from the texels to
-the sample: the same where there is no vignetting (gains are linear), and within the polynomial's change
-across one pixel where there is; and no float16 rounding of the texels. On CUDA ``prepare_frame_textures``
-writes them through the surfaces; on the CPU ``pack_frames`` and ``fill_textures``.
 """
 
 from typing import Any
@@ -26,11 +18,8 @@ import numpy as np
 
 import warp as wp
 
-IMAGE_PRECISIONS = {"single": wp.vec3, "half": wp.vec4h}  # the prepared image arrays' texels
-# "uint8": the frames' own 8-bit texels in FrameTextures, corrected at each sample (the texture sampler only)
-FRAME_PRECISION = "uint8"
-PRECISIONS = (*IMAGE_PRECISIONS, FRAME_PRECISION)
-SAMPLERS = ("kernel", "texture")  # bilinear on an image array, or CameraTextures / FrameTextures
+IMAGE_PRECISIONS = {"single": wp.vec3, "half": wp.vec4h}
+SAMPLERS = ("kernel", "texture")  # bilinear on an image array, or CameraTextures
 
 
 @wp.func
@@ -103,74 +92,12 @@ def texture_surfaces(textures: list) -> wp.array:
 
 
 def fill_textures(textures: list, images: wp.array) -> None:
-    """Copy each camera of (ncam, H, W) vec4h ``images`` (vec4ub for ``FrameTextures``) into its texture (on
-    CUDA: device-to-array copies queued on the device's current stream, so that a captured frame holds
-    them)."""
+    """Copy each camera of (ncam, H, W) vec4h ``images`` into its texture (on CUDA: device-to-array copies
+    queued on the device's current stream, so that a captured frame holds them)."""
     for c, tex in enumerate(textures):
         view = images[c]
         # Textures take (H, W, 4) scalars: the same memory seen as float16 channels.
-        tex.copy_from(wp.array(ptr=view.ptr, shape=(*view.shape, 4), dtype=images.dtype._wp_scalar_type_,
-                               device=images.device))
-
-
-@wp.struct
-class FrameTextures:
-    """Cameras 0-3 as the frames' 8-bit RGBA texels (normalised reads, linear filter, unnormalised
-    coordinates, clamped; the slots past the rig's cameras repeat camera 0), with each camera's correction:
-    ``scale`` 255 x its inverse RGB gains, ``vig`` its vignetting coefficients (v1, v2, v3) and ``centre``,
-    ``inv_norm`` one over the squared half-diagonal, ``use_vignetting`` whether to divide by it."""
-
-    t0: wp.Texture2D
-    t1: wp.Texture2D
-    t2: wp.Texture2D
-    t3: wp.Texture2D
-    scale0: wp.vec3
-    scale1: wp.vec3
-    scale2: wp.vec3
-    scale3: wp.vec3
-    vig0: wp.vec3
-    vig1: wp.vec3
-    vig2: wp.vec3
-    vig3: wp.vec3
-    centre0: wp.vec2
-    centre1: wp.vec2
-    centre2: wp.vec2
-    centre3: wp.vec2
-    inv_norm: float
-    use_vignetting: int
-    width: int
-    height: int
-
-
-def frame_textures(ncam: int, width: int, height: int, device, inv_gains, vignetting, use_vignetting: bool) -> tuple:
-    """(FrameTextures, [texture per camera]) for ``ncam`` <= MAX_TEXTURE_CAMERAS cameras of width x height,
-    to be filled by ``pack_frames`` and ``fill_textures``, or on CUDA written by ``prepare_frame_textures``
-    through their surfaces. inv_gains: (ncam, 3) ``inverse_gains``; vignetting: (ncam, 5) as
-    ``prepare_images`` takes it (v1, v2, v3, centre x, centre y)."""
-    if not 1 <= ncam <= MAX_TEXTURE_CAMERAS:
-        raise ValueError(f"texture sampling takes 1 to {MAX_TEXTURE_CAMERAS} cameras, not {ncam}")
-    inv_gains = np.asarray(inv_gains, dtype=np.float64).reshape(ncam, 3)
-    vignetting = np.asarray(vignetting, dtype=np.float32).reshape(ncam, 5)
-    textures = [wp.Texture2D(width=width, height=height, num_channels=4, dtype=wp.uint8,
-                             filter_mode=wp.TextureFilterMode.LINEAR, address_mode=wp.TextureAddressMode.CLAMP,
-                             normalized_coords=False, device=device, surface_access=True) for _ in range(ncam)]
-    s = FrameTextures()
-    slots = list(range(ncam)) + [0] * (MAX_TEXTURE_CAMERAS - ncam)
-    for k, c in enumerate(slots):
-        setattr(s, f"t{k}", textures[c])
-        setattr(s, f"scale{k}", wp.vec3(*(255.0 * inv_gains[c]).astype(np.float32)))
-        setattr(s, f"vig{k}", wp.vec3(*vignetting[c, :3]))
-        setattr(s, f"centre{k}", wp.vec2(*vignetting[c, 3:5]))
-    s.inv_norm = float(np.float32(1.0 / (0.25 * (float(width) ** 2 + float(height) ** 2))))
-    s.use_vignetting = 1 if use_vignetting else 0
-    s.width = width
-    s.height = height
-    return s, textures
-
-
-@wp.func
-def image_size(img: FrameTextures):
-    return img.width, img.height
+        tex.copy_from(wp.array(ptr=view.ptr, shape=(*view.shape, 4), dtype=wp.float16, device=images.device))
 
 
 @wp.func
@@ -207,62 +134,22 @@ def _texture_rgb(t: wp.Texture2D, q: wp.vec2):
 
 
 @wp.func
-def _camera_texel(img: Any, cam: int, uv: wp.vec2):
-    """The filtered sample of camera cam's texture (``CameraTextures`` or ``FrameTextures``) at pixel uv
-    (texel centres at integers)."""
-    q = wp.vec2(uv[0] + 0.5, uv[1] + 0.5)
-    if cam == 0:
-        return _texture_rgb(img.t0, q)
-    if cam == 1:
-        return _texture_rgb(img.t1, q)
-    if cam == 2:
-        return _texture_rgb(img.t2, q)
-    return _texture_rgb(img.t3, q)
-
-
-@wp.func
 def bilinear(img: CameraTextures, cam: int, uv: wp.vec2):
     """``bilinear`` through the texture units: the same footprint and validity (texel centres at integers,
     invalid outside [0, W-1] x [0, H-1])."""
     if not in_bounds(uv, img.width, img.height):
         return wp.vec3(0.0), False
-    return _camera_texel(img, cam, uv), True
-
-
-@wp.func
-def _frame_correction(img: FrameTextures, cam: int):
-    """Camera cam's (scale, vignetting coefficients, centre) of ``FrameTextures``."""
+    q = wp.vec2(uv[0] + 0.5, uv[1] + 0.5)
+    c = wp.vec3(0.0)
     if cam == 0:
-        return img.scale0, img.vig0, img.centre0
-    if cam == 1:
-        return img.scale1, img.vig1, img.centre1
-    if cam == 2:
-        return img.scale2, img.vig2, img.centre2
-    return img.scale3, img.vig3, img.centre3
-
-
-@wp.func
-def _corrected(img: FrameTextures, rgb: wp.vec3, uv: wp.vec2, scale: wp.vec3, vig: wp.vec3, centre: wp.vec2):
-    """A filtered sample of the 8-bit texels (on 0-1) at pixel uv as ``prepare_images`` corrects a texel:
-    times 255 x the inverse gains, and one reciprocal of the vignetting polynomial at uv."""
-    c = wp.cw_mul(rgb, scale)
-    if img.use_vignetting != 0:
-        dx = uv[0] - centre[0]
-        dy = uv[1] - centre[1]
-        r2 = (dx * dx + dy * dy) * img.inv_norm
-        v = 1.0 + r2 * (vig[0] + r2 * (vig[1] + r2 * vig[2]))
-        c = c * (1.0 / wp.max(v, 1.0e-3))
-    return c
-
-
-@wp.func
-def bilinear(img: FrameTextures, cam: int, uv: wp.vec2):
-    """``bilinear`` of the frames' texels through the texture units, corrected (``_corrected``): the same
-    footprint and validity as the other samplers."""
-    if not in_bounds(uv, img.width, img.height):
-        return wp.vec3(0.0), False
-    scale, vig, centre = _frame_correction(img, cam)
-    return _corrected(img, _camera_texel(img, cam, uv), uv, scale, vig, centre), True
+        c = _texture_rgb(img.t0, q)
+    elif cam == 1:
+        c = _texture_rgb(img.t1, q)
+    elif cam == 2:
+        c = _texture_rgb(img.t2, q)
+    else:
+        c = _texture_rgb(img.t3, q)
+    return c, True
 
 
 @wp.func
@@ -300,9 +187,9 @@ def _texture4(t: wp.Texture2D, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
 
 
 @wp.func
-def _camera_texels4(img: Any, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
-    """``_texture4`` of camera cam's texture (``CameraTextures`` or ``FrameTextures``): the camera chosen
-    once."""
+def bilinear4(img: CameraTextures, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
+    """``bilinear`` of camera cam at four pixels inside the image (``inside_image``'s pixels; no
+    validity test): the camera chosen once, the four samples issued together."""
     if cam == 0:
         return _texture4(img.t0, a, b, c, d)
     if cam == 1:
@@ -310,23 +197,6 @@ def _camera_texels4(img: Any, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: w
     if cam == 2:
         return _texture4(img.t2, a, b, c, d)
     return _texture4(img.t3, a, b, c, d)
-
-
-@wp.func
-def bilinear4(img: CameraTextures, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
-    """``bilinear`` of camera cam at four pixels inside the image (``inside_image``'s pixels; no
-    validity test): the camera chosen once, the four samples issued together."""
-    return _camera_texels4(img, cam, a, b, c, d)
-
-
-@wp.func
-def bilinear4(img: FrameTextures, cam: int, a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2):
-    """``bilinear`` of the frames' texels at four pixels inside the image: the four samples issued
-    together, then corrected."""
-    sa, sb, sc, sd = _camera_texels4(img, cam, a, b, c, d)
-    scale, vig, centre = _frame_correction(img, cam)
-    return (_corrected(img, sa, a, scale, vig, centre), _corrected(img, sb, b, scale, vig, centre),
-            _corrected(img, sc, c, scale, vig, centre), _corrected(img, sd, d, scale, vig, centre))
 
 
 @wp.func
@@ -392,29 +262,3 @@ def prepare_textures(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=w
     c, y, x = wp.tid()
     if c < surfaces.shape[0]:
         _surface_store(surfaces[c], x, y, half_texel(_prepared(raw, inv_gain, vignetting, use_vignetting, c, y, x)))
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-surf2Dwrite(make_uchar4((unsigned char)r, (unsigned char)g, (unsigned char)b, (unsigned char)255),
-            (unsigned long long)surface, x * 4, y);
-#endif
-""")
-def _surface_store_rgba8(surface: wp.uint64, x: int, y: int, r: int, g: int, b: int): ...
-
-
-@wp.kernel(enable_backward=False)
-def prepare_frame_textures(raw: wp.array4d(dtype=wp.uint8), surfaces: wp.array(dtype=wp.uint64)):
-    """The uint8 (ncam, H, W, 3) BGR frames into ``FrameTextures``' RGBA texels through each camera's CUDA
-    surface (``texture_surfaces``), uncorrected; on the CPU (no surfaces) nothing: there ``pack_frames`` and
-    ``fill_textures`` fill them."""
-    c, y, x = wp.tid()
-    if c < surfaces.shape[0]:
-        _surface_store_rgba8(surfaces[c], x, y, int(raw[c, y, x, 2]), int(raw[c, y, x, 1]), int(raw[c, y, x, 0]))
-
-
-@wp.kernel(enable_backward=False)
-def pack_frames(raw: wp.array4d(dtype=wp.uint8), out: wp.array3d(dtype=wp.vec4ub)):
-    """The uint8 (ncam, H, W, 3) BGR frames as (ncam, H, W) RGBA texels (alpha 255), for ``fill_textures``."""
-    c, y, x = wp.tid()
-    out[c, y, x] = wp.vec4ub(raw[c, y, x, 2], raw[c, y, x, 1], raw[c, y, x, 0], wp.uint8(255))

@@ -39,8 +39,6 @@ INVALID_COST = wp.constant(100.0)
 
 PACKED_INVALID = wp.constant(wp.uint32(0xFFFFFFFF))
 _PACKED_MAX = 65534  # largest fixed-point coordinate (65535 marks an invalid pixel)
-# Register cap of the matching kernels on CUDA (cuda_max_registers; 0: the compiler's choice).
-MATCHING_REGISTERS = 0
 
 
 def pack_scale(width: int, height: int) -> float:
@@ -290,8 +288,7 @@ def _matching_kernels(direct: int):
     cell's (direct 1: ``coststore.DIRECT_LOADS``, contiguous arrays only) or indexed (0), the choice
     compiled in."""
 
-    @wp.kernel(enable_backward=False, name="matching_cost", module="unique",
-               cuda_max_registers=MATCHING_REGISTERS or None)
+    @wp.kernel(enable_backward=False, name="matching_cost", module="unique")
     def matching_cost(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
                       sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int,
                       cost: wp.array3d(dtype=Any)):
@@ -318,8 +315,7 @@ def _matching_kernels(direct: int):
             store_element(cost, k, y, x,
                           element_costs(images, cam, sweep_uv, inv_scale, guide[r, y, x], k * per, per, y, x))
 
-    @wp.kernel(enable_backward=False, name="matching_cost_cells", module="unique",
-               cuda_max_registers=MATCHING_REGISTERS or None)
+    @wp.kernel(enable_backward=False, name="matching_cost_cells", module="unique")
     def matching_cost_cells(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
                             sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int,
                             cost: wp.array3d(dtype=Any)):

@@ -70,12 +70,11 @@ def add_kernel_options(group) -> None:
     """--image-precision, --sampler and --matching-order (each None when not given: the device's choice,
     ``StitchConfig.for_device``)."""
     group.add_argument("--image-precision", choices=IMAGE_PRECISIONS, default=None,
-                       help="storage of the images the kernels sample: prepared float32 RGB, prepared float16 "
-                            "RGBA in one 8-byte load, or the frames' own 8-bit texels corrected at each sample "
-                            "(texture sampler only) (StitchConfig.image_precision; default: the device's choice)")
+                       help="storage of the prepared images: float32 RGB, or float16 RGBA in one 8-byte load "
+                            "(StitchConfig.image_precision; default: the device's choice)")
     group.add_argument("--sampler", choices=SAMPLERS, default=None,
                        help="how the per-frame kernels sample the camera images: bilinear in the kernel, or the "
-                            "texture units' filter (needs half or uint8 images; StitchConfig.sampler; default: the device's "
+                            "texture units' filter (needs half images; StitchConfig.sampler; default: the device's "
                             "choice)")
     group.add_argument("--matching-order", choices=MATCHING_ORDERS, default=None,
                        help="thread layout of the matching kernel: one thread per candidate and cell, or per cell "

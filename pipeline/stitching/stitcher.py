@@ -42,15 +42,14 @@ class StitchConfig:
     cost_precision: str | None = None
     # The three fields below change only how the matching runs, not what it computes beyond rounding; each
     # None (default) takes the device's choice, DEVICE_KERNEL_DEFAULTS (``for_device``).
-    # Storage of the camera images that matching and blending sample (uwkernels.sample): "single" (prepared
-    # float32 RGB, 12 bytes a texel), "half" (prepared float16 RGB and a pad, 8 bytes in one load; a step of
-    # 1/8 of a colour level at 128-255) or "uint8" (the frames' own 8-bit texels, 4 bytes, with the gains and
-    # vignetting applied at each sample; the texture sampler only). Not a plan field.
+    # Storage of the prepared camera images that matching and blending sample (uwkernels.sample): "single"
+    # (float32 RGB, 12 bytes a texel) or "half" (float16 RGB and a pad, 8 bytes in one load; a step of 1/8
+    # of a colour level at 128-255). Not a plan field.
     image_precision: str | None = None
     # How the per-frame kernels sample the camera images (uwkernels.sample; the guides' reference colours, the
     # matching and the blend): "kernel" (bilinear in the kernel, float32 weights) or "texture" (the texture
     # units' filter on CUDA, weights in steps of 1/256 px, the textures prepared directly with no image array;
-    # needs image_precision "half" or "uint8" and at most four cameras). Not a plan field.
+    # needs image_precision "half" and at most four cameras). Not a plan field.
     sampler: str | None = None
     # Thread layout of the matching kernel (uwkernels.sweep.MATCHING_ORDERS): "candidates" (one thread per
     # candidate and cell) or "cells" (one thread per cell for all candidates); the same costs. Not a plan field.
@@ -73,26 +72,18 @@ class StitchConfig:
         """This configuration with every kernel field left None (image_precision, sampler, matching_order)
         set to the choice of ``device`` ("cpu", "cuda:0", a Warp device): DEVICE_KERNEL_DEFAULTS of its
         kind, except that the texture sampler is taken only where it applies (float16 images, at most
-        four cameras), the kernel sampler otherwise, and always for 8-bit frame texels, which only textures
-        hold (where the device's choice is those and textures do not apply, float16 images instead); and
-        cost_precision left None to the default storage of its candidates (``coststore.default_precision``).
-        Fields already set are kept as they are."""
+        four cameras), the kernel sampler otherwise; and cost_precision left None to the default storage
+        of its candidates (``coststore.default_precision``). Fields already set are kept as they are."""
         table = DEVICE_KERNEL_DEFAULTS["cuda" if wp.get_device(device).is_cuda else "cpu"]
         fields = {}
         if self.cost_precision is None:
             fields["cost_precision"] = coststore.default_precision(self.candidates)
         image_precision = self.image_precision or table["image_precision"]
-        textures_apply = ncam <= sample.MAX_TEXTURE_CAMERAS and self.sampler in (None, "texture")
         if self.image_precision is None:
-            if image_precision == sample.FRAME_PRECISION and not textures_apply:
-                image_precision = "half"
             fields["image_precision"] = image_precision
         if self.sampler is None:
             texture = image_precision == "half" and ncam <= sample.MAX_TEXTURE_CAMERAS
-            if image_precision == sample.FRAME_PRECISION:  # only textures hold them
-                fields["sampler"] = "texture"
-            else:
-                fields["sampler"] = table["sampler"] if texture else "kernel"
+            fields["sampler"] = table["sampler"] if texture else "kernel"
         if self.matching_order is None:
             fields["matching_order"] = table["matching_order"]
         return dataclasses.replace(self, **fields) if fields else self
@@ -133,17 +124,14 @@ class StitchConfig:
                 coststore.elements(self.candidates, coststore.dtype_of(self.cost_precision))
             except ValueError as exc:
                 problems.append(f"cost_precision {self.cost_precision!r} with candidates {self.candidates}: {exc}")
-        one_of("image_precision", sample.PRECISIONS)
+        one_of("image_precision", sample.IMAGE_PRECISIONS)
         if one_of("sampler", sample.SAMPLERS) and self.sampler == "texture":
-            if self.image_precision not in ("half", sample.FRAME_PRECISION):
-                problems.append("the texture sampler filters float16 or 8-bit images: it needs image_precision "
-                                f"'half' or 'uint8', got {self.image_precision!r}")
+            if self.image_precision != "half":
+                problems.append("the texture sampler filters float16 images: it needs image_precision 'half', "
+                                f"got {self.image_precision!r}")
             if ncam > sample.MAX_TEXTURE_CAMERAS:
                 problems.append(f"the texture sampler takes at most {sample.MAX_TEXTURE_CAMERAS} cameras, "
                                 f"the rig has {ncam}")
-        if self.image_precision == sample.FRAME_PRECISION and self.sampler == "kernel":
-            problems.append("image_precision 'uint8' keeps the frames' texels in textures: it needs the texture "
-                            "sampler, got sampler 'kernel'")
         one_of("matching_order", sweep.MATCHING_ORDERS)
         if self.pano_width < 8 or self.pano_height < 4:
             problems.append(f"panorama size {self.pano_width}x{self.pano_height} is too small")
@@ -305,33 +293,18 @@ class Stitcher:
         self.acc = wp.empty((H, W), dtype=wp.vec4, device=dev) if self.blend_table is None else None
         self.rgb = wp.empty((H, W, 3), dtype=wp.uint8, device=dev)
         self.points = wp.empty((H, W), dtype=wp.vec3, device=dev)
-        gains = np.ones((ncam, 3)) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
-        inv_gains = sample.inverse_gains(gains)
-        self.inv_gains = wp.array(inv_gains, dtype=wp.vec3, device=dev)
-        vig = np.zeros((ncam, 5), dtype=np.float32)
-        vig[:, 3] = (self.width - 1) / 2.0
-        vig[:, 4] = (self.height - 1) / 2.0
-        if self.config.vignetting is not None:
-            vig[:, :3] = np.asarray(self.config.vignetting, dtype=np.float32)
-        self.vignetting = wp.array(vig, dtype=wp.float32, device=dev)
+        image_dtype = sample.IMAGE_PRECISIONS[cfg.image_precision]
         # What the per-frame kernels sample (the guides' reference colours, the matching, the blend): the
-        # prepared images, or textures filled every frame (float16 prepared texels, or the frames' own 8-bit
-        # ones, corrected as they are sampled). On CUDA the preparation writes the textures through their
-        # surfaces and no image array is kept (``images`` is None); on the CPU (``self.surfaces`` empty) the
-        # images are prepared (or packed) and copied in.
+        # prepared images, or textures prepared every frame. On CUDA the preparation writes the textures
+        # through their surfaces and no image array is kept (``images`` is None); on the CPU
+        # (``self.surfaces`` empty) the images are prepared and copied in.
         self.textures = []
         self.surfaces = None
         self.images = None
-        frame_texels = cfg.image_precision == sample.FRAME_PRECISION
-        if frame_texels:
-            self.sampled, self.textures = sample.frame_textures(ncam, self.width, self.height, dev, inv_gains, vig,
-                                                                self.config.vignetting is not None)
-        elif cfg.sampler == "texture":
+        if cfg.sampler == "texture":
             self.sampled, self.textures = sample.camera_textures(ncam, self.width, self.height, dev)
-        if self.textures:
             self.surfaces = sample.texture_surfaces(self.textures)
         if self.surfaces is None or self.surfaces.shape[0] == 0:
-            image_dtype = wp.vec4ub if frame_texels else sample.IMAGE_PRECISIONS[cfg.image_precision]
             self.images = wp.empty((ncam, self.height, self.width), dtype=image_dtype, device=dev)
         if cfg.sampler != "texture":
             self.sampled = self.images
@@ -339,6 +312,14 @@ class Stitcher:
         self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
         self._graph = None
         self._measured_mask = None  # allocated by the first measured_mask()
+        gains = np.ones((ncam, 3)) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
+        self.inv_gains = wp.array(sample.inverse_gains(gains), dtype=wp.vec3, device=dev)
+        vig = np.zeros((ncam, 5), dtype=np.float32)
+        vig[:, 3] = (self.width - 1) / 2.0
+        vig[:, 4] = (self.height - 1) / 2.0
+        if self.config.vignetting is not None:
+            vig[:, :3] = np.asarray(self.config.vignetting, dtype=np.float32)
+        self.vignetting = wp.array(vig, dtype=wp.float32, device=dev)
         self.built = True
         return self
 
@@ -485,15 +466,6 @@ class Stitcher:
         nb = self.row_bands
 
         def prepare():
-            if cfg.image_precision == sample.FRAME_PRECISION:  # the frames' texels as they are
-                if self.images is None:  # CUDA: through the surfaces
-                    wp.launch(sample.prepare_frame_textures, dim=(len(self.textures), self.height, self.width),
-                              device=dev, inputs=[frames, self.surfaces])
-                    return
-                wp.launch(sample.pack_frames, dim=self.images.shape, device=dev, inputs=[frames],
-                          outputs=[self.images])
-                sample.fill_textures(self.textures, self.images)
-                return
             inputs = [frames, self.inv_gains, self.vignetting, 1 if cfg.vignetting is not None else 0]
             if self.images is None:  # CUDA textures: prepared straight into them
                 wp.launch(sample.prepare_textures, dim=(len(self.textures), self.height, self.width), device=dev,

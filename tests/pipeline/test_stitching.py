@@ -242,33 +242,6 @@ def test_texture_sampler_and_cell_layout_keep_the_panorama(scene, stitched):
     assert diff.max() <= 2 and np.mean(diff <= 1) > 0.999, (diff.max(), np.mean(diff <= 1))
 
 
-def test_frame_texels_compensate_gains_and_vignetting(scene, tmp_path):
-    """image_precision "uint8" samples the frames' own 8-bit texels through textures and applies the gains and
-    vignetting at each sample: on frames darkened by per-camera gains and a radial vignetting (rounded to 8
-    bits), compensated by the same, it gives the panorama of the float32 kernel sampler, which corrects the
-    texels first: the distances within a small share of the candidate spacing, the colours within two levels
-    almost everywhere."""
-    rig, frames, _ = scene
-    ncam = len(rig.cameras)
-    h, w = frames[0].shape[:2]
-    gains = np.random.default_rng(7).uniform(0.8, 1.2, (ncam, 3))
-    vig = (-0.25, 0.04, 0.0)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (0.25 * (w * w + h * h))
-    poly = 1 + r2 * (vig[0] + r2 * (vig[1] + r2 * vig[2]))
-    assert poly.min() < 0.85
-    darkened = [np.clip(np.round(f * g[::-1] * poly[..., None]), 0, 255).astype(np.uint8) for f, g in zip(frames, gains)]
-    compensation = dict(gains=tuple(map(tuple, gains)), vignetting=(vig,) * ncam, matching_order="cells")
-    single = Stitcher(rig, _config(image_precision="single", sampler="kernel", **compensation), "cpu").build(tmp_path)
-    frame = Stitcher(rig, _config(image_precision="uint8", **compensation), "cpu").build(tmp_path)  # the plan cached
-    assert frame.config.sampler == "texture" and frame.images.dtype == wp.vec4ub
-    assert frame.textures[0].dtype == wp.uint8 and len(frame.textures) == ncam
-    a, b = single.stitch_numpy(darkened), frame.stitch_numpy(darkened)
-    _assert_distances_close(a, b, single.config, 0.99)
-    diff = np.abs(a["rgb"].astype(int) - b["rgb"].astype(int))
-    assert np.mean(diff <= 2) > 0.999 and np.mean(diff <= 1) > 0.995, (np.mean(diff <= 2), np.mean(diff <= 1))
-
-
 def test_repeatable(scene, stitched):
     _, frames, _ = scene
     st, a = stitched
@@ -304,14 +277,10 @@ def test_bad_input(scene, stitched, tmp_path):
                                          r"candidates to a word: .* multiple of 4, got 22 \(fixed16 stores"):
         Stitcher(rig, _config(cost_precision="fixed16x4", candidates=22), "cpu")
     assert StitchConfig(candidates=22).for_device("cpu", 4).cost_precision == "fixed16"
-    with pytest.raises(Uw360Error, match=r"image_precision must be one of 'single', 'half', 'uint8', got 'fp8'"):
+    with pytest.raises(Uw360Error, match=r"image_precision must be one of 'single', 'half', got 'fp8'"):
         Stitcher(rig, _config(image_precision="fp8"), "cpu")
-    with pytest.raises(Uw360Error, match=r"texture sampler filters float16 or 8-bit images: it needs image_precision "
-                                         r"'half' or 'uint8', got 'single'"):
+    with pytest.raises(Uw360Error, match=r"texture sampler filters float16 images: it needs image_precision 'half'"):
         Stitcher(rig, _config(sampler="texture"), "cpu")
-    with pytest.raises(Uw360Error, match=r"image_precision 'uint8' keeps the frames' texels in textures: it needs "
-                                         r"the texture sampler, got sampler 'kernel'"):
-        Stitcher(rig, _config(image_precision="uint8", sampler="kernel"), "cpu")
     with pytest.raises(Uw360Error, match=r"sampler must be one of 'kernel', 'texture', got 'gpu'"):
         Stitcher(rig, _config(sampler="gpu"), "cpu")
     with pytest.raises(Uw360Error, match=r"matching_order must be one of 'candidates', 'cells', got 'rows'"):
@@ -319,8 +288,6 @@ def test_bad_input(scene, stitched, tmp_path):
     five = Rig(rig.cameras + [dataclasses.replace(rig.cameras[0], name="extra")])
     with pytest.raises(Uw360Error, match=r"texture sampler takes at most 4 cameras, the rig has 5"):
         Stitcher(five, _config(image_precision="half", sampler="texture"), "cpu")
-    with pytest.raises(Uw360Error, match=r"texture sampler takes at most 4 cameras, the rig has 5"):
-        Stitcher(five, _config(image_precision="uint8"), "cpu")
 
 
 def test_kernel_fields_left_to_the_device(scene, monkeypatch):
@@ -345,21 +312,6 @@ def test_kernel_fields_left_to_the_device(scene, monkeypatch):
     got = cfg.for_device("cpu", 5)  # textures hold at most four cameras
     assert (got.image_precision, got.sampler) == ("half", "kernel")
     assert cfg.cost_precision is None and got.cost_precision == "fixed16x4"
-    # 8-bit frame texels live only in textures: where those do not apply, the device's choice falls back to
-    # float16 images (through the kernel sampler); a caller's own choice is kept (and validated).
-    frames = dict(image_precision="uint8", sampler="texture", matching_order="cells")
-    monkeypatch.setitem(stitcher_module.DEVICE_KERNEL_DEFAULTS, "cpu", frames)
-    got = cfg.for_device("cpu", 4)
-    assert (got.image_precision, got.sampler) == ("uint8", "texture")
-    got = cfg.for_device("cpu", 5)
-    assert (got.image_precision, got.sampler) == ("half", "kernel")
-    got = dataclasses.replace(cfg, sampler="kernel").for_device("cpu", 4)
-    assert (got.image_precision, got.sampler) == ("half", "kernel")
-    got = dataclasses.replace(cfg, image_precision="uint8").for_device("cpu", 5)
-    assert (got.image_precision, got.sampler) == ("uint8", "texture")  # refused by validate()
-    monkeypatch.setitem(stitcher_module.DEVICE_KERNEL_DEFAULTS, "cpu", cpu)
-    got = dataclasses.replace(cfg, image_precision="uint8").for_device("cpu", 4)
-    assert (got.image_precision, got.sampler) == ("uint8", "texture")
     mine = dataclasses.replace(cfg, image_precision="single", sampler="kernel", matching_order="candidates",
                                cost_precision="half")
     assert mine.for_device("cpu", 4) is mine

@@ -136,7 +136,7 @@ def test_command_line_names_agree_with_the_storages():
     assert "fixed16x4" in text and "fixed16 otherwise" in text
     from uwkernels import sample, sweep
 
-    assert argtypes.IMAGE_PRECISIONS == sample.PRECISIONS
+    assert argtypes.IMAGE_PRECISIONS == tuple(sample.IMAGE_PRECISIONS)
     assert argtypes.SAMPLERS == sample.SAMPLERS
     assert argtypes.MATCHING_ORDERS == sweep.MATCHING_ORDERS
     assert set(DEVICE_KERNEL_DEFAULTS) == {"cpu", "cuda"}

@@ -46,8 +46,6 @@ def _exercise():
     bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half")  # the float16 images' overloads
     bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
                      matching_order="cells")  # the textures' overloads
-    bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="uint8", sampler="texture",
-                     matching_order="cells")  # the frames' 8-bit textures
     bench_matching.run("cpu", "tiny", 1, "fixed16")  # every image storage and sampler, both thread layouts
     bench_render.run("cpu", (32, 24), supersample=1, repeats=1)
     bench_raytables.run("cpu", repeats=1, scale=0.02)

@@ -26,7 +26,7 @@ def _sample_kernel(images: Any, cams: wp.array(dtype=wp.int32), uv: wp.array(dty
 
 # The image storages the generic test kernels take, registered up front so that the test module compiles
 # once with all of them, not once more for each new one a test launches.
-_IMAGES = (wp.array3d(dtype=wp.vec3), wp.array3d(dtype=wp.vec4h), sample.CameraTextures, sample.FrameTextures)
+_IMAGES = (wp.array3d(dtype=wp.vec3), wp.array3d(dtype=wp.vec4h), sample.CameraTextures)
 for _images in _IMAGES:
     wp.overload(_sample_kernel, {"images": _images})
 
@@ -198,79 +198,6 @@ def test_prepare_writes_the_textures_through_their_surfaces(device, rng):
             assert np.array_equal(back.numpy().view(np.uint16), texels[c].view(np.uint16)), c
 
 
-def _frame_textures(raw, gains, vig, use_vignetting, device):
-    """``FrameTextures`` of uint8 (ncam, h, w, 3) BGR frames ``raw``: on CUDA written through their surfaces
-    (``prepare_frame_textures``), which must give ``pack_frames``' texels to the bit; on the CPU packed and
-    copied in."""
-    ncam, h, w = raw.shape[:3]
-    frames = wp.array(raw, dtype=wp.uint8, device=device)
-    textures, per_camera = sample.frame_textures(ncam, w, h, device, sample.inverse_gains(gains), vig, use_vignetting)
-    packed = wp.zeros((ncam, h, w), dtype=wp.vec4ub, device=device)
-    wp.launch(sample.pack_frames, dim=packed.shape, inputs=[frames], outputs=[packed], device=device)
-    texels = packed.numpy()
-    assert (texels[..., :3] == raw[..., ::-1]).all() and (texels[..., 3] == 255).all()
-    surfaces = sample.texture_surfaces(per_camera)
-    if device == "cpu":
-        assert surfaces.shape == (0,)
-        sample.fill_textures(per_camera, packed)
-    else:
-        wp.launch(sample.prepare_frame_textures, dim=(ncam, h, w), inputs=[frames, surfaces], device=device)
-        back = wp.zeros((h, w, 4), dtype=wp.uint8, device=device)
-        for c, tex in enumerate(per_camera):
-            tex.copy_to(back)
-            assert np.array_equal(back.numpy(), texels[c]), c
-    return textures
-
-
-def _corrected_reference(raw, gains, vig, use_vignetting, cams, uv):
-    """float64 ``FrameTextures`` samples: the bilinear RGB of the frames' texels at uv (NaN outside), over
-    the gain, over the vignetting polynomial at uv (floored at 1e-3) when used; and each sample's gain over
-    the correction (how much it scales a step of the texels)."""
-    ncam, h, w = raw.shape[:3]
-    out = np.full((len(uv), 3), np.nan)
-    for c in range(ncam):
-        sel = cams == c
-        out[sel] = stitch_ref.bilinear(raw[c, ..., ::-1].astype(np.float64), uv[sel, 0], uv[sel, 1])
-    out /= np.asarray(gains, np.float64)[cams]
-    factor = np.max(1.0 / np.asarray(gains, np.float64)[cams], axis=-1)
-    if use_vignetting:
-        v = np.asarray(vig, np.float64)[cams]
-        r2 = ((uv[:, 0] - v[:, 3]) ** 2 + (uv[:, 1] - v[:, 4]) ** 2) / (0.25 * (w * w + h * h))
-        poly = np.maximum(1 + r2 * (v[:, 0] + r2 * (v[:, 1] + r2 * v[:, 2])), 1e-3)
-        out /= poly[:, None]
-        factor = factor / poly
-    return out, factor
-
-
-def test_frame_textures_sample_the_corrected_frames(device, rng):
-    """``FrameTextures`` (image precision "uint8"): the frames' own 8-bit texels, the gains and vignetting
-    applied at each sample, against float64 over the whole image and past its edges (NaN too), for each of
-    four cameras with their own gains and vignetting, with and without it: the same validity as every
-    sampler; the values to float32 rounding on the CPU (software filter), within the texture units' 1/256
-    weight steps on CUDA (at most 255/256 of a texel step per axis, scaled by the sample's correction)."""
-    ncam, h, w = 4, 23, 37
-    raw = rng.integers(0, 256, (ncam, h, w, 3)).astype(np.uint8)
-    raw[0, 0, :2] = [[0, 128, 255], [255, 0, 1]]
-    gains = rng.uniform(0.4, 2.5, (ncam, 3))
-    vig = _vignetting(rng, ncam, h, w)
-    uv = np.column_stack([rng.uniform(-2, w + 1, 4000), rng.uniform(-2, h + 1, 4000)]).astype(np.float32)
-    uv[:4] = [[0.0, 0.0], [w - 1, h - 1], [np.nan, 3.0], [w - 1 + 1e-3, 2.0]]
-    cams = rng.integers(0, ncam, len(uv)).astype(np.int32)
-    for use in (False, True):
-        textures = _frame_textures(raw, gains, vig, use, device)
-        got, ok = _sample(textures, uv, device, cams)
-        want, factor = _corrected_reference(raw, gains, vig, use, cams, uv.astype(np.float64))
-        inside = ~np.isnan(want[:, 0])
-        assert inside[:2].all() and not inside[2:4].any() and 0.7 < inside.mean() < 0.95
-        assert (ok == inside).all() and (got[~inside] == 0).all()
-        if use:
-            gain_only = np.max(1.0 / gains[cams], axis=-1)
-            assert (factor / gain_only)[inside].max() > 2  # strong vignetting
-        step = 2e-4 if device == "cpu" else 2 * 255.0 / 256.0 + 2e-3
-        err = np.abs(got[inside] - want[inside])
-        assert (err <= step * factor[inside, None] + 1e-5 * np.abs(want[inside])).all(), (use, err.max())
-
-
 @wp.kernel
 def _four_costs_kernel(images: Any, cams: wp.array(dtype=wp.int32), packed: wp.array2d(dtype=wp.uint32),
                        inv_scale: float, g: wp.array(dtype=wp.vec3), four: wp.array(dtype=wp.vec4),
@@ -307,12 +234,7 @@ def test_four_costs_are_each_candidates_colour_cost(device, rng):
     seen_px = sweep.unpack_pixels(packed, scale)
     inside = (seen_px[..., 0] >= 0) & (seen_px[..., 0] <= w - 1) & (seen_px[..., 1] >= 0) & (seen_px[..., 1] <= h - 1)
     assert inside[0].all() and not inside[5].any() and 0.6 < inside.mean() < 0.95
-    # The frames' 8-bit texels with their own gains and vignetting, corrected at each sample.
-    raw = np.clip(np.round(texels[..., 2::-1].astype(np.float64)), 0, 255).astype(np.uint8)
-    gains = rng.uniform(0.6, 1.6, (ncam, 3))
-    vig = _vignetting(rng, ncam, h, w)
-    frames = _frame_textures(raw, gains, vig, True, device)
-    for name, images in (("single", single), ("half", half), ("texture", textures), ("frames", frames)):
+    for name, images in (("single", single), ("half", half), ("texture", textures)):
         four = wp.zeros(m, dtype=wp.vec4, device=device)
         one = wp.zeros(m, dtype=wp.vec4, device=device)
         wp.launch(_four_costs_kernel, dim=m, device=device,
@@ -325,21 +247,13 @@ def test_four_costs_are_each_candidates_colour_cost(device, rng):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-4, err_msg=name)
         assert (got[~inside] == float(sweep.INVALID_COST)).all(), name
         ref = np.full((m, 4), float(sweep.INVALID_COST))
-        tol = np.full((m, 4), 2e-3)
-        for j in range(4):
-            if name == "frames":
-                col, factor = _corrected_reference(raw, gains, vig, True, cams, seen_px[:, j].astype(np.float64))
-                tol[:, j] = (2e-4 if device == "cpu" else 2 * 255.0 / 256.0 + 2e-3) * factor + 1e-5 * 255 * factor
-            else:
-                col = np.full((m, 3), np.nan)
-                for c in range(ncam):
-                    sel = cams == c
-                    col[sel] = stitch_ref.bilinear(texels[c, ..., :3].astype(np.float64), seen_px[sel, j, 0],
-                                                   seen_px[sel, j, 1])
-                if name == "texture" and device != "cpu":
-                    tol[:, j] = 2 * 255.0 / 256.0 + 2e-3
-            ref[inside[:, j], j] = np.abs(col - g).mean(axis=-1)[inside[:, j]]
-        assert (np.abs(got - ref) <= tol)[inside].all(), (name, np.abs(got - ref)[inside].max())
+        for c in range(ncam):
+            for j in range(4):
+                sel = (cams == c) & inside[:, j]
+                col = stitch_ref.bilinear(texels[c, ..., :3].astype(np.float64), seen_px[sel, j, 0], seen_px[sel, j, 1])
+                ref[sel, j] = np.abs(col - g[sel]).mean(axis=-1)
+        tol = 2e-3 if name != "texture" or device == "cpu" else 2 * 255.0 / 256.0 + 2e-3
+        np.testing.assert_allclose(got[inside], ref[inside], atol=tol, err_msg=name)
 
 
 @pytest.mark.parametrize("order", ["candidates", "cells"])

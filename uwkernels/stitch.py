@@ -43,14 +43,12 @@ INPAINT_REGISTERS = 56
 BLEND_REGISTERS = 0
 
 
-@wp.kernel(enable_backward=False)
-def clear_depth(tile: int, depth: wp.array2d(dtype=wp.float32), occupied: wp.array2d(dtype=wp.uint8)):
-    """The depth buffer to FAR_SENTINEL and every occupancy tile (``tile`` pixels a side; see
-    ``mark_occupancy``) to 0, written by its first pixel."""
-    y, x = wp.tid()
-    depth[y, x] = FAR_SENTINEL
-    if y % tile == 0 and x % tile == 0:
-        occupied[y / tile, x / tile] = wp.uint8(0)
+def clear_depth(depth: wp.array, occupied: wp.array) -> None:
+    """The depth buffer to FAR_SENTINEL and every occupancy tile (see ``mark_occupancy``) to 0, by Warp's fill
+    and a memset (capturable): 8 and 3 µs at the published setting on an H200, where one kernel writing both
+    took 15 µs (PERFORMANCE.md, 2026-12-23)."""
+    depth.fill_(float(FAR_SENTINEL))
+    occupied.zero_()
 
 
 @wp.kernel(enable_backward=False)
@@ -654,11 +652,17 @@ def skip_cap(max_steps: int, tile: int) -> int:
 @wp.kernel(enable_backward=False)
 def mark_occupancy(depth: wp.array2d(dtype=wp.float32), tile: int, occupied: wp.array2d(dtype=wp.uint8)):
     """occupied[ty, tx] = 1 where a tile of the depth buffer holds a distance (``clear_depth`` set every tile
-    to 0 before the rasterisation). One thread per pixel: one coalesced pass over the buffer, where one
-    thread per tile would read its pixels in turn; the threads that write a tile all write 1."""
-    y, x = wp.tid()
-    if depth[y, x] < FAR_SENTINEL:
-        occupied[y / tile, x / tile] = wp.uint8(1)
+    to 0 before the rasterisation). One thread per row of a tile, launched (rows, columns / tile) (the
+    columns a multiple of the tile: ``occupancy_tile``): its ``tile`` pixels loaded together, neighbouring
+    threads on neighbouring pixels; the threads that write a tile all write 1. A thread per pixel, as before,
+    took twice as long (15 against 8 µs at the published setting on an H200)."""
+    y, tx = wp.tid()
+    x0 = tx * tile
+    hit = int(0)
+    for j in range(tile):
+        hit = hit | wp.where(depth[y, x0 + j] < FAR_SENTINEL, 1, 0)
+    if hit != 0:
+        occupied[y / tile, tx] = wp.uint8(1)
 
 
 @wp.kernel(enable_backward=False)

@@ -487,15 +487,14 @@ class Stitcher:
                                        self.inv_near, self.inv_far, self.distances, nb)
 
         def rasterise():
-            wp.launch(stitch.clear_depth, dim=(H, W), device=dev, inputs=[self.tile],
-                      outputs=[self.depth_buffer, self.occupied])
+            stitch.clear_depth(self.depth_buffer, self.occupied)
             wp.launch(stitch.reference_vertices, dim=self.vertices.shape, device=dev,  # all references at once
                       inputs=[self.distances, self.origins, self.directions, self.R_rig_ref, self.t_rig_ref, centre, W,
                               H], outputs=[self.vertices])
             stitch.launch_rasterise(self.vertices, cfg.max_depth_ratio, cfg.max_quad_span_px, self.depth_bits,
                                     self.quad_lists, self.quad_counts, dev)
-            wp.launch(stitch.mark_occupancy, dim=(H, W), device=dev, inputs=[self.depth_buffer, self.tile],
-                      outputs=[self.occupied])
+            wp.launch(stitch.mark_occupancy, dim=(H, W // self.tile), device=dev,
+                      inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
             wp.launch(stitch.empty_rows, dim=self.occupied.shape, device=dev, inputs=[self.occupied, self.skip_cap],
                       outputs=[self.empty_run])
             wp.launch(stitch.march_map, dim=self.occupied.shape, device=dev,

@@ -52,9 +52,9 @@ def _march_map(dep, device):
     rows' distances and the march map (over stale values)."""
     occ = wp.full(TILES, 1, dtype=wp.uint8, device=device)
     scratch = wp.empty((H, W), dtype=wp.float32, device=device)
-    wp.launch(stitch.clear_depth, dim=(H, W), device=device, inputs=[TILE], outputs=[scratch, occ])
+    stitch.clear_depth(scratch, occ)
     assert (occ.numpy() == 0).all() and (scratch.numpy() == np.float32(stitch.FAR_SENTINEL)).all()
-    wp.launch(stitch.mark_occupancy, dim=(H, W), device=device, inputs=[dep, TILE], outputs=[occ])
+    wp.launch(stitch.mark_occupancy, dim=(H, W // TILE), device=device, inputs=[dep, TILE], outputs=[occ])
     run = wp.full(TILES, 77, dtype=wp.uint8, device=device)
     march = wp.full((H, W), 77.0, dtype=wp.float32, device=device)
     wp.launch(stitch.empty_rows, dim=TILES, device=device, inputs=[occ, CAP], outputs=[run])

@@ -906,8 +906,9 @@ def _catmull_rom(p0: wp.vec2, p1: wp.vec2, p2: wp.vec2, p3: wp.vec2, t: float):
 @wp.func
 def _table_pixel(table: wp.array4d(dtype=wp.vec2), cam: int, y: int, x: int, t: float):
     """Camera ``cam``'s pixel of panorama pixel (x, y) at position t in [0, 1] along the inverse-distance
-    nodes (Catmull-Rom). Outer nodes the camera cannot see are extrapolated from the inner two (the curve
-    turns linear there); the bracketing nodes themselves must be seen, else valid is False."""
+    nodes (Catmull-Rom). The outer node of the first and the last interval, and outer nodes the camera cannot
+    see, are extrapolated from the inner two (the curve's tangent there is the chord's; repeating the end
+    node would halve it); the bracketing nodes themselves must be seen, else valid is False."""
     nodes = table.shape[1]
     s = t * float(nodes - 1)
     i1 = wp.min(int(s), nodes - 2)
@@ -918,9 +919,9 @@ def _table_pixel(table: wp.array4d(dtype=wp.vec2), cam: int, y: int, x: int, t: 
     p3 = table[cam, wp.min(i1 + 2, nodes - 1), y, x]
     if p1[0] <= -1.0e8 or p2[0] <= -1.0e8:
         return p1, False
-    if p0[0] <= -1.0e8:
+    if p0[0] <= -1.0e8 or i1 == 0:
         p0 = 2.0 * p1 - p2
-    if p3[0] <= -1.0e8:
+    if p3[0] <= -1.0e8 or i1 + 2 >= nodes:
         p3 = 2.0 * p2 - p1
     return _catmull_rom(p0, p1, p2, p3, f), True
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -103,6 +102,7 @@ def main(argv=None) -> int:
     import warp as wp
 
     from pipeline.stitching.options import add_kernel_options, kernel_overrides
+    from profiling import report
     from uwkernels import coststore
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -185,18 +185,9 @@ def main(argv=None) -> int:
                    inpaint_blend_ratio=cfg.inpaint_blend_ratio)
     keys = ["label", "coverage", "inv_mae", "inv_rmse", "bad_0.1", "bad_0.4", "measured_coverage", "measured_inv_mae",
             "measured_bad_0.1", "psnr", "ssim", "frame_s"]
-    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    for m in results:
-        lines.append("| " + " | ".join(str(m[k]) if isinstance(m[k], str) else f"{m[k]:.4g}" for k in keys) + " |")
-    table = "\n".join(lines)
-    print(json.dumps(setting))
-    print(table)
     kind = "cpu" if args.device == "cpu" else wp.get_device(args.device).name.replace(" ", "-").lower()
     out = Path(args.out) if args.out else RESULTS_DIR / f"stitch-accuracy-{kind}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"setting": setting, "results": results}, indent=2))
-    out.with_suffix(".md").write_text(f"# Stitching accuracy ({kind})\n\n{json.dumps(setting)}\n\n{table}\n")
-    print(f"wrote {out}", file=sys.stderr)
+    report.write(out, f"Stitching accuracy ({kind})", setting, {"results": results}, report.markdown_table(results, keys))
     return 0
 
 

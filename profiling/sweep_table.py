@@ -84,6 +84,7 @@ def main(argv=None) -> int:
 
     from pipeline.stitching import Stitcher
     from pipeline.stitching.stitcher import _mat33, _vec3
+    from profiling import report
     from profiling.bench_stitch import setting_config
     from uwkernels import sweep
 
@@ -138,18 +139,8 @@ def main(argv=None) -> int:
                    pack_scale=st.pack_scale)
     keys = ["reference", "nodes", "ends", "candidates", "err_median_px", "err_p99_px", "err_p999_px", "err_max_px",
             "over_step_share", "lost_share", "added_share"]
-    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    for row in rows:
-        lines.append("| " + " | ".join(f"{row[k]:.4g}" if isinstance(row[k], float) else str(row[k]) for k in keys)
-                     + " |")
-    table_md = "\n".join(lines)
-    print(json.dumps(setting))
-    print(table_md)
     out = Path(args.out) if args.out else RESULTS_DIR / f"sweep-table-{args.setting}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"setting": setting, "rows": rows}, indent=2))
-    out.with_suffix(".md").write_text(f"# Sweep table against the sweep grid\n\n{json.dumps(setting)}\n\n{table_md}\n")
-    print(f"wrote {out}", file=sys.stderr)
+    report.write(out, "Sweep table against the sweep grid", setting, {"rows": rows}, report.markdown_table(rows, keys))
     return 0
 
 

@@ -39,3 +39,22 @@ def test_catmull_rom_needs_both_bracketing_nodes():
     assert ok[:, 2].all()
     np.testing.assert_allclose(got[ok[:, 1], 1], got[ok[:, 1], 2], atol=1e-9)  # the line continues past it
     assert np.isnan(got[~ok]).all()
+
+
+def test_report_writes_the_table_beside_its_json(tmp_path, capsys):
+    """profiling.report: the rows as a Markdown table (integers and text as they are, other numbers to four
+    digits), the JSON with the setting and the rows, and its .md twin."""
+    import json
+
+    import numpy as np
+
+    from profiling import report
+
+    rows = [dict(name="a", count=3, err=np.float32(0.0123456)), dict(name="b", count=10, err=2.0)]
+    table = report.markdown_table(rows, ["name", "count", "err"])
+    assert table.splitlines() == ["| name | count | err |", "|---|---|---|", "| a | 3 | 0.01235 |", "| b | 10 | 2 |"]
+    out = tmp_path / "sub" / "r.json"
+    report.write(out, "Title", {"k": 1}, {"rows": [dict(name="a")]}, table)
+    assert json.loads(out.read_text()) == {"setting": {"k": 1}, "rows": [{"name": "a"}]}
+    assert out.with_suffix(".md").read_text() == f"# Title\n\n{json.dumps({'k': 1})}\n\n{table}\n"
+    assert table in capsys.readouterr().out

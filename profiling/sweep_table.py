@@ -5,7 +5,7 @@ the published setting, two thirds of the matching's bytes). A sweep table would 
 pixel at K nodes per cell, uniform in inverse distance as the candidates are, and interpolate each candidate
 between them (Catmull-Rom, as the blend table does: outer nodes the camera cannot see extrapolated from the
 inner two, a candidate whose bracketing nodes are not both seen invalid). This builds the stitcher's plan on
-the CPU, computes the grid at K nodes with the plan's own kernel (``sweep.PLAN_KERNELS[...]["sweep_grid"]``),
+the CPU, computes the grid at K nodes as the plan computes its own (``Stitcher.sweep_grid_into``),
 and compares the interpolated candidates with the exact grid: the pixel error (px) where both give a pixel,
 and the candidates one gives and the other does not. The grid itself rounds each pixel to 1 / pack_scale px
 (1/32 at 1216 px: ``sweep.pack_scale``), which sets the scale of what is negligible. An analysis, not a benchmark: nothing here is
@@ -30,8 +30,8 @@ RESULTS_DIR = Path(__file__).resolve().parent / "results"
 def catmull_rom(nodes: np.ndarray, n: int, repeat_ends: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Candidates 0..n-1 of (K, ..., 2) node pixels (NaN: not seen), the nodes uniform in inverse distance over
     the same range as the candidates: ((n, ..., 2) pixels, (n, ...) valid), by the blend table's rule
-    (``stitch._table_pixel``), except that the first and last intervals extrapolate their outer node as the
-    rule does for an unseen one, unless repeat_ends (the blend table's own ends: the end node repeated)."""
+    (``stitch._table_pixel``); repeat_ends: the end node repeated in the first and last interval instead of
+    extrapolated, the rule before 2026-12-24."""
     k = nodes.shape[0]
     out = np.full((n,) + nodes.shape[1:], np.nan)
     ok = np.zeros((n,) + nodes.shape[1:-1], dtype=bool)
@@ -40,8 +40,7 @@ def catmull_rom(nodes: np.ndarray, n: int, repeat_ends: bool = False) -> tuple[n
         i1 = min(int(s), k - 2)
         f = s - i1
         p1, p2 = nodes[i1], nodes[i1 + 1]
-        # Past the first and the last node, and at nodes the camera cannot see: the inner two extrapolated
-        # (the blend table repeats the end node instead: ``end_nodes="repeat"``).
+        # Past the first and the last node, and at nodes the camera cannot see: the inner two extrapolated.
         p0 = nodes[i1 - 1] if i1 > 0 else (nodes[0] if repeat_ends else np.full_like(p1, np.nan))
         p3 = nodes[i1 + 2] if i1 + 2 < k else (nodes[k - 1] if repeat_ends else np.full_like(p2, np.nan))
         p0 = np.where(np.isnan(p0), 2 * p1 - p2, p0)
@@ -83,7 +82,6 @@ def main(argv=None) -> int:
     import warp as wp
 
     from pipeline.stitching import Stitcher
-    from pipeline.stitching.stitcher import _mat33, _vec3
     from profiling import report
     from profiling.bench_stitch import setting_config
     from uwkernels import sweep
@@ -93,7 +91,6 @@ def main(argv=None) -> int:
     cfg = dataclasses.replace(cfg, matching_size=args.matching, pano_width=256, pano_height=128)
     st = Stitcher(rig, cfg, "cpu").build()
     n, M = cfg.candidates, cfg.matching_size
-    T = [c.T_rig_cam for c in rig.cameras]
     masks = st.masks.numpy().astype(bool)
     h, w = st.height, st.width
 
@@ -113,16 +110,7 @@ def main(argv=None) -> int:
         selected = ref["selected"].numpy()
         for k in args.nodes:
             grid = wp.full((k, M, M), sweep.PACKED_INVALID, dtype=wp.uint32, device="cpu")
-            for c in range(len(rig.cameras)):
-                if c == r:
-                    continue
-                T_c_ref = np.linalg.inv(T[c]) @ T[r]
-                kk, hh = st.params[c]
-                kcc = st.kcams[c]
-                wp.launch(sweep.PLAN_KERNELS[(kcc.lens, kcc.housing)]["sweep_grid"], dim=(k, M, M), device="cpu",
-                          inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_ref[:3, :3]), _vec3(T_c_ref[:3, 3]),
-                                  st.inv_near, st.inv_far, st.pack_scale, st.masks, ref["origin"], ref["direction"],
-                                  ref["selected"]], outputs=[grid])
+            st.sweep_grid_into(ref, grid)
             # The nodes as the table would store them (packed like the grid).
             nodes = sweep.unpack_pixels(grid.numpy(), st.pack_scale)
             for ends in ("extrapolate", "repeat"):

@@ -361,12 +361,7 @@ class Stitcher:
                     f"{cfg.min_dist} m and {cfg.max_dist} m: the cameras do not overlap, so no distance can be "
                     "estimated (check the rig's poses, masks and fields of view)")
             ref["sweep_uv"] = wp.full((n, M, M), sweep.PACKED_INVALID, dtype=wp.uint32, device=dev)
-            for c, T_c_ref, kk, hh, kcc in others:
-                wp.launch(sweep.PLAN_KERNELS[(kcc.lens, kcc.housing)]["sweep_grid"], dim=(n, M, M), device=dev,
-                          inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_ref[:3, :3]), _vec3(T_c_ref[:3, 3]),
-                                  self.inv_near, self.inv_far, self.pack_scale, self.masks, ref["origin"],
-                                  ref["direction"], selected],
-                          outputs=[ref["sweep_uv"]])
+            self.sweep_grid_into(ref, ref["sweep_uv"])
             self.refs.append(ref)
         H, W = cfg.pano_height, cfg.pano_width
         self.weights = wp.zeros((ncam, H, W), dtype=wp.float32, device=dev)
@@ -389,14 +384,41 @@ class Stitcher:
         self.blend_table = None
         if cfg.blend_nodes:
             self.blend_table = wp.full((ncam, cfg.blend_nodes, H, W), wp.vec2(-1.0e9, -1.0e9), dtype=wp.vec2, device=dev)
-            for c in range(ncam):
-                T_c_rig = np.linalg.inv(T[c])
-                kk, hh = self.params[c]
-                kcc = self.kcams[c]
-                wp.launch(stitch.BLEND_KERNELS[(kcc.lens, kcc.housing)]["blend_table"], dim=(cfg.blend_nodes, H, W),
-                          device=dev, inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]),
-                                              _vec3(T_c_rig[:3, 3]), _vec3(self.centre), self.inv_near, self.inv_far,
-                                              self.weights], outputs=[self.blend_table])
+            self.blend_table_into(self.blend_table)
+
+    def sweep_grid_into(self, ref: dict, out: wp.array) -> None:
+        """The sweep grid of a reference (``ref``: its entry of ``refs``, or one being planned, with its index,
+        origin, direction and selection) at out.shape[0] candidates uniform in inverse distance between the
+        configuration's distances: each cell's packed pixel in its selected camera, written into ``out`` (K, M, M),
+        which holds PACKED_INVALID where no camera gives one. The plan's grid is K = candidates; other K sample
+        the same curves (``profiling.sweep_table``)."""
+        r = ref["index"]
+        T_ref = self.rig.cameras[r].T_rig_cam
+        for c, cam in enumerate(self.rig.cameras):
+            if c == r:
+                continue
+            T_c_ref = np.linalg.inv(cam.T_rig_cam) @ T_ref
+            kk, hh = self.params[c]
+            kcc = self.kcams[c]
+            wp.launch(sweep.PLAN_KERNELS[(kcc.lens, kcc.housing)]["sweep_grid"], dim=out.shape, device=self.device,
+                      inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_ref[:3, :3]), _vec3(T_c_ref[:3, 3]),
+                              self.inv_near, self.inv_far, self.pack_scale, self.masks, ref["origin"],
+                              ref["direction"], ref["selected"]],
+                      outputs=[out])
+
+    def blend_table_into(self, out: wp.array) -> None:
+        """The blend table at out.shape[1] nodes uniform in inverse distance: each camera's pixel of each
+        panorama pixel it weighs, written into ``out`` (ncam, K, H, W), which holds (-1e9, -1e9) where the camera
+        does not see it. The plan's table is K = blend_nodes; more nodes give the projection between them
+        (tests)."""
+        for c, cam in enumerate(self.rig.cameras):
+            T_c_rig = np.linalg.inv(cam.T_rig_cam)
+            kk, hh = self.params[c]
+            kcc = self.kcams[c]
+            wp.launch(stitch.BLEND_KERNELS[(kcc.lens, kcc.housing)]["blend_table"], dim=out.shape[1:],
+                      device=self.device, inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]),
+                                                  _vec3(T_c_rig[:3, 3]), _vec3(self.centre), self.inv_near,
+                                                  self.inv_far, self.weights], outputs=[out])
 
     _PLAN_REF = {"grid_uv": wp.vec2, "origin": wp.vec3, "direction": wp.vec3, "valid": wp.uint8, "selected": wp.int32,
                  "sweep_uv": wp.uint32}

@@ -142,27 +142,19 @@ def _table_pixels(table: wp.array4d(dtype=wp.vec2), per_node: int, out: wp.array
     out[cam, j, y, x] = wp.where(seen, uv, wp.vec2(-1.0e9, -1.0e9))
 
 
-def test_blend_table_pixels_match_the_projection(scene, stitched):
+def test_blend_table_pixels_match_the_projection(stitched):
     """The blend table's interpolated pixels (Catmull-Rom in inverse distance between its nodes, the outer
     node extrapolated from the inner two past the ends and where the camera cannot see it) against the
-    projection itself, at three points between every two nodes: the plan's own kernel run with four times
-    the intervals gives those pixels exactly. On these 203 px wide images: within 0.002 px on 99.9 % of the
+    projection itself, at three points between every two nodes: the plan's own table computed with four
+    times the intervals gives those pixels exactly. On these 203 px wide images: within 0.002 px on 99.9 % of the
     points and 0.01 px everywhere (the end node repeated instead, as the table did before, put the end
     intervals up to 0.061 px off: p99.9 0.043)."""
-    rig, _, _ = scene
     st, _ = stitched
     table = st.blend_table
     ncam, nodes, H, W = table.shape
     per_node = 4
     dense = wp.full((ncam, (nodes - 1) * per_node + 1, H, W), wp.vec2(-1.0e9, -1.0e9), dtype=wp.vec2, device="cpu")
-    for c, cam in enumerate(rig.cameras):
-        T_c_rig = np.linalg.inv(cam.T_rig_cam)
-        kk, hh = st.params[c]
-        kcc = st.kcams[c]
-        wp.launch(stitch.BLEND_KERNELS[(kcc.lens, kcc.housing)]["blend_table"], dim=dense.shape[1:], device="cpu",
-                  inputs=[kk, hh, float(kcc.cos_half_fov), c, wp.mat33(*T_c_rig[:3, :3].astype(np.float32).ravel()),
-                          wp.vec3(*T_c_rig[:3, 3].astype(np.float32)), wp.vec3(*st.centre.astype(np.float32)),
-                          st.inv_near, st.inv_far, st.weights], outputs=[dense])
+    st.blend_table_into(dense)
     got = wp.empty(dense.shape, dtype=wp.vec2, device="cpu")
     wp.launch(_table_pixels, dim=dense.shape, device="cpu", inputs=[table, per_node], outputs=[got])
     exact, interp = dense.numpy(), got.numpy()

@@ -27,13 +27,14 @@ def _prepare_and_match(stitcher, frames) -> None:
     stages["match"]()
 
 
-def run(device: str, setting_name: str, repeats: int, precision: str):
+def run(device: str, setting_name: str, repeats: int, precision: str, sweep_nodes: int = 0):
     from pipeline.stitching import Stitcher
     from profiling.bench_stitch import setting_config, textured_frames
     from profiling.harness import StageTimer
     from uwkernels import coststore, sample, sweep
 
-    rig, cfg = setting_config(setting_name, cost_precision=precision, image_precision="half", sampler="texture")
+    rig, cfg = setting_config(setting_name, cost_precision=precision, image_precision="half", sampler="texture",
+                              sweep_nodes=sweep_nodes)
     frames = wp.array(textured_frames(rig), dtype=wp.uint8, device=device)
     texture_error = None
     try:
@@ -61,8 +62,7 @@ def run(device: str, setting_name: str, repeats: int, precision: str):
     for images in sources:
         for order in sweep.MATCHING_ORDERS:
             def step(images=sources[images], order=order):  # one launch for the references, as the stitcher
-                sweep.launch_matching(images, st.guides, st.selected, st.sweep_uv, 1.0 / st.pack_scale, out, device,
-                                      st.row_bands, order)
+                st.matching_into(images, out, order)
 
             step()  # compiles
             fn = step
@@ -78,6 +78,7 @@ def run(device: str, setting_name: str, repeats: int, precision: str):
             record["max_cost_difference"] = float(diff.max())
             record["mean_cost_difference"] = float(diff.mean())
     info = dict(setting=setting_name, matching=cfg.matching_size, candidates=cfg.candidates, cost_precision=precision,
+                sweep_nodes=sweep_nodes,
                 inputs=f"{len(rig.cameras)}x{rig.cameras[0].width}x{rig.cameras[0].height}", texture_error=texture_error)
     return timer, info
 
@@ -90,12 +91,14 @@ def main(argv=None) -> int:
 
     p.add_argument("--precision", default=coststore.DEFAULT_PRECISION, choices=tuple(coststore.PRECISIONS),
                    help=f"cost storage (default {coststore.DEFAULT_PRECISION}, the stitcher's at 32 and 64 candidates)")
+    p.add_argument("--sweep-nodes", type=int, default=0, metavar="K",
+                   help="the plan's matching pixels: 0, the sweep grid (default), or a sweep table of K nodes")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     wp.init()
     setting = a.setting or ("published" if wp.get_device(a.device).is_cuda else "tiny")
-    timer, info = run(a.device, setting, a.repeats, a.precision)
+    timer, info = run(a.device, setting, a.repeats, a.precision, a.sweep_nodes)
     print(timer.table())
     for s in timer.results():
         print(f"{s['stage']}: cost difference max {s['max_cost_difference']:.3g}, mean {s['mean_cost_difference']:.3g}")

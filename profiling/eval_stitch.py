@@ -181,7 +181,7 @@ def main(argv=None) -> int:
                    matching=matching, candidates=args.candidates, pano=f"{pw}x{ph}", supersample=args.supersample,
                    scene="tank", rig_pose="identity",
                    cost_precision=chosen.cost_precision, image_precision=chosen.image_precision, sampler=chosen.sampler,
-                   matching_order=chosen.matching_order,
+                   matching_order=chosen.matching_order, sweep_nodes=chosen.sweep_nodes,
                    inpaint_blend_ratio=cfg.inpaint_blend_ratio)
     keys = ["label", "coverage", "inv_mae", "inv_rmse", "bad_0.1", "bad_0.4", "measured_coverage", "measured_inv_mae",
             "measured_bad_0.1", "psnr", "ssim", "frame_s"]

@@ -26,6 +26,7 @@ import warp as wp
 from . import camera as camera_mod
 from .bands import as_planes
 from .equirect import dir_to_pixel, pixel_to_dir
+from .mathutil import catmull_rom
 from .sample import bilinear
 from .sweep import in_image_mask
 
@@ -896,14 +897,6 @@ BLEND_KERNELS = {key: _make_blend_kernels(*key) for key in camera_mod.KERNELS}
 
 
 @wp.func
-def _catmull_rom(p0: wp.vec2, p1: wp.vec2, p2: wp.vec2, p3: wp.vec2, t: float):
-    t2 = t * t
-    t3 = t2 * t
-    return 0.5 * ((2.0 * p1) + (p2 - p0) * t + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * t2
-                  + (3.0 * p1 - p0 - 3.0 * p2 + p3) * t3)
-
-
-@wp.func
 def _table_pixel(table: wp.array4d(dtype=wp.vec2), cam: int, y: int, x: int, t: float):
     """Camera ``cam``'s pixel of panorama pixel (x, y) at position t in [0, 1] along the inverse-distance
     nodes (Catmull-Rom). The outer node of the first and the last interval, and outer nodes the camera cannot
@@ -923,7 +916,7 @@ def _table_pixel(table: wp.array4d(dtype=wp.vec2), cam: int, y: int, x: int, t: 
         p0 = 2.0 * p1 - p2
     if p3[0] <= -1.0e8 or i1 + 2 >= nodes:
         p3 = 2.0 * p2 - p1
-    return _catmull_rom(p0, p1, p2, p3, f), True
+    return catmull_rom(p0, p1, p2, p3, f), True
 
 
 @wp.func

@@ -13,7 +13,9 @@ Plan (once per calibration):
 - sweep grid: the selected camera's pixel of every X_i, through its exact model, stored packed: both
   coordinates in 16-bit fixed point (1/scale px, scale the largest power of two that fits the image, 1/32 px
   up to 2048 px: at most 1/64 px from the exact pixel) in one 32-bit word, half the bytes of two floats;
-  PACKED_INVALID where the camera does not see the candidate.
+  PACKED_INVALID where the camera does not see the candidate;
+- or, in its place, a sweep table: the pixels at K < N nodes per cell and the grid's visibility in bits,
+  the candidates' pixels interpolated between the nodes each frame (below, "the sweep table").
 Per frame: the matching cost (eq. 17): mean absolute RGB difference between the reference colour and the
 selected camera's colour sampled bilinearly at the sweep grid.
 """
@@ -30,6 +32,7 @@ from . import camera as camera_mod
 from .bands import as_planes, launch_rows
 from . import coststore
 from .coststore import PACK, element_address, element_slices, plane_bytes, store_element, store_element_at
+from .mathutil import catmull_rom
 from .sample import bilinear, bilinear4, image_size, in_bounds, inside_image
 
 # Cost of a candidate the selected camera cannot see: a poor but bounded match on the 0-255 scale, so that
@@ -176,9 +179,12 @@ def _make_plan_kernels(lens: str, shape: str) -> dict:
 
     @wp.kernel(enable_backward=False, module="unique")
     def sweep_grid(k: Any, h: Any, cos_half_fov: float, cam: int, R_c_ref: wp.mat33, t_c_ref: wp.vec3,
-                   inv_near: float, inv_far: float, scale: float, mask: wp.array3d(dtype=wp.uint8),
+                   inv_near: float, inv_far: float, scale: float, mask: wp.array3d(dtype=wp.uint8), masked: int,
                    origin: wp.array2d(dtype=wp.vec3), direction: wp.array2d(dtype=wp.vec3),
                    selected: wp.array2d(dtype=wp.int32), uv_out: wp.array3d(dtype=wp.uint32)):
+        """The selected camera's packed pixel of each cell's uv_out.shape[0] candidates; PACKED_INVALID where
+        its projection fails, or (masked 1: the sweep grid) falls outside its image or mask; masked 0 (a sweep
+        table's nodes) keeps the pixels outside them that the packing holds."""
         i, y, x = wp.tid()
         if selected[y, x] != cam:
             return
@@ -187,7 +193,7 @@ def _make_plan_kernels(lens: str, shape: str) -> dict:
         p = R_c_ref * (origin[y, x] + d * direction[y, x]) + t_c_ref
         uv, ok = wp.static(project_point)(k, h, p, cos_half_fov)
         packed = PACKED_INVALID  # outside every image: the cost kernel marks it invalid
-        if ok and in_image_mask(uv, mask, cam):
+        if ok and (masked == 0 or in_image_mask(uv, mask, cam)):
             packed = pack_pixel(uv, scale)
         uv_out[i, y, x] = packed
 
@@ -231,17 +237,13 @@ def colour_cost(images: Any, cam: int, uv_packed: wp.uint32, inv_scale: float, g
 
 
 @wp.func
-def four_costs(images: Any, cam: int, q0: wp.uint32, q1: wp.uint32, q2: wp.uint32, q3: wp.uint32, inv_scale: float,
-               g: wp.vec3):
-    """``colour_cost`` of four packed pixels, the same values: each pixel's validity is worked out apart, an
-    invalid pixel replaced by one inside the image (``sample.inside_image``), and the four samples issued
-    together (``sample.bilinear4``) with no branch between them, so that a thread waits once for four samples
-    instead of once for each."""
+def four_pixel_costs(images: Any, cam: int, p0: wp.vec2, p1: wp.vec2, p2: wp.vec2, p3: wp.vec2, seen0: bool,
+                     seen1: bool, seen2: bool, seen3: bool, g: wp.vec3):
+    """eq. 17 at four pixels of camera cam, INVALID_COST where a pixel is not seen or falls outside the image: an
+    invalid pixel replaced by one inside the image (``sample.inside_image``), and the four samples issued together
+    (``sample.bilinear4``) with no branch between them, so that a thread waits once for four samples instead of
+    once for each."""
     width, height = image_size(images)
-    p0, seen0 = unpack_pixel(q0, inv_scale)
-    p1, seen1 = unpack_pixel(q1, inv_scale)
-    p2, seen2 = unpack_pixel(q2, inv_scale)
-    p3, seen3 = unpack_pixel(q3, inv_scale)
     in0, p0 = inside_image(p0, width, height)
     in1, p1 = inside_image(p1, width, height)
     in2, p2 = inside_image(p2, width, height)
@@ -252,6 +254,18 @@ def four_costs(images: Any, cam: int, q0: wp.uint32, q1: wp.uint32, q2: wp.uint3
                    wp.where(seen1 and in1, _absolute_mean(c1, g), bad),
                    wp.where(seen2 and in2, _absolute_mean(c2, g), bad),
                    wp.where(seen3 and in3, _absolute_mean(c3, g), bad))
+
+
+@wp.func
+def four_costs(images: Any, cam: int, q0: wp.uint32, q1: wp.uint32, q2: wp.uint32, q3: wp.uint32, inv_scale: float,
+               g: wp.vec3):
+    """``colour_cost`` of four packed pixels, the same values: each pixel's validity is worked out apart and the
+    four samples issued together (``four_pixel_costs``)."""
+    p0, seen0 = unpack_pixel(q0, inv_scale)
+    p1, seen1 = unpack_pixel(q1, inv_scale)
+    p2, seen2 = unpack_pixel(q2, inv_scale)
+    p3, seen3 = unpack_pixel(q3, inv_scale)
+    return four_pixel_costs(images, cam, p0, p1, p2, p3, seen0, seen1, seen2, seen3, g)
 
 
 @wp.func
@@ -281,6 +295,231 @@ def element_costs_at(images: Any, cam: int, uv_address: wp.uint64, uv_plane: wp.
                           _packed_at(uv_address + wp.uint64(2) * uv_plane),
                           _packed_at(uv_address + wp.uint64(3) * uv_plane), inv_scale, g)
     return wp.vec4(colour_cost(images, cam, _packed_at(uv_address), inv_scale, g), 0.0, 0.0, 0.0)
+
+
+# ---------------------------------------------------------------------------------------- the sweep table
+# In place of the sweep grid's pixel per candidate, a table of K < N nodes per cell and the grid's visibility:
+# - the nodes: the selected camera's packed pixel at K distances uniform in inverse distance over the
+#   candidates' range (the plan's ``sweep_grid`` kernel at K "candidates", unmasked: pixels outside the image
+#   and its mask are kept where the packing holds them, PACKED_INVALID only where the projection fails or the
+#   pixel lies past the packing's range);
+# - the visibility: one bit per candidate, set where the grid holds a pixel (``visibility_bits``), so that the
+#   table's candidates are the grid's, to the bit.
+# Candidate i lies at position s = i (K - 1) / (N - 1) along the nodes, in interval i1 = floor(s) (at most
+# K - 2) at fraction f = s - i1, both exact in integers; its pixel is the Catmull-Rom curve through nodes i1 and
+# i1 + 1, whose outer nodes, where they lie past the ends or hold no pixel, are extrapolated from the inner two
+# (``stitch``'s blend table has the same rule); where one bracketing node holds no pixel, the chord of the other
+# and its outer neighbour is continued over the interval; where that fails too, the candidate is not seen.
+# K nodes and N / 32 words of bits are (K + N / 32) / N of the grid's bytes; the pixels stay within a few of
+# the grid's 1/32 px rounding steps of it (profiling/sweep_table.py).
+MIN_TABLE_NODES = 4
+VISIBILITY_BITS = 32  # candidates to a word of the visibility
+
+
+def visibility_words(candidates: int) -> int:
+    """Words of visibility bits per cell for ``candidates`` candidates."""
+    return (candidates + VISIBILITY_BITS - 1) // VISIBILITY_BITS
+
+
+@wp.kernel(enable_backward=False)
+def visibility_bits(grid: wp.array3d(dtype=wp.uint32), bits: wp.array3d(dtype=wp.uint32)):
+    """The sweep grid's visibility (N, M, M) as bits (ceil(N / 32), M, M): bit j of word b set where candidate
+    32 b + j holds a pixel. Launched like ``bits``."""
+    b, y, x = wp.tid()
+    word = wp.uint32(0)
+    for j in range(VISIBILITY_BITS):
+        i = b * VISIBILITY_BITS + j
+        if i < grid.shape[0]:
+            if grid[i, y, x] != PACKED_INVALID:
+                word = word | (wp.uint32(1) << wp.uint32(j))
+    bits[b, y, x] = word
+
+
+@wp.func
+def table_interval(i: int, n: int, nodes: int):
+    """Candidate i of n between ``nodes`` table nodes: its interval's first node (0 .. nodes - 2) and the
+    fraction along it, in [0, 1]."""
+    num = i * (nodes - 1)
+    i1 = num / (n - 1)
+    if i1 > nodes - 2:
+        return nodes - 2, 1.0
+    return i1, float(num - i1 * (n - 1)) / float(n - 1)
+
+
+@wp.func
+def table_node(table: wp.array3d(dtype=wp.uint32), base: int, j: int, nodes: int, y: int, x: int):
+    """Node j of cell (y, x) of the table whose nodes are planes base .. base + nodes - 1; PACKED_INVALID past
+    its ends."""
+    if j < 0 or j >= nodes:
+        return PACKED_INVALID
+    return table[base + j, y, x]
+
+
+@wp.func
+def table_pixel(q0: wp.uint32, q1: wp.uint32, q2: wp.uint32, q3: wp.uint32, f: float, inv_scale: float):
+    """The pixel at fraction f between packed nodes q1 and q2 (q0 and q3 their outer neighbours; PACKED_INVALID
+    where a node holds no pixel or lies past the ends), and whether it could be formed."""
+    p0, held0 = unpack_pixel(q0, inv_scale)
+    p1, held1 = unpack_pixel(q1, inv_scale)
+    p2, held2 = unpack_pixel(q2, inv_scale)
+    p3, held3 = unpack_pixel(q3, inv_scale)
+    ok = held1 and held2
+    if held1 and held0 and not held2:  # the chord of nodes 0 and 1 continued over the interval
+        p2 = 2.0 * p1 - p0
+        held3 = False
+        ok = True
+    if held2 and held3 and not held1:  # the chord of nodes 3 and 2
+        p1 = 2.0 * p2 - p3
+        held0 = False
+        ok = True
+    p0 = wp.where(held0, p0, 2.0 * p1 - p2)
+    p3 = wp.where(held3, p3, 2.0 * p2 - p1)
+    return catmull_rom(p0, p1, p2, p3, f), ok
+
+
+@wp.func
+def table_candidate(table: wp.array3d(dtype=wp.uint32), base: int, nodes: int, n: int, i: int, y: int, x: int,
+                    inv_scale: float):
+    """Candidate i of n of cell (y, x) from its table nodes (planes base .. base + nodes - 1): ``table_pixel``
+    of its interval."""
+    i1, f = table_interval(i, n, nodes)
+    return table_pixel(table_node(table, base, i1 - 1, nodes, y, x), table[base + i1, y, x],
+                       table[base + i1 + 1, y, x], table_node(table, base, i1 + 2, nodes, y, x), f, inv_scale)
+
+
+@wp.func
+def table_window(table: wp.array3d(dtype=wp.uint32), base: int, nodes: int, y: int, x: int, c: int, target: int,
+                 q0: wp.uint32, q1: wp.uint32, q2: wp.uint32, q3: wp.uint32):
+    """The four nodes c - 1 .. c + 2 of interval c moved on to interval ``target`` (>= c): each node loaded
+    once as the candidates advance. Returns the new interval and its four nodes."""
+    while c < target:
+        c = c + 1
+        q0 = q1
+        q1 = q2
+        q2 = q3
+        q3 = table_node(table, base, c + 2, nodes, y, x)
+    return c, q0, q1, q2, q3
+
+
+@wp.func
+def bit_set(word: wp.uint32, j: int):
+    return (word >> wp.uint32(j)) & wp.uint32(1) != wp.uint32(0)
+
+
+@wp.func
+def pixel_cost(images: Any, cam: int, uv: wp.vec2, seen: bool, g: wp.vec3):
+    """eq. 17 at one pixel, INVALID_COST where it is not seen or falls outside the image (``colour_cost``)."""
+    if seen:
+        c, ok = bilinear(images, cam, uv)
+        if ok:
+            return _absolute_mean(c, g)
+    return float(INVALID_COST)
+
+
+def _table_kernels(direct: int):
+    """The matching kernels reading a sweep table, in both thread layouts; the volume's elements addressed by
+    offsets (direct 1) or indexed (0), as ``_matching_kernels``."""
+
+    @wp.kernel(enable_backward=False, name="matching_cost_table", module="unique")
+    def matching_cost_table(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
+                            table: wp.array3d(dtype=wp.uint32), inv_scale: float, seen: wp.array3d(dtype=wp.uint32),
+                            row0: int, cost: wp.array3d(dtype=Any)):
+        """``matching_cost`` with each candidate's pixel interpolated from the references' stacked sweep tables
+        (R * K, M, M; reference r's nodes [r * K, (r + 1) * K)) and its visibility read from their stacked
+        visibility bits (R * ceil(N / 32), M, M): one thread per element of the volume and cell."""
+        k, y, x = wp.tid()
+        y = y + row0
+        e = cost.shape[0] / selected.shape[0]
+        r = k / e
+        cam = selected[r, y, x]
+        if cam < 0:  # no camera sees the cell
+            store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
+            return
+        per = element_slices(cost)
+        nodes = table.shape[0] / selected.shape[0]
+        base = r * nodes
+        n = e * per
+        i = (k - r * e) * per
+        word = seen[r * (seen.shape[0] / selected.shape[0]) + i / VISIBILITY_BITS, y, x]
+        j = i % VISIBILITY_BITS  # an element's candidates share a word (PACK divides VISIBILITY_BITS)
+        g = guide[r, y, x]
+        costs = wp.vec4(0.0)
+        if per == PACK:
+            p0, s0 = table_candidate(table, base, nodes, n, i, y, x, inv_scale)
+            p1, s1 = table_candidate(table, base, nodes, n, i + 1, y, x, inv_scale)
+            p2, s2 = table_candidate(table, base, nodes, n, i + 2, y, x, inv_scale)
+            p3, s3 = table_candidate(table, base, nodes, n, i + 3, y, x, inv_scale)
+            costs = four_pixel_costs(images, cam, p0, p1, p2, p3, s0 and bit_set(word, j),
+                                     s1 and bit_set(word, j + 1), s2 and bit_set(word, j + 2),
+                                     s3 and bit_set(word, j + 3), g)
+        else:
+            p, s = table_candidate(table, base, nodes, n, i, y, x, inv_scale)
+            costs = wp.vec4(pixel_cost(images, cam, p, s and bit_set(word, j), g), 0.0, 0.0, 0.0)
+        if wp.static(direct != 0):
+            store_element_at(cost, element_address(cost, k, y, x), costs)
+        else:
+            store_element(cost, k, y, x, costs)
+
+    @wp.kernel(enable_backward=False, name="matching_cost_table_cells", module="unique")
+    def matching_cost_table_cells(images: Any, guide: wp.array3d(dtype=wp.vec3), selected: wp.array3d(dtype=wp.int32),
+                                  table: wp.array3d(dtype=wp.uint32), inv_scale: float,
+                                  seen: wp.array3d(dtype=wp.uint32), row0: int, cost: wp.array3d(dtype=Any)):
+        """``matching_cost_table`` with one thread per cell for all its candidates (launched (R, M, M)), the
+        cell's nodes each loaded once (``table_window``) as its candidates advance along them. The same
+        values."""
+        r, y, x = wp.tid()
+        y = y + row0
+        e = cost.shape[0] / selected.shape[0]
+        cam = selected[r, y, x]
+        if cam < 0:  # no camera sees the cell
+            for k in range(r * e, (r + 1) * e):
+                store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
+            return
+        per = element_slices(cost)
+        nodes = table.shape[0] / selected.shape[0]
+        base = r * nodes
+        words = r * (seen.shape[0] / selected.shape[0])
+        n = e * per
+        g = guide[r, y, x]
+        c = int(0)  # the window: nodes c - 1 .. c + 2 of interval c
+        q0 = PACKED_INVALID
+        q1 = table[base, y, x]
+        q2 = table[base + 1, y, x]
+        q3 = table_node(table, base, 2, nodes, y, x)
+        out = element_address(cost, r * e, y, x)
+        out_plane = plane_bytes(cost)
+        for k in range(e):
+            i = k * per
+            word = seen[words + i / VISIBILITY_BITS, y, x]
+            j = i % VISIBILITY_BITS
+            costs = wp.vec4(0.0)
+            if per == PACK:
+                i1, f0 = table_interval(i, n, nodes)
+                c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
+                p0, s0 = table_pixel(q0, q1, q2, q3, f0, inv_scale)
+                i1, f1 = table_interval(i + 1, n, nodes)
+                c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
+                p1, s1 = table_pixel(q0, q1, q2, q3, f1, inv_scale)
+                i1, f2 = table_interval(i + 2, n, nodes)
+                c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
+                p2, s2 = table_pixel(q0, q1, q2, q3, f2, inv_scale)
+                i1, f3 = table_interval(i + 3, n, nodes)
+                c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
+                p3, s3 = table_pixel(q0, q1, q2, q3, f3, inv_scale)
+                costs = four_pixel_costs(images, cam, p0, p1, p2, p3, s0 and bit_set(word, j),
+                                         s1 and bit_set(word, j + 1), s2 and bit_set(word, j + 2),
+                                         s3 and bit_set(word, j + 3), g)
+            else:
+                i1, f = table_interval(i, n, nodes)
+                c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
+                p, s = table_pixel(q0, q1, q2, q3, f, inv_scale)
+                costs = wp.vec4(pixel_cost(images, cam, p, s and bit_set(word, j), g), 0.0, 0.0, 0.0)
+            if wp.static(direct != 0):
+                store_element_at(cost, out + wp.uint64(k) * out_plane, costs)
+            else:
+                store_element(cost, r * e + k, y, x, costs)
+
+    return matching_cost_table, matching_cost_table_cells
 
 
 def _matching_kernels(direct: int):
@@ -352,6 +591,7 @@ def _matching_kernels(direct: int):
 
 # Each compiled for one addressing, indexed [0] or by offsets [1], as ``aggregate.downsample_cost``.
 matching_cost, matching_cost_cells = zip(*(_matching_kernels(direct) for direct in (0, 1)))
+matching_cost_table, matching_cost_table_cells = zip(*(_table_kernels(direct) for direct in (0, 1)))
 
 
 MATCHING_ORDERS = ("candidates", "cells")  # matching_cost, matching_cost_cells
@@ -360,34 +600,47 @@ DEFAULT_MATCHING_ORDER = "candidates"
 
 def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.array, inv_scale: float,
                     cost: wp.array, device, row_bands: int = 1, order: str = DEFAULT_MATCHING_ORDER,
-                    direct: int | None = None) -> None:
+                    direct: int | None = None, seen: wp.array | None = None) -> None:
     """The matching cost of R references into ``cost`` (a ``coststore`` volume of R * N candidates over M x M
     cells, references stacked) from their stacked sweep grids (R * N, M, M), guides and selections (R, M, M),
     or of one reference from its (N, M, M) grid and (M, M) guide and selection; by ``order``
     (``MATCHING_ORDERS``): one thread per element (a candidate, or a packed word) and cell, or per cell for
     all candidates; in ``row_bands`` CPU threads; ``direct`` (default ``coststore.DIRECT_LOADS``): the grid's
-    and the volume's elements addressed by offsets from each cell's (where both are contiguous)."""
+    and the volume's elements addressed by offsets from each cell's (where both are contiguous).
+
+    ``sweep_uv`` may instead hold sweep tables of K nodes per cell (R * K, M, M) with MIN_TABLE_NODES <= K < N:
+    the candidates' pixels are then interpolated between the nodes, and ``seen`` (R * visibility_words(N), M, M),
+    the grid's ``visibility_bits``, which the table needs, tells which candidates are seen."""
     if order not in MATCHING_ORDERS:
         raise ValueError(f"matching order must be one of {', '.join(MATCHING_ORDERS)}, got {order!r}")
     guide, selected = as_planes(guide), as_planes(selected)
     inputs = [images, guide, selected, sweep_uv, inv_scale]
     elements, m_rows, m_cols = cost.shape
-    if sweep_uv.shape[0] != coststore.slice_count(cost):
-        raise ValueError(f"the sweep grid has {sweep_uv.shape[0]} candidates, the cost volume "
-                         f"{coststore.slice_count(cost)}")
     references = selected.shape[0]
     planes = (references, m_rows, m_cols)
     if elements % references or tuple(guide.shape) != planes or tuple(selected.shape) != planes:
         raise ValueError(f"the cost volume's {elements} elements over {m_rows}x{m_cols} cells do not stack "
                          f"{references} reference(s) of guides {tuple(guide.shape)} and selections "
                          f"{tuple(selected.shape)}")
+    candidates = coststore.slice_count(cost) // references
+    table = sweep_uv.shape[0] != coststore.slice_count(cost)
+    if table:
+        nodes, rest = divmod(sweep_uv.shape[0], references)
+        if rest or not MIN_TABLE_NODES <= nodes < candidates or tuple(sweep_uv.shape[1:]) != (m_rows, m_cols):
+            raise ValueError(f"the sweep grid has {sweep_uv.shape[0]} candidates, the cost volume "
+                             f"{coststore.slice_count(cost)}, and it is no table of {MIN_TABLE_NODES} to "
+                             f"{candidates - 1} nodes for each of {references} reference(s) of {m_rows}x{m_cols} cells")
+        words = (references * visibility_words(candidates), m_rows, m_cols)
+        if seen is None or tuple(seen.shape) != words:
+            raise ValueError(f"a sweep table needs its candidates' visibility bits {words}, got "
+                             f"{None if seen is None else tuple(seen.shape)}")
+        inputs.append(seen)
     direct = coststore.addressing(direct, sweep_uv, cost)
+    kernels = (matching_cost_table, matching_cost_table_cells) if table else (matching_cost, matching_cost_cells)
     if order == "candidates":
-        launch_rows(matching_cost[direct], (elements, m_rows, m_cols), inputs, [cost], device, row_bands,
-                    row_axis=1)
+        launch_rows(kernels[0][direct], (elements, m_rows, m_cols), inputs, [cost], device, row_bands, row_axis=1)
     else:
-        launch_rows(matching_cost_cells[direct], (references, m_rows, m_cols), inputs, [cost], device, row_bands,
-                    row_axis=1)
+        launch_rows(kernels[1][direct], (references, m_rows, m_cols), inputs, [cost], device, row_bands, row_axis=1)
 
 
 def half_fov_radians(fov_deg: float | None) -> float:

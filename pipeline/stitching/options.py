@@ -68,7 +68,7 @@ KERNEL_FIELDS = ("image_precision", "sampler", "matching_order")
 
 def add_kernel_options(group) -> None:
     """--image-precision, --sampler and --matching-order (each None when not given: the device's choice,
-    ``StitchConfig.for_device``)."""
+    ``StitchConfig.for_device``), and --sweep-nodes."""
     group.add_argument("--image-precision", choices=IMAGE_PRECISIONS, default=None,
                        help="storage of the prepared images: float32 RGB, or float16 RGBA in one 8-byte load "
                             "(StitchConfig.image_precision; default: the device's choice)")
@@ -81,9 +81,19 @@ def add_kernel_options(group) -> None:
                             "for all candidates (StitchConfig.matching_order; default: the device's choice)")
 
 
+    group.add_argument("--sweep-nodes", type=int, default=None, metavar="K",
+                       help="the matching's pixels: 0, the sweep grid (a pixel per candidate), or a sweep table of K "
+                            "nodes per cell between which they are interpolated (StitchConfig.sweep_nodes; a plan "
+                            "field; default: the configuration's)")
+
+
+# What the benchmarks may set besides the kernel fields: the plan's matching pixels.
+TUNING_FIELDS = KERNEL_FIELDS + ("sweep_nodes",)
+
+
 def kernel_overrides(args) -> dict:
-    """The kernel fields given in ``args``, for ``dataclasses.replace(config, **overrides)``."""
-    return {f: getattr(args, f) for f in KERNEL_FIELDS if getattr(args, f, None) is not None}
+    """The kernel fields (and sweep_nodes) given in ``args``, for ``dataclasses.replace(config, **overrides)``."""
+    return {f: getattr(args, f) for f in TUNING_FIELDS if getattr(args, f, None) is not None}
 
 
 def stitch_config(base: dict, args=None):

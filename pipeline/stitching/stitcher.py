@@ -65,6 +65,12 @@ class StitchConfig:
     motion_px: float = 4.0             # blend weight 1 / (1 + motion / motion_px)^2
     feather_deg: float = 10.0          # blend feather at the edge of each lens's field of view
     blend_nodes: int = 16              # per-pixel projection table for the colours (0: exact solve per frame)
+    # The matching's pixels (uwkernels.sweep): 0, the sweep grid (each candidate's exact pixel, rounded to
+    # 1/32 px); K (sweep.MIN_TABLE_NODES <= K < candidates), a sweep table of K nodes per cell between which
+    # the candidates' pixels are interpolated, and the grid's visibility bits: (K + candidates / 32) /
+    # candidates of the grid's bytes for each frame's matching. None (default): the device's choice,
+    # DEVICE_SWEEP_NODES, where the candidates are at least twice as many, the grid otherwise (``for_device``).
+    sweep_nodes: int | None = None
     gains: tuple | None = None         # per-camera RGB gains (divided out), or None
     vignetting: tuple | None = None    # per-camera (v1, v2, v3) radial vignetting, or None
 
@@ -86,6 +92,9 @@ class StitchConfig:
             fields["sampler"] = table["sampler"] if texture else "kernel"
         if self.matching_order is None:
             fields["matching_order"] = table["matching_order"]
+        if self.sweep_nodes is None:
+            nodes = DEVICE_SWEEP_NODES["cuda" if wp.get_device(device).is_cuda else "cpu"]
+            fields["sweep_nodes"] = nodes if nodes and self.candidates >= 2 * nodes else 0
         return dataclasses.replace(self, **fields) if fields else self
 
     def validate(self, ncam: int):
@@ -111,6 +120,10 @@ class StitchConfig:
                                 f"{shown} of shape {gains.shape}")
         if self.blend_nodes != 0 and self.blend_nodes < 4:
             problems.append(f"blend_nodes must be 0 (exact per-frame solve) or >= 4, got {self.blend_nodes}")
+        if self.sweep_nodes and not sweep.MIN_TABLE_NODES <= self.sweep_nodes < self.candidates:
+            problems.append(f"sweep_nodes must be 0 (the sweep grid, a pixel per candidate) or a table of "
+                            f"{sweep.MIN_TABLE_NODES} to {self.candidates - 1} nodes (fewer than the candidates), "
+                            f"got {self.sweep_nodes}")
 
         def one_of(name: str, options) -> bool:
             value = getattr(self, name)
@@ -151,9 +164,13 @@ DEVICE_KERNEL_DEFAULTS = {
     "cuda": dict(image_precision="half", sampler="texture", matching_order="cells"),
 }
 
+# StitchConfig.sweep_nodes left None, by the kind of device (0: the sweep grid). The CPU keeps the grid: the
+# table's interpolation costs it more than the bytes it saves (profiling/PERFORMANCE.md).
+DEVICE_SWEEP_NODES = {"cpu": 0, "cuda": 8}
+
 # The configuration fields the plan depends on (the others only change the per-frame kernels).
 _PLAN_FIELDS = ("references", "candidates", "min_dist", "max_dist", "matching_size", "pano_width", "pano_height",
-                "motion_px", "feather_deg", "blend_nodes", "inpaint_steps")
+                "motion_px", "feather_deg", "blend_nodes", "inpaint_steps", "sweep_nodes")
 
 
 @dataclasses.dataclass
@@ -253,7 +270,11 @@ class Stitcher:
         self.valid = wp.empty((R, M, M), dtype=wp.uint8, device=dev)
         # the plan's grids too, so that the guides' colours and the matching run once for all references
         self.grid_uv = wp.empty((R, M, M), dtype=wp.vec2, device=dev)
-        self.sweep_uv = wp.empty((R * n, M, M), dtype=wp.uint32, device=dev)
+        # the sweep grids (a pixel per candidate) or tables (sweep_nodes nodes per cell)
+        sweep_planes = cfg.sweep_nodes or n
+        self.sweep_uv = wp.empty((R * sweep_planes, M, M), dtype=wp.uint32, device=dev)
+        words = sweep.visibility_words(n)  # and the grid's visibility, which a table reads
+        self.sweep_seen = wp.empty((R * words, M, M), dtype=wp.uint32, device=dev)
         self.reference_cams = wp.array(np.asarray(cfg.references, dtype=np.int32), dtype=wp.int32, device=dev)
         # and their water rays and poses, so that their cells are drawn into the panorama in one launch
         self.origins = wp.empty((R, M, M), dtype=wp.vec3, device=dev)
@@ -268,7 +289,8 @@ class Stitcher:
             ref["cost"] = coststore.candidate_view(self.costs, i * n, n)
             ref["distance"] = self.distances[i]
             for key, stacked in (("selected", self.selected[i]), ("valid", self.valid[i]),
-                                 ("grid_uv", self.grid_uv[i]), ("sweep_uv", self.sweep_uv[i * n:(i + 1) * n]),
+                                 ("grid_uv", self.grid_uv[i]), ("sweep_uv", self.sweep_uv[i * sweep_planes:(i + 1) * sweep_planes]),
+                                 ("sweep_seen", self.sweep_seen[i * words:(i + 1) * words]),
                                  ("origin", self.origins[i]), ("direction", self.directions[i])):
                 wp.copy(stacked, ref[key])
                 ref[key] = stacked
@@ -362,6 +384,12 @@ class Stitcher:
                     "estimated (check the rig's poses, masks and fields of view)")
             ref["sweep_uv"] = wp.full((n, M, M), sweep.PACKED_INVALID, dtype=wp.uint32, device=dev)
             self.sweep_grid_into(ref, ref["sweep_uv"])
+            ref["sweep_seen"] = wp.empty((sweep.visibility_words(n), M, M), dtype=wp.uint32, device=dev)
+            wp.launch(sweep.visibility_bits, dim=ref["sweep_seen"].shape, device=dev, inputs=[ref["sweep_uv"]],
+                      outputs=[ref["sweep_seen"]])
+            if cfg.sweep_nodes:  # the table's nodes replace the grid, its visibility bits stay the grid's
+                ref["sweep_uv"] = wp.full((cfg.sweep_nodes, M, M), sweep.PACKED_INVALID, dtype=wp.uint32, device=dev)
+                self.sweep_grid_into(ref, ref["sweep_uv"], masked=False)
             self.refs.append(ref)
         H, W = cfg.pano_height, cfg.pano_width
         self.weights = wp.zeros((ncam, H, W), dtype=wp.float32, device=dev)
@@ -386,12 +414,13 @@ class Stitcher:
             self.blend_table = wp.full((ncam, cfg.blend_nodes, H, W), wp.vec2(-1.0e9, -1.0e9), dtype=wp.vec2, device=dev)
             self.blend_table_into(self.blend_table)
 
-    def sweep_grid_into(self, ref: dict, out: wp.array) -> None:
+    def sweep_grid_into(self, ref: dict, out: wp.array, masked: bool = True) -> None:
         """The sweep grid of a reference (``ref``: its entry of ``refs``, or one being planned, with its index,
         origin, direction and selection) at out.shape[0] candidates uniform in inverse distance between the
         configuration's distances: each cell's packed pixel in its selected camera, written into ``out`` (K, M, M),
-        which holds PACKED_INVALID where no camera gives one. The plan's grid is K = candidates; other K sample
-        the same curves (``profiling.sweep_table``)."""
+        which holds PACKED_INVALID where no camera gives one; masked False keeps the pixels outside the camera's image
+        and mask that the packing holds (a table's nodes). The plan's grid is K = candidates, its table
+        K = sweep_nodes (unmasked); other K sample the same curves (``profiling.sweep_table``)."""
         r = ref["index"]
         T_ref = self.rig.cameras[r].T_rig_cam
         for c, cam in enumerate(self.rig.cameras):
@@ -402,8 +431,8 @@ class Stitcher:
             kcc = self.kcams[c]
             wp.launch(sweep.PLAN_KERNELS[(kcc.lens, kcc.housing)]["sweep_grid"], dim=out.shape, device=self.device,
                       inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_ref[:3, :3]), _vec3(T_c_ref[:3, 3]),
-                              self.inv_near, self.inv_far, self.pack_scale, self.masks, ref["origin"],
-                              ref["direction"], ref["selected"]],
+                              self.inv_near, self.inv_far, self.pack_scale, self.masks, 1 if masked else 0,
+                              ref["origin"], ref["direction"], ref["selected"]],
                       outputs=[out])
 
     def blend_table_into(self, out: wp.array) -> None:
@@ -421,9 +450,10 @@ class Stitcher:
                                                   self.inv_far, self.weights], outputs=[out])
 
     _PLAN_REF = {"grid_uv": wp.vec2, "origin": wp.vec3, "direction": wp.vec3, "valid": wp.uint8, "selected": wp.int32,
-                 "sweep_uv": wp.uint32}
-    # 2: packed sweep grid; 3: with the inpainting plan; 4: its exact march per side; 5: its speeds, not boxes
-    _PLAN_VERSION = 5
+                 "sweep_uv": wp.uint32, "sweep_seen": wp.uint32}
+    # 2: packed sweep grid; 3: with the inpainting plan; 4: its exact march per side; 5: its speeds, not boxes;
+    # 6: the grid's visibility bits, and a sweep table in place of the grid where sweep_nodes asks for it
+    _PLAN_VERSION = 6
     _PLAN_INPAINT = {"inpaint_coeffs": wp.vec3, "inpaint_speed": wp.vec2, "inpaint_mode": wp.uint8}
 
     def _plan_key(self, masks) -> str:
@@ -501,8 +531,7 @@ class Stitcher:
         def match():  # all references at once
             wp.launch(sweep.reference_colours, dim=self.guides.shape, device=dev,
                       inputs=[self.sampled, self.reference_cams, self.grid_uv, self.valid], outputs=[self.guides])
-            sweep.launch_matching(self.sampled, self.guides, self.selected, self.sweep_uv, 1.0 / self.pack_scale,
-                                  self.costs, dev, nb, cfg.matching_order)
+            self.matching_into(self.sampled, self.costs)
 
         def aggregate_and_select():
             depth.aggregate_and_select(self.pyramid, self.costs, self.guides, self.selected, self.valid,
@@ -546,6 +575,14 @@ class Stitcher:
 
         return [("prepare", prepare), ("match", match), ("aggregate_wta", aggregate_and_select),
                 ("rasterise_inpaint", rasterise), ("blend", blend)]
+
+    def matching_into(self, images, out: wp.array, order: str | None = None) -> None:
+        """The matching cost of every reference (one launch, ``sweep.launch_matching``) from the plan's sweep
+        grids or tables and the guides' colours into ``out`` (a volume like ``costs``, in any storage), sampling
+        ``images`` (``sampled``, or an image array); order: the configuration's matching order (None) or another."""
+        sweep.launch_matching(images, self.guides, self.selected, self.sweep_uv, 1.0 / self.pack_scale, out,
+                              self.device, self.row_bands, order or self.config.matching_order,
+                              seen=self.sweep_seen if self.config.sweep_nodes else None)
 
     def __call__(self, frames: wp.array) -> StitchOutput:
         """frames: (ncam, H, W, 3) uint8 BGR on the stitcher's device. Only kernel launches (capturable)."""

@@ -19,7 +19,7 @@ from pipeline.stitching import metrics
 from pipeline.stitching.stitcher import UNMEASURED
 from uwkernels import camera as kc
 from uwkernels import equirect
-from uwkernels import stitch
+from uwkernels import stitch, sweep
 
 RADIUS_M = 3.0
 SCALE = 0.1
@@ -275,6 +275,48 @@ def test_texture_sampler_and_cell_layout_keep_the_panorama(scene, stitched):
     assert diff.max() <= 2 and np.mean(diff <= 1) > 0.999, (diff.max(), np.mean(diff <= 1))
 
 
+def test_sweep_table_keeps_the_distances(scene, stitched):
+    """sweep_nodes 8 of 24 candidates: the plan keeps a table of 8 nodes per cell and the grid's visibility
+    bits instead of the sweep grid (3/8 of its bytes); the table's end nodes are the grid's first and last
+    candidates to the bit where the grid holds them, and the matching interpolates the others. The distances
+    stay those of the grid within a small share of the candidate spacing, the inverse-distance error and the
+    coverage within 1 % of the grid's, the colours within a level; in both thread layouts. The table is
+    another plan (its own cache key); 24 nodes or 3 are refused."""
+    rig, frames, _ = scene
+    st, a = stitched
+    cfg = _config(sweep_nodes=8)
+    results = []
+    for order in sweep.MATCHING_ORDERS:
+        tab = Stitcher(rig, dataclasses.replace(cfg, matching_order=order), "cpu").build()
+        assert tab.sweep_uv.shape == (2 * 8, 96, 96) and tab.refs[0]["sweep_uv"].shape == (8, 96, 96)
+        results.append(tab.stitch_numpy(frames))
+    for r, ref in enumerate(tab.refs):
+        grid = st.refs[r]["sweep_uv"].numpy()
+        nodes = ref["sweep_uv"].numpy()
+        for node, candidate in ((0, 0), (-1, -1)):
+            held = grid[candidate] != sweep.PACKED_INVALID
+            assert held.mean() > 0.3 and np.array_equal(nodes[node][held], grid[candidate][held])
+        bits = ref["sweep_seen"].numpy()
+        assert np.array_equal(bits, st.refs[r]["sweep_seen"].numpy())
+        for i in range(24):
+            assert np.array_equal((bits[0] >> i) & 1, (grid[i] != sweep.PACKED_INVALID).astype(np.uint32)), i
+    b = results[0]
+    for key in b:  # the two layouts: the same costs, so the same frame
+        np.testing.assert_array_equal(results[1][key], b[key], err_msg=key)
+    _assert_distances_close(a, b, st.config, 0.99)
+    truth = np.full(a["distance"].shape, RADIUS_M)
+    m_a, m_b = metrics.distance_metrics(a["distance"], truth), metrics.distance_metrics(b["distance"], truth)
+    assert abs(m_b["inv_mae"] - m_a["inv_mae"]) < 0.01 * m_a["inv_mae"], (m_a, m_b)
+    assert abs(m_b["coverage"] - m_a["coverage"]) < 0.01 * m_a["coverage"], (m_a, m_b)
+    diff = np.abs(a["rgb"].astype(int) - b["rgb"].astype(int))
+    assert diff.max() <= 2 and np.mean(diff <= 1) > 0.999, (diff.max(), np.mean(diff <= 1))
+    masks = st.masks.numpy()
+    assert tab._plan_key(masks) != st._plan_key(masks)
+    for nodes in (3, 24):
+        with pytest.raises(Uw360Error, match=f"sweep_nodes must be 0 .* or a table of 4 to 23 nodes .*got {nodes}"):
+            Stitcher(rig, _config(sweep_nodes=nodes), "cpu")
+
+
 def test_repeatable(scene, stitched):
     _, frames, _ = scene
     st, a = stitched
@@ -345,8 +387,12 @@ def test_kernel_fields_left_to_the_device(scene, monkeypatch):
     got = cfg.for_device("cpu", 5)  # textures hold at most four cameras
     assert (got.image_precision, got.sampler) == ("half", "kernel")
     assert cfg.cost_precision is None and got.cost_precision == "fixed16x4"
+    assert cfg.sweep_nodes is None and got.sweep_nodes == 0  # the CPU keeps the sweep grid
+    monkeypatch.setitem(stitcher_module.DEVICE_SWEEP_NODES, "cpu", 8)
+    assert cfg.for_device("cpu", 4).sweep_nodes == 8  # 24 candidates: a table of 8 nodes
+    assert dataclasses.replace(cfg, candidates=15).for_device("cpu", 4).sweep_nodes == 0  # too few for one
     mine = dataclasses.replace(cfg, image_precision="single", sampler="kernel", matching_order="candidates",
-                               cost_precision="half")
+                               cost_precision="half", sweep_nodes=0)
     assert mine.for_device("cpu", 4) is mine
     five = Rig(rig.cameras + [dataclasses.replace(rig.cameras[0], name="extra")])
     assert Stitcher(five, cfg, "cpu").config.sampler == "kernel"  # and it validates

@@ -226,3 +226,35 @@ def _edge(a, b, p):
     """(b - a) x (p - a), p (..., 2)."""
     p = np.asarray(p, np.float64)
     return (b[0] - a[0]) * (p[..., 1] - a[1]) - (b[1] - a[1]) * (p[..., 0] - a[0])
+
+
+def sweep_table_pixels(nodes, n):
+    """Candidates 0..n-1 of a sweep table: nodes (K, ..., 2) float64 pixels, NaN where a node holds none,
+    uniform in inverse distance over the candidates' range. Candidate i at s = i (K - 1) / (N - 1) lies between
+    nodes floor(s) and floor(s) + 1 (the last candidate at the end of the last interval); its pixel is the
+    uniform Catmull-Rom curve through them, an outer node past the ends or without a pixel replaced by the
+    reflection 2 p1 - p2 (2 p2 - p1). Where one bracketing node has no pixel, the straight line through the
+    other and its outer neighbour. Returns ((n, ..., 2) pixels, (n, ...) formed: False where neither rule
+    gives a pixel)."""
+    nodes = np.asarray(nodes, dtype=np.float64)
+    k = nodes.shape[0]
+    pixels = np.full((n,) + nodes.shape[1:], np.nan)
+    nan = np.full(nodes.shape[1:], np.nan)
+    for i in range(n):
+        i1 = min(i * (k - 1) // (n - 1), k - 2)
+        f = i * (k - 1) / (n - 1) - i1
+        p1, p2 = nodes[i1], nodes[i1 + 1]
+        p0 = nodes[i1 - 1] if i1 >= 1 else nan
+        p3 = nodes[i1 + 2] if i1 + 2 <= k - 1 else nan
+        q0 = np.where(np.isnan(p0), 2 * p1 - p2, p0)
+        q3 = np.where(np.isnan(p3), 2 * p2 - p1, p3)
+        # the cubic's Hermite form: tangents (p2 - p0) / 2 at p1 and (p3 - p1) / 2 at p2
+        m1, m2 = (p2 - q0) / 2, (q3 - p1) / 2
+        h00, h10, h01, h11 = 2 * f**3 - 3 * f**2 + 1, f**3 - 2 * f**2 + f, -2 * f**3 + 3 * f**2, f**3 - f**2
+        curve = h00 * p1 + h10 * m1 + h01 * p2 + h11 * m2
+        forward = p1 + f * (p1 - p0)  # p2 missing: the line of p0 and p1
+        backward = p2 + (1 - f) * (p2 - p3)  # p1 missing: the line of p3 and p2
+        has = lambda p: ~np.isnan(p[..., :1])
+        pixels[i] = np.where(has(p1) & has(p2), curve,
+                             np.where(has(p1) & has(p0), forward, np.where(has(p2) & has(p3), backward, np.nan)))
+    return pixels, ~np.isnan(pixels[..., 0])

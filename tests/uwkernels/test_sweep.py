@@ -314,6 +314,137 @@ def test_stacked_references_match_as_each_alone(device, rng, order):
         assert (got[r][valid[r] == 0] == 0).all() and ok.mean() > 0.6
 
 
+@wp.kernel
+def _table_candidates_kernel(table: wp.array3d(dtype=wp.uint32), n: int, inv_scale: float,
+                             uv: wp.array3d(dtype=wp.vec2), seen: wp.array3d(dtype=wp.int32)):
+    i, y, x = wp.tid()
+    p, ok = sweep.table_candidate(table, 0, table.shape[0], n, i, y, x, inv_scale)
+    uv[i, y, x] = p
+    seen[i, y, x] = wp.where(ok, 1, 0)
+
+
+def _smooth_images(rng, ncam, h, w):
+    """Random images that change by a few colour levels a pixel, so that a pixel's float32 rounding moves its
+    colour by far less than the costs' tolerance."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    out = np.empty((ncam, h, w, 3))
+    for c in range(ncam):
+        for ch in range(3):
+            a, b, p, q = rng.uniform(0.1, 0.4, 4)
+            out[c, ..., ch] = 127.5 + 60 * np.sin(a * xx + p * 7) + 60 * np.cos(b * yy + q * 7)
+    return out
+
+
+def test_sweep_table_matches_the_float64_interpolation(device, rng):
+    """A sweep table's candidates (K nodes per cell, the pixels of N > K candidates interpolated between them):
+    the pixels of ``table_candidate`` against the float64 Catmull-Rom with extrapolated outer nodes, over nodes
+    inside and outside the image, nodes without a pixel among them (the intervals beside them continued from
+    the other side, or not formed); and the matching's costs in both thread layouts against the float64 eq. 17
+    at those pixels, for the candidates that the visibility bits mark seen and whose pixel lies in the image,
+    INVALID_COST elsewhere. The layouts agree to the bit on the CPU."""
+    ncam, h, w = 3, 21, 33
+    R, n, nodes, rows, cols = 2, 40, 6, 7, 9
+    img = _smooth_images(rng, ncam, h, w)
+    images = _stack(list(img)).to(device)
+    scale = sweep.pack_scale(w, h)
+    # nodes along smooth random curves (as a camera's epipolar curve) across the image and beyond its edges
+    t = np.linspace(0, 1, nodes)[:, None, None, None, None]
+    start = np.stack([rng.uniform(-2, w + 1, (R, rows, cols)), rng.uniform(-2, h + 1, (R, rows, cols))], -1)
+    end = np.stack([rng.uniform(-2, w + 1, (R, rows, cols)), rng.uniform(-2, h + 1, (R, rows, cols))], -1)
+    bend = rng.uniform(-4, 4, (R, rows, cols, 2))
+    px = start + (end - start) * t + bend * t * (1 - t)
+    packed = sweep.pack_pixels(px, scale)  # (K, R, rows, cols); negative pixels hold none
+    packed[rng.uniform(size=packed.shape) < 0.12] = 0xFFFFFFFF
+    table = np.ascontiguousarray(packed.transpose(1, 0, 2, 3).reshape(R * nodes, rows, cols))
+    node_px = sweep.unpack_pixels(table, scale).reshape(R, nodes, rows, cols, 2)
+    ref_px = np.empty((R, n, rows, cols, 2))
+    formed = np.empty((R, n, rows, cols), dtype=bool)
+    for r in range(R):
+        ref_px[r], formed[r] = stitch_ref.sweep_table_pixels(node_px[r], n)
+    # the grid's visibility, in bits: 40 candidates take two words
+    visible = rng.uniform(size=(R, n, rows, cols)) < 0.85
+    words = sweep.visibility_words(n)
+    bits = np.zeros((R, words, rows, cols), np.uint64)
+    for i in range(n):
+        bits[:, i // 32] |= visible[:, i].astype(np.uint64) << np.uint64(i % 32)
+    bits = bits.astype(np.uint32).reshape(R * words, rows, cols)
+    # the pixels
+    uv = wp.zeros((n, rows, cols), dtype=wp.vec2, device=device)
+    ok = wp.zeros((n, rows, cols), dtype=wp.int32, device=device)
+    wp.launch(_table_candidates_kernel, dim=(n, rows, cols), device=device,
+              inputs=[wp.array(table[:nodes], dtype=wp.uint32, device=device), n, 1.0 / scale, uv, ok])
+    got_ok = ok.numpy().astype(bool)
+    assert (got_ok == formed[0]).all()
+    assert 0.02 < np.mean(np.isnan(node_px[0, ..., 0])) and 0.8 < formed.mean() < 0.99
+    np.testing.assert_allclose(uv.numpy()[got_ok], ref_px[0][got_ok], rtol=0, atol=2e-4)
+    # the costs
+    guides = rng.uniform(0, 255, size=(R, rows, cols, 3)).astype(np.float32)
+    selected = rng.integers(-1, ncam, size=(R, rows, cols)).astype(np.int32)
+    u, v = ref_px[..., 0], ref_px[..., 1]
+    cams = np.broadcast_to(selected[:, None], formed.shape)
+    shown = formed & visible & (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1) & (cams >= 0)
+    ref = np.full(formed.shape, float(sweep.INVALID_COST))
+    for c in range(ncam):
+        sel = shown & (cams == c)
+        ref[sel] = np.abs(stitch_ref.bilinear(img[c], u[sel], v[sel])
+                          - np.broadcast_to(guides[:, None], formed.shape + (3,))[sel]).mean(-1)
+    # a pixel within 1e-3 px of the image's edge may fall either way in float32
+    edge = lambda a, top: (np.abs(a) < 1e-3) | (np.abs(a - top) < 1e-3)
+    sure = ~(formed & (edge(np.nan_to_num(u), w - 1) | edge(np.nan_to_num(v), h - 1)))
+    assert 0.3 < shown.mean() < 0.8 and sure.mean() > 0.99
+    ref = ref.reshape(R * n, rows, cols)
+    sure = sure.reshape(R * n, rows, cols)
+    results = {}
+    for precision, order, direct in itertools.product(("single", "fixed16x4"), sweep.MATCHING_ORDERS, (0, 1)):
+        cost = coststore.empty(R * n, rows, cols, coststore.dtype_of(precision), device)
+        sweep.launch_matching(images, wp.array(guides, dtype=wp.vec3, device=device), wp.array(selected, device=device),
+                              wp.array(table, dtype=wp.uint32, device=device), 1.0 / scale, cost, device, 2, order,
+                              direct=direct, seen=wp.array(bits, dtype=wp.uint32, device=device))
+        got = coststore.decode(cost.numpy())
+        results[precision, order, direct] = got
+        tol = 2e-3 if precision == "single" else 2e-3 + 0.5 / coststore.FIXED_STEPS
+        np.testing.assert_allclose(got[sure], ref[sure], rtol=0, atol=tol, err_msg=f"{precision} {order} {direct}")
+    for key, got in results.items():
+        first = results[key[0], "candidates", 0]
+        if device == "cpu":
+            np.testing.assert_array_equal(got, first, err_msg=str(key))
+        else:  # the same arithmetic in other kernels: the compiler may contract it differently
+            np.testing.assert_allclose(got, first, rtol=1e-5, atol=2.0 / coststore.FIXED_STEPS, err_msg=str(key))
+
+
+def test_visibility_bits_are_the_grids(device, rng):
+    """``visibility_bits``: bit i % 32 of word i // 32 set where the grid holds candidate i's pixel."""
+    n, rows, cols = 70, 5, 6
+    grid = rng.integers(0, 2**31, size=(n, rows, cols)).astype(np.uint32)
+    grid[rng.uniform(size=grid.shape) < 0.3] = 0xFFFFFFFF
+    bits = wp.zeros((sweep.visibility_words(n), rows, cols), dtype=wp.uint32, device=device)
+    wp.launch(sweep.visibility_bits, dim=bits.shape, device=device, inputs=[wp.array(grid, device=device)],
+              outputs=[bits])
+    got = bits.numpy()
+    assert got.shape == (3, rows, cols)
+    for i in range(n):
+        assert np.array_equal((got[i // 32] >> (i % 32)) & 1, (grid[i] != 0xFFFFFFFF).astype(np.uint32)), i
+    assert (got[2] >> 6 == 0).all()  # no bits past the last candidate
+
+
+def test_sweep_table_is_refused_without_its_visibility_or_of_a_wrong_size(device, rng):
+    h, w, n = 6, 8, 12
+    images = _stack([rng.uniform(0, 255, size=(h, w, 3)) for _ in range(2)]).to(device)
+    guide = wp.zeros((h, w), dtype=wp.vec3, device=device)
+    selected = wp.zeros((h, w), dtype=wp.int32, device=device)
+    cost = wp.zeros((n, h, w), dtype=wp.float32, device=device)
+    seen = wp.zeros((1, h, w), dtype=wp.uint32, device=device)
+    for nodes in (3, 13):
+        table = wp.zeros((nodes, h, w), dtype=wp.uint32, device=device)
+        with pytest.raises(ValueError, match=f"sweep grid has {nodes} candidates, the cost volume 12, and it is no "
+                                             "table of 4 to 11 nodes"):
+            sweep.launch_matching(images, guide, selected, table, 1.0, cost, device, seen=seen)
+    for bits in (None, wp.zeros((2, h, w), dtype=wp.uint32, device=device)):
+        with pytest.raises(ValueError, match=r"needs its candidates' visibility bits \(1, 6, 8\)"):
+            sweep.launch_matching(images, guide, selected, wp.zeros((5, h, w), dtype=wp.uint32, device=device), 1.0,
+                                  cost, device, seen=bits)
+
+
 def test_matching_cost_of_a_known_shift(device, rng):
     """A second camera that sees the reference shifted by 3 px: the candidate whose sweep pixel carries that
     shift has zero cost, the others the reference's mean absolute difference (eq. 17)."""

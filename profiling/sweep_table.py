@@ -1,16 +1,22 @@
-"""How far a sweep table would put the matching's pixels from the sweep grid's.
+"""How far a sweep table puts the matching's pixels from the sweep grid's.
 
-The matching reads the plan's sweep grid: one packed pixel per candidate and cell (4 bytes; 268 MB a frame at
-the published setting, two thirds of the matching's bytes). A sweep table would store the selected camera's
-pixel at K nodes per cell, uniform in inverse distance as the candidates are, and interpolate each candidate
-between them (Catmull-Rom, as the blend table does: outer nodes the camera cannot see extrapolated from the
-inner two, a candidate whose bracketing nodes are not both seen invalid). This builds the stitcher's plan on
-the CPU, computes the grid at K nodes as the plan computes its own (``Stitcher.sweep_grid_into``),
-and compares the interpolated candidates with the exact grid: the pixel error (px) where both give a pixel,
-and the candidates one gives and the other does not. The grid itself rounds each pixel to 1 / pack_scale px
-(1/32 at 1216 px: ``sweep.pack_scale``), which sets the scale of what is negligible. An analysis, not a benchmark: nothing here is
-timed. With K equal to the candidates the table is the grid: every error is 0, and the few candidates it
-loses are those whose rounded pixel falls just off the mask that their exact pixel was tested against.
+The sweep grid holds one packed pixel per candidate and cell (4 bytes; 268 MB a frame at the published
+setting, two thirds of the matching's bytes). A sweep table (``uwkernels.sweep``, StitchConfig.sweep_nodes)
+stores the selected camera's pixel at K nodes per cell, uniform in inverse distance as the candidates are,
+and interpolates each candidate between them (Catmull-Rom, as the blend table does). This builds the
+stitcher's plan on the CPU with its grid, computes the nodes as the plan computes them
+(``Stitcher.sweep_grid_into``), and compares the interpolated candidates with the exact grid: the pixel error
+(px) where both give a pixel, and the candidates one gives and the other does not. Three rules ("ends"):
+- "implemented": the table as the matching reads it: nodes unmasked, the candidates' pixels formed by the
+  matching's own function (``sweep.table_pixels``: outer nodes extrapolated, an interval with one node missing
+  continued from the other side), seen where the grid's visibility bits say so and the pixel is in the image;
+- "extrapolate": nodes masked as the grid is, a candidate given only where both bracketing nodes are seen
+  and its pixel falls in the mask (NumPy, ``catmull_rom``);
+- "repeat": the same with the end node repeated in the end intervals, the blend table's rule before
+  2026-12-24.
+The grid itself rounds each pixel to 1 / pack_scale px (1/32 at 1216 px: ``sweep.pack_scale``), which sets the
+scale of what is negligible. An analysis, not a benchmark: nothing here is timed. With K equal to the
+candidates the table is the grid: every error is 0.
 
     python -m profiling.sweep_table [--setting published] [--matching 128] [--nodes 8 11 16 32] [--out FILE]
 """
@@ -89,7 +95,7 @@ def main(argv=None) -> int:
     wp.config.quiet = True
     rig, cfg = setting_config(args.setting)
     cfg = dataclasses.replace(cfg, matching_size=args.matching, pano_width=256, pano_height=128)
-    st = Stitcher(rig, cfg, "cpu").build()
+    st = Stitcher(rig, dataclasses.replace(cfg, sweep_nodes=0), "cpu").build()  # the plan's sweep grid: the truth
     n, M = cfg.candidates, cfg.matching_size
     masks = st.masks.numpy().astype(bool)
     h, w = st.height, st.width
@@ -104,6 +110,10 @@ def main(argv=None) -> int:
             return ok & masks[np.maximum(c, 0), vi, ui] & (c >= 0)
         return inside
 
+    def in_bounds(px):
+        u, v = px[..., 0], px[..., 1]
+        return (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
+
     rows = []
     for r, ref in zip(cfg.references, st.refs):
         exact = sweep.unpack_pixels(ref["sweep_uv"].numpy(), st.pack_scale)
@@ -113,10 +123,21 @@ def main(argv=None) -> int:
             st.sweep_grid_into(ref, grid)
             # The nodes as the table would store them (packed like the grid).
             nodes = sweep.unpack_pixels(grid.numpy(), st.pack_scale)
-            for ends in ("extrapolate", "repeat"):
-                table, ok = catmull_rom(nodes, n, repeat_ends=ends == "repeat")
+            # the table as the matching reads it: nodes unmasked, the candidates' pixels formed by the kernel
+            # (sweep.table_pixels), the grid's visibility, the image's bounds
+            unmasked = wp.full((k, M, M), sweep.PACKED_INVALID, dtype=wp.uint32, device="cpu")
+            st.sweep_grid_into(ref, unmasked, masked=False)
+            uv = wp.empty((n, M, M), dtype=wp.vec2, device="cpu")
+            formed = wp.empty((n, M, M), dtype=wp.uint8, device="cpu")
+            wp.launch(sweep.table_pixels, dim=uv.shape, device="cpu", inputs=[unmasked, 1.0 / st.pack_scale],
+                      outputs=[uv, formed])
+            candidates = [("extrapolate", *catmull_rom(nodes, n)), ("repeat", *catmull_rom(nodes, n, repeat_ends=True)),
+                          ("implemented", uv.numpy().astype(np.float64),
+                           (formed.numpy() > 0) & ~np.isnan(exact[..., 0]))]
+            for ends, table, ok in candidates:
+                inside = in_bounds if ends == "implemented" else inside_for(selected)
                 row = dict(reference=r, nodes=k, ends=ends,
-                           **compare(exact, table, ok, inside_for(selected), 1.0 / st.pack_scale))
+                           **compare(exact, table, ok, inside, 1.0 / st.pack_scale))
                 # the worst candidates: the error's 99th percentile per candidate (index 0: the farthest)
                 err = np.linalg.norm(table - exact, axis=-1)
                 row["p99_by_candidate_px"] = [round(float(np.nanquantile(e, 0.99)), 4) if np.isfinite(e).any()

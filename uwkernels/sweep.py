@@ -401,6 +401,18 @@ def table_window(table: wp.array3d(dtype=wp.uint32), base: int, nodes: int, y: i
     return c, q0, q1, q2, q3
 
 
+@wp.kernel(enable_backward=False)
+def table_pixels(table: wp.array3d(dtype=wp.uint32), inv_scale: float, uv: wp.array3d(dtype=wp.vec2),
+                 formed: wp.array3d(dtype=wp.uint8)):
+    """One reference's sweep-table candidates as the matching forms them (``table_candidate``): its (K, M, M)
+    nodes -> the pixels of N = uv.shape[0] candidates (N, M, M), and 1 where a pixel was formed. For analyses
+    and tests; launched like ``uv``."""
+    i, y, x = wp.tid()
+    p, ok = table_candidate(table, 0, table.shape[0], uv.shape[0], i, y, x, inv_scale)
+    uv[i, y, x] = p
+    formed[i, y, x] = wp.where(ok, wp.uint8(1), wp.uint8(0))
+
+
 @wp.func
 def bit_set(word: wp.uint32, j: int):
     return (word >> wp.uint32(j)) & wp.uint32(1) != wp.uint32(0)

@@ -314,15 +314,6 @@ def test_stacked_references_match_as_each_alone(device, rng, order):
         assert (got[r][valid[r] == 0] == 0).all() and ok.mean() > 0.6
 
 
-@wp.kernel
-def _table_candidates_kernel(table: wp.array3d(dtype=wp.uint32), n: int, inv_scale: float,
-                             uv: wp.array3d(dtype=wp.vec2), seen: wp.array3d(dtype=wp.int32)):
-    i, y, x = wp.tid()
-    p, ok = sweep.table_candidate(table, 0, table.shape[0], n, i, y, x, inv_scale)
-    uv[i, y, x] = p
-    seen[i, y, x] = wp.where(ok, 1, 0)
-
-
 def _smooth_images(rng, ncam, h, w):
     """Random images that change by a few colour levels a pixel, so that a pixel's float32 rounding moves its
     colour by far less than the costs' tolerance."""
@@ -370,9 +361,9 @@ def test_sweep_table_matches_the_float64_interpolation(device, rng):
     bits = bits.astype(np.uint32).reshape(R * words, rows, cols)
     # the pixels
     uv = wp.zeros((n, rows, cols), dtype=wp.vec2, device=device)
-    ok = wp.zeros((n, rows, cols), dtype=wp.int32, device=device)
-    wp.launch(_table_candidates_kernel, dim=(n, rows, cols), device=device,
-              inputs=[wp.array(table[:nodes], dtype=wp.uint32, device=device), n, 1.0 / scale, uv, ok])
+    ok = wp.zeros((n, rows, cols), dtype=wp.uint8, device=device)
+    wp.launch(sweep.table_pixels, dim=(n, rows, cols), device=device,
+              inputs=[wp.array(table[:nodes], dtype=wp.uint32, device=device), 1.0 / scale], outputs=[uv, ok])
     got_ok = ok.numpy().astype(bool)
     assert (got_ok == formed[0]).all()
     assert 0.02 < np.mean(np.isnan(node_px[0, ..., 0])) and 0.8 < formed.mean() < 0.99

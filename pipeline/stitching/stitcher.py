@@ -165,8 +165,9 @@ DEVICE_KERNEL_DEFAULTS = {
 }
 
 # StitchConfig.sweep_nodes left None, by the kind of device (0: the sweep grid). The CPU keeps the grid: the
-# table's interpolation costs it more than the bytes it saves (profiling/PERFORMANCE.md).
-DEVICE_SWEEP_NODES = {"cpu": 0, "cuda": 8}
+# table's interpolation costs it more than the bytes it saves (profiling/PERFORMANCE.md). CUDA keeps it too
+# until the table is timed on a card (predicted: 8 nodes save about a third of the matching's time).
+DEVICE_SWEEP_NODES = {"cpu": 0, "cuda": 0}
 
 # The configuration fields the plan depends on (the others only change the per-frame kernels).
 _PLAN_FIELDS = ("references", "candidates", "min_dist", "max_dist", "matching_size", "pano_width", "pano_height",

@@ -4,7 +4,7 @@ Warp's codegen for CUDA and NVRTC run without a driver, so this catches a kernel
 does not build for CUDA (a builtin or type the CUDA path lacks, a generic overload that does not resolve)
 before the GPU machine does. A subprocess exercises, at tiny sizes on the CPU, what the GPU benchmarks run
 (the stitcher with every cost storage, both image storages and the texture sampler; the matching
-kernels by layout and sampler; launched stage by stage and as the
+kernels by layout and sampler, from the sweep grid and a sweep table; launched stage by stage and as the
 captured-graph entry; the pyramid's per-slice kernels and its fused small levels; the renderer; the ray tables of the uwa360 rig, of
 every lens in air and of the fisheye in every housing shape, and its projection through each), which
 loads their modules and instantiates the generic kernels' overloads, then compiles for CUDA every Warp
@@ -47,6 +47,7 @@ def _exercise():
     bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
                      matching_order="cells")  # the textures' overloads
     bench_matching.run("cpu", "tiny", 1, "fixed16")  # every image storage and sampler, both thread layouts
+    bench_matching.run("cpu", "tiny", 1, "fixed16x4", sweep_nodes=4)  # and reading a sweep table
     bench_render.run("cpu", (32, 24), supersample=1, repeats=1)
     bench_raytables.run("cpu", repeats=1, scale=0.02)
     # Every lens in air and every housing shape (with the fisheye lens): their camera kernels.

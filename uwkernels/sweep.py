@@ -428,6 +428,13 @@ def pixel_cost(images: Any, cam: int, uv: wp.vec2, seen: bool, g: wp.vec3):
     return float(INVALID_COST)
 
 
+@wp.func
+def store_unseen_cell(cost: wp.array3d(dtype=Any), first: int, count: int, y: int, x: int):
+    """INVALID_COST in elements first .. first + count - 1 of cell (y, x), a cell no camera sees."""
+    for k in range(first, first + count):
+        store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
+
+
 def _table_kernels(direct: int):
     """The matching kernels reading a sweep table, in both thread layouts; the volume's elements addressed by
     offsets (direct 1) or indexed (0), as ``_matching_kernels``."""
@@ -484,8 +491,7 @@ def _table_kernels(direct: int):
         e = cost.shape[0] / selected.shape[0]
         cam = selected[r, y, x]
         if cam < 0:  # no camera sees the cell
-            for k in range(r * e, (r + 1) * e):
-                store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
+            store_unseen_cell(cost, r * e, e, y, x)
             return
         per = element_slices(cost)
         nodes = table.shape[0] / selected.shape[0]
@@ -580,8 +586,7 @@ def _matching_kernels(direct: int):
         e = cost.shape[0] / selected.shape[0]
         cam = selected[r, y, x]
         if cam < 0:  # no camera sees the cell
-            for k in range(r * e, (r + 1) * e):
-                store_element(cost, k, y, x, wp.vec4(float(INVALID_COST)))
+            store_unseen_cell(cost, r * e, e, y, x)
             return
         per = element_slices(cost)
         g = guide[r, y, x]

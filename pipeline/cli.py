@@ -493,7 +493,8 @@ def cmd_bench_stitch(args) -> int:
           f"replayed as one graph; plan built in {info['plan_build_s']:.1f} s "
           f"({info['inputs']} inputs, {info['matching']}^2 matching, {info['candidates']} candidates, "
           f"{info['pano']} panorama; {info['image_precision']} images, {info['sampler']} sampler, matching by "
-          f"{info['matching_order']})")
+          f"{info['matching_order']}, "
+          f"{'a sweep table of %d nodes' % info['sweep_nodes'] if info.get('sweep_nodes') else 'the sweep grid'})")
     _bench_outputs(args, timer, info)
     return EXIT_OK
 

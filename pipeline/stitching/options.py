@@ -58,6 +58,15 @@ def add_stitch_options(group, defaults: dict) -> None:
                             "~/.cache/uw360/plans, or $XDG_CACHE_HOME/uw360/plans); the plan takes seconds on a GPU, "
                             "minutes on a CPU at full size")
     group.add_argument("--no-plan-cache", action="store_true", help="always compute the plan, cache nothing")
+    add_sweep_nodes_option(group)
+
+
+def add_sweep_nodes_option(group) -> None:
+    """--sweep-nodes (None when not given: StitchConfig's default, the device's choice)."""
+    group.add_argument("--sweep-nodes", type=int, default=None, metavar="K",
+                       help="the matching's pixels: 0, the sweep grid (a pixel per candidate), or a sweep table of K "
+                            "nodes per cell between which they are interpolated, about K / candidates of the grid's "
+                            "bytes (StitchConfig.sweep_nodes, part of the plan; default: the device's choice)")
 
 
 # StitchConfig's fields that change only how the per-frame kernels run, not what they compute beyond
@@ -81,10 +90,7 @@ def add_kernel_options(group) -> None:
                             "for all candidates (StitchConfig.matching_order; default: the device's choice)")
 
 
-    group.add_argument("--sweep-nodes", type=int, default=None, metavar="K",
-                       help="the matching's pixels: 0, the sweep grid (a pixel per candidate), or a sweep table of K "
-                            "nodes per cell between which they are interpolated (StitchConfig.sweep_nodes; a plan "
-                            "field; default: the configuration's)")
+    add_sweep_nodes_option(group)
 
 
 # What the benchmarks may set besides the kernel fields: the plan's matching pixels.
@@ -111,7 +117,7 @@ def stitch_config(base: dict, args=None):
         min_dist=get("min_dist", DEFAULT_MIN_DIST_M), max_dist=get("max_dist", DEFAULT_MAX_DIST_M),
         matching_size=get("matching_size", base["matching_size"]), pano_width=pano[0], pano_height=pano[1],
         blend_nodes=base.get("blend_nodes", StitchConfig.blend_nodes),
-        cost_precision=get("cost_precision", None),
+        cost_precision=get("cost_precision", None), sweep_nodes=get("sweep_nodes", None),
         inpaint_blend_ratio=get("inpaint_blend_ratio", DEFAULT_INPAINT_BLEND_RATIO))
 
 

@@ -261,17 +261,18 @@ def test_stitch_options_reach_the_config(command):
     parse = cli.build_parser().parse_args
     given = ["--inpaint-blend-ratio", "1", "--candidates", "12", "--min-dist", "0.8", "--max-dist", "40",
              "--matching-size", "64", "--pano-size", "96x48", "--cost-precision", "half", "--references", "1", "2",
-             "--plan-cache", "~/plans"]
+             "--plan-cache", "~/plans", "--sweep-nodes", "4"]
     args = parse(argv + given)
     cfg = stitch_config(base, args)
     assert (cfg.inpaint_blend_ratio, cfg.candidates, cfg.min_dist, cfg.max_dist, cfg.matching_size) == (1.0, 12, 0.8, 40.0, 64)
     assert (cfg.pano_width, cfg.pano_height, cfg.cost_precision, cfg.references) == (96, 48, "half", (1, 2))
+    assert cfg.sweep_nodes == 4
     assert plan_cache(args) == Path("~/plans").expanduser()
     assert plan_cache(parse(argv + ["--no-plan-cache"])) is None
 
     cfg = stitch_config(base, parse(argv))
     default = StitchConfig()
-    for name in ("inpaint_blend_ratio", "min_dist", "max_dist", "references", "cost_precision"):
+    for name in ("inpaint_blend_ratio", "min_dist", "max_dist", "references", "cost_precision", "sweep_nodes"):
         assert getattr(cfg, name) == getattr(default, name), name
     assert (cfg.candidates, cfg.matching_size, (cfg.pano_width, cfg.pano_height)) == (
         base["candidates"], base["matching_size"], base["pano"])

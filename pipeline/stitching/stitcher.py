@@ -290,7 +290,8 @@ class Stitcher:
             ref["cost"] = coststore.candidate_view(self.costs, i * n, n)
             ref["distance"] = self.distances[i]
             for key, stacked in (("selected", self.selected[i]), ("valid", self.valid[i]),
-                                 ("grid_uv", self.grid_uv[i]), ("sweep_uv", self.sweep_uv[i * sweep_planes:(i + 1) * sweep_planes]),
+                                 ("grid_uv", self.grid_uv[i]),
+                                 ("sweep_uv", self.sweep_uv[i * sweep_planes:(i + 1) * sweep_planes]),
                                  ("sweep_seen", self.sweep_seen[i * words:(i + 1) * words]),
                                  ("origin", self.origins[i]), ("direction", self.directions[i])):
                 wp.copy(stacked, ref[key])
@@ -389,7 +390,8 @@ class Stitcher:
             wp.launch(sweep.visibility_bits, dim=ref["sweep_seen"].shape, device=dev, inputs=[ref["sweep_uv"]],
                       outputs=[ref["sweep_seen"]])
             if cfg.sweep_nodes:  # the table's nodes replace the grid, its visibility bits stay the grid's
-                ref["sweep_uv"] = wp.full((cfg.sweep_nodes, M, M), sweep.PACKED_INVALID, dtype=wp.uint32, device=dev)
+                ref["sweep_uv"] = wp.full((cfg.sweep_nodes, M, M), sweep.PACKED_INVALID, dtype=wp.uint32,
+                                          device=dev)
                 self.sweep_grid_into(ref, ref["sweep_uv"], masked=False)
             self.refs.append(ref)
         H, W = cfg.pano_height, cfg.pano_width
@@ -419,8 +421,8 @@ class Stitcher:
         """The sweep grid of a reference (``ref``: its entry of ``refs``, or one being planned, with its index,
         origin, direction and selection) at out.shape[0] candidates uniform in inverse distance between the
         configuration's distances: each cell's packed pixel in its selected camera, written into ``out`` (K, M, M),
-        which holds PACKED_INVALID where no camera gives one; masked False keeps the pixels outside the camera's image
-        and mask that the packing holds (a table's nodes). The plan's grid is K = candidates, its table
+        which holds PACKED_INVALID where no camera gives one; masked False keeps the pixels outside the camera's
+        image and mask that the packing holds (a table's nodes). The plan's grid is K = candidates, its table
         K = sweep_nodes (unmasked); other K sample the same curves (``profiling.sweep_table``)."""
         r = ref["index"]
         T_ref = self.rig.cameras[r].T_rig_cam

@@ -388,8 +388,9 @@ def test_sweep_table_matches_the_float64_interpolation(device, rng):
     results = {}
     for precision, order, direct in itertools.product(("single", "fixed16x4"), sweep.MATCHING_ORDERS, (0, 1)):
         cost = coststore.empty(R * n, rows, cols, coststore.dtype_of(precision), device)
-        sweep.launch_matching(images, wp.array(guides, dtype=wp.vec3, device=device), wp.array(selected, device=device),
-                              wp.array(table, dtype=wp.uint32, device=device), 1.0 / scale, cost, device, 2, order,
+        sweep.launch_matching(images, wp.array(guides, dtype=wp.vec3, device=device),
+                              wp.array(selected, device=device), wp.array(table, dtype=wp.uint32, device=device),
+                              1.0 / scale, cost, device, 2, order,
                               direct=direct, seen=wp.array(bits, dtype=wp.uint32, device=device))
         got = coststore.decode(cost.numpy())
         results[precision, order, direct] = got

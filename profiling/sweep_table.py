@@ -100,19 +100,18 @@ def main(argv=None) -> int:
     masks = st.masks.numpy().astype(bool)
     h, w = st.height, st.width
 
-    def inside_for(cams):
-        def inside(px):
-            u, v = px[..., 0], px[..., 1]
-            ok = (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
-            c = np.broadcast_to(cams, ok.shape)
-            ui = np.clip(np.nan_to_num(np.floor(u + 0.5)), 0, w - 1).astype(int)  # sweep.in_image_mask's pixel
-            vi = np.clip(np.nan_to_num(np.floor(v + 0.5)), 0, h - 1).astype(int)
-            return ok & masks[np.maximum(c, 0), vi, ui] & (c >= 0)
-        return inside
-
     def in_bounds(px):
         u, v = px[..., 0], px[..., 1]
         return (u >= 0) & (v >= 0) & (u <= w - 1) & (v <= h - 1)
+
+    def inside_for(cams):
+        def inside(px):
+            ok = in_bounds(px)
+            c = np.broadcast_to(cams, ok.shape)
+            ui = np.clip(np.nan_to_num(np.floor(px[..., 0] + 0.5)), 0, w - 1).astype(int)  # in_image_mask's pixel
+            vi = np.clip(np.nan_to_num(np.floor(px[..., 1] + 0.5)), 0, h - 1).astype(int)
+            return ok & masks[np.maximum(c, 0), vi, ui] & (c >= 0)
+        return inside
 
     rows = []
     for r, ref in zip(cfg.references, st.refs):

@@ -225,15 +225,22 @@ def _absolute_mean(c: wp.vec3, g: wp.vec3):
 
 
 @wp.func
-def colour_cost(images: Any, cam: int, uv_packed: wp.uint32, inv_scale: float, g: wp.vec3):
-    """eq. 17 for one candidate: the mean absolute RGB difference between reference colour g and camera
-    cam's bilinear sample at the packed pixel; INVALID_COST where the camera does not see it."""
-    uv, seen = unpack_pixel(uv_packed, inv_scale)
+def pixel_cost(images: Any, cam: int, uv: wp.vec2, seen: bool, g: wp.vec3):
+    """eq. 17 at one pixel: the mean absolute RGB difference between reference colour g and camera cam's
+    bilinear sample at uv; INVALID_COST where it is not seen or falls outside the image."""
     if seen:
         c, ok = bilinear(images, cam, uv)
         if ok:
             return _absolute_mean(c, g)
     return float(INVALID_COST)
+
+
+@wp.func
+def colour_cost(images: Any, cam: int, uv_packed: wp.uint32, inv_scale: float, g: wp.vec3):
+    """eq. 17 for one candidate at its packed pixel (``pixel_cost``); INVALID_COST where the camera does not
+    see it."""
+    uv, seen = unpack_pixel(uv_packed, inv_scale)
+    return pixel_cost(images, cam, uv, seen, g)
 
 
 @wp.func
@@ -401,6 +408,17 @@ def table_window(table: wp.array3d(dtype=wp.uint32), base: int, nodes: int, y: i
     return c, q0, q1, q2, q3
 
 
+@wp.func
+def window_candidate(table: wp.array3d(dtype=wp.uint32), base: int, nodes: int, n: int, i: int, y: int, x: int,
+                     inv_scale: float, c: int, q0: wp.uint32, q1: wp.uint32, q2: wp.uint32, q3: wp.uint32):
+    """``table_candidate`` of candidate i from the window of interval c (``table_window``), the window moved on
+    to the candidate's interval: (pixel, formed, the new interval, its four nodes)."""
+    i1, f = table_interval(i, n, nodes)
+    c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
+    p, ok = table_pixel(q0, q1, q2, q3, f, inv_scale)
+    return p, ok, c, q0, q1, q2, q3
+
+
 @wp.kernel(enable_backward=False)
 def table_pixels(table: wp.array3d(dtype=wp.uint32), inv_scale: float, uv: wp.array3d(dtype=wp.vec2),
                  formed: wp.array3d(dtype=wp.uint8)):
@@ -416,16 +434,6 @@ def table_pixels(table: wp.array3d(dtype=wp.uint32), inv_scale: float, uv: wp.ar
 @wp.func
 def bit_set(word: wp.uint32, j: int):
     return (word >> wp.uint32(j)) & wp.uint32(1) != wp.uint32(0)
-
-
-@wp.func
-def pixel_cost(images: Any, cam: int, uv: wp.vec2, seen: bool, g: wp.vec3):
-    """eq. 17 at one pixel, INVALID_COST where it is not seen or falls outside the image (``colour_cost``)."""
-    if seen:
-        c, ok = bilinear(images, cam, uv)
-        if ok:
-            return _absolute_mean(c, g)
-    return float(INVALID_COST)
 
 
 @wp.func
@@ -512,25 +520,19 @@ def _table_kernels(direct: int):
             j = i % VISIBILITY_BITS
             costs = wp.vec4(0.0)
             if per == PACK:
-                i1, f0 = table_interval(i, n, nodes)
-                c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
-                p0, s0 = table_pixel(q0, q1, q2, q3, f0, inv_scale)
-                i1, f1 = table_interval(i + 1, n, nodes)
-                c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
-                p1, s1 = table_pixel(q0, q1, q2, q3, f1, inv_scale)
-                i1, f2 = table_interval(i + 2, n, nodes)
-                c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
-                p2, s2 = table_pixel(q0, q1, q2, q3, f2, inv_scale)
-                i1, f3 = table_interval(i + 3, n, nodes)
-                c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
-                p3, s3 = table_pixel(q0, q1, q2, q3, f3, inv_scale)
+                p0, s0, c, q0, q1, q2, q3 = window_candidate(table, base, nodes, n, i, y, x, inv_scale, c, q0, q1,
+                                                             q2, q3)
+                p1, s1, c, q0, q1, q2, q3 = window_candidate(table, base, nodes, n, i + 1, y, x, inv_scale, c, q0, q1,
+                                                             q2, q3)
+                p2, s2, c, q0, q1, q2, q3 = window_candidate(table, base, nodes, n, i + 2, y, x, inv_scale, c, q0, q1,
+                                                             q2, q3)
+                p3, s3, c, q0, q1, q2, q3 = window_candidate(table, base, nodes, n, i + 3, y, x, inv_scale, c, q0, q1,
+                                                             q2, q3)
                 costs = four_pixel_costs(images, cam, p0, p1, p2, p3, s0 and bit_set(word, j),
                                          s1 and bit_set(word, j + 1), s2 and bit_set(word, j + 2),
                                          s3 and bit_set(word, j + 3), g)
             else:
-                i1, f = table_interval(i, n, nodes)
-                c, q0, q1, q2, q3 = table_window(table, base, nodes, y, x, c, i1, q0, q1, q2, q3)
-                p, s = table_pixel(q0, q1, q2, q3, f, inv_scale)
+                p, s, c, q0, q1, q2, q3 = window_candidate(table, base, nodes, n, i, y, x, inv_scale, c, q0, q1, q2, q3)
                 costs = wp.vec4(pixel_cost(images, cam, p, s and bit_set(word, j), g), 0.0, 0.0, 0.0)
             if wp.static(direct != 0):
                 store_element_at(cost, out + wp.uint64(k) * out_plane, costs)

@@ -39,6 +39,11 @@ limited() {
 nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader | tee "$OUT_DIR/gpu.txt"
 python -c "import warp as wp; wp.init(); print('warp', wp.__version__)" 2>&1 | tail -1 | tee -a "$OUT_DIR/gpu.txt"
 
+# The tests run in parallel workers where pytest-xdist is installed (pyproject.toml's addopts), else in this
+# process, with addopts less its -n.
+if python -c "import xdist" 2>/dev/null; then PYTEST=(python -m pytest); else
+  PYTEST=(python -m pytest -o "addopts=-ra --strict-markers"); fi
+
 # Every variant names all three kernel fields: one left out is the device's choice (on CUDA float16 images,
 # textures, one thread per cell: the default frames already time that). KERNEL_SINGLE is the path before it:
 # float32 images, bilinear in the kernel, one thread per candidate.
@@ -63,18 +68,18 @@ pipeline_bench() {
 cuda_tests() {
   step "CUDA tests (kernels, stitch stage, CPU against CUDA stitching)"
   # Test files that need Rerun or PyYAML are not collected here.
-  limited "$1" python -m pytest -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
-  limited 200 python -m pytest -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
+  limited "$1" "${PYTEST[@]}" -q -m cuda tests/uwkernels tests/pipeline/test_runtime.py -p no:cacheprovider
+  limited 200 "${PYTEST[@]}" -q tests/pipeline/test_stitch_accuracy.py -p no:cacheprovider
 }
 # new_path_tests LIMIT_S: the CUDA tests of the paths new since the last GPU run
 new_path_tests() {
   step "CUDA tests of the paths new since the last GPU run (the preparation into the textures, the texture sampler's guides and blend, the small levels in one launch, the costs and the sweep grid addressed by offsets, the sweep table)"
-  limited "$1" python -m pytest -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py \
+  limited "$1" "${PYTEST[@]}" -q -m cuda -p no:cacheprovider tests/uwkernels/test_sweep.py \
     tests/uwkernels/test_coststore.py tests/uwkernels/test_remap_blend.py tests/pipeline/test_runtime.py \
     -k "prepare or texture or pyramid or small or packed or store or blend or stitch_stage or fused_upsample \
         or stacked or known_shift or downsample or upsample or sweep_table or visibility"
   # about 30 s with the CPU modules compiled, over 60 s without
-  limited 150 python -m pytest -q -p no:cacheprovider tests/pipeline/test_stitch_accuracy.py -k "texture_path or agree"
+  limited 150 "${PYTEST[@]}" -q -p no:cacheprovider tests/pipeline/test_stitch_accuracy.py -k "texture_path or agree"
 }
 # old_profile SETTING [FRAMES]: the per-kernel profile of the baseline tree, on the same card (FRAMES tank or
 # textured, default tank)

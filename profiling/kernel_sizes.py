@@ -12,7 +12,7 @@ compiles every loaded module for one architecture, and reads each kernel's figur
 Static counts say nothing of how often a loop runs; they compare two versions of one kernel (an unrolled
 body, address arithmetic, a decode), and the registers are those the card will allocate. Times come from
 the GPU (``bench_stitch``, ``profile_kernels``).
-Run: python -m profiling.kernel_sizes [--arch 90] [--json FILE]
+Run: python -m profiling.kernel_sizes [--arch 90] [--sweep-nodes K] [--json FILE]
 """
 
 from __future__ import annotations
@@ -81,8 +81,9 @@ def _short(kernel: str) -> str:
     return kernel[:-len(_KERNEL_SUFFIX)] if kernel.endswith(_KERNEL_SUFFIX) else kernel
 
 
-def exercise() -> None:
-    """Load, on the CPU at tiny sizes, the modules and overloads of the CUDA frame."""
+def exercise(sweep_nodes: int = 0) -> None:
+    """Load, on the CPU at tiny sizes, the modules and overloads of the CUDA frame (and, with ``sweep_nodes``,
+    of its matching from a sweep table of that many nodes)."""
     import warp as wp
 
     from profiling import bench_stitch
@@ -90,6 +91,9 @@ def exercise() -> None:
 
     bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
                      matching_order="cells")
+    if sweep_nodes:
+        bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
+                         matching_order="cells", sweep_nodes=sweep_nodes)
     dtype = coststore.dtype_of(coststore.DEFAULT_PRECISION)
     pyr = aggregate.Pyramid(8, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30, small_threads=1)
     cost = coststore.empty(8, 12, 12, dtype, "cpu")
@@ -128,6 +132,8 @@ def table(result: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", type=int, default=90, help="CUDA architecture (default 90: H100 and H200)")
+    ap.add_argument("--sweep-nodes", type=int, default=0, metavar="K",
+                    help="also the matching kernel that reads a sweep table of K nodes (default 0: none)")
     ap.add_argument("--json", type=Path, help="write the figures here as well")
     args = ap.parse_args(argv)
     import warp as wp
@@ -140,7 +146,7 @@ def main(argv=None) -> int:
         print(f"this Warp build has no NVRTC for sm_{args.arch} (supported: {sorted(archs) or 'none'})",
               file=sys.stderr)
         return 2
-    exercise()
+    exercise(args.sweep_nodes)
     with tempfile.TemporaryDirectory() as folder:
         result = compile_loaded(args.arch, Path(folder))
     print(table(result))

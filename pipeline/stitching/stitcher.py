@@ -164,9 +164,10 @@ DEVICE_KERNEL_DEFAULTS = {
     "cuda": dict(image_precision="half", sampler="texture", matching_order="cells"),
 }
 
-# StitchConfig.sweep_nodes left None, by the kind of device (0: the sweep grid). The CPU keeps the grid: the
-# table's interpolation costs it more than the bytes it saves (profiling/PERFORMANCE.md). CUDA keeps it too
-# until the table is timed on a card (predicted: 8 nodes save about a third of the matching's time).
+# StitchConfig.sweep_nodes left None, by the kind of device (0: the sweep grid). Both keep the grid: the
+# table's interpolation costs more than the bytes it saves, on the CPU and on an H200 (matching 0.137 ->
+# 0.299 ms, frame 1.117 -> 1.278 ms at the published setting with 8 nodes, where the underwater
+# inverse-distance error grew by 7.8 %; profiling/results/2026-12-24-h200-sweep-table).
 DEVICE_SWEEP_NODES = {"cpu": 0, "cuda": 0}
 
 # The configuration fields the plan depends on (the others only change the per-frame kernels).

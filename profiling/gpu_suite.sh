@@ -197,24 +197,18 @@ part3() {
 # live pipeline and Nsight Compute's view of the frame.
 partquick() {
   stitch_bench published default 60
-  stitch_bench published default 60 table8 --sweep-nodes 8
   old_bench published
   group_variants published DIRECT_LOADS:uwkernels/coststore.py:0 INPAINT_REGISTERS:uwkernels/stitch.py:0 \
     DIRECT_LOADS:uwkernels/coststore.py:0+INPAINT_REGISTERS:uwkernels/stitch.py:0 \
     SMALL_LEVEL_THREADS:uwkernels/aggregate.py:1024
   stitch_bench full default 40
-  stitch_bench full default 40 table8 --sweep-nodes 8
   old_bench full
   group_variants full DIRECT_LOADS:uwkernels/coststore.py:0 INPAINT_REGISTERS:uwkernels/stitch.py:0
   new_path_tests 150
   accuracy default
-  accuracy default table8 --sweep-nodes 8
   step "per-kernel profile, published, tank frames"
   limited 45 python -m profiling.profile_kernels --setting published --frames tank \
     --json "$OUT_DIR/kernels-published-cuda.json"
-  step "per-kernel profile, published, tank frames, a sweep table of 8 nodes"
-  limited 45 python -m profiling.profile_kernels --setting published --frames tank --sweep-nodes 8 \
-    --json "$OUT_DIR/kernels-published-table8-cuda.json"
   old_profile published
   step "cost pyramid and selection, by threshold and small-level launch (graph replays)"
   limited 60 python -m profiling.bench_pyramid --device cuda:0 --json "$OUT_DIR/pyramid-cuda.json"

@@ -66,8 +66,8 @@ def add_sweep_nodes_option(group) -> None:
     group.add_argument("--sweep-nodes", type=int, default=None, metavar="K",
                        help="the matching's pixels: 0, the sweep grid (a pixel per candidate), or a sweep table of K "
                             "nodes per cell between which they are interpolated, about K / candidates of the grid's "
-                            "bytes, but slower and less accurate than the grid on an H200 (StitchConfig.sweep_nodes, part of "
-                            "the plan; default: the device's choice, the grid)")
+                            "bytes, but slower and less accurate than the grid on an H200 "
+                            "(StitchConfig.sweep_nodes, part of the plan; default: the device's choice, the grid)")
 
 
 # StitchConfig's fields that change only how the per-frame kernels run, not what they compute beyond

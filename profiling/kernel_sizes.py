@@ -89,11 +89,10 @@ def exercise(sweep_nodes: int = 0) -> None:
     from profiling import bench_stitch
     from uwkernels import aggregate, coststore
 
-    bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
-                     matching_order="cells")
+    cuda_frame = dict(repeats=1, warmup=1, image_precision="half", sampler="texture", matching_order="cells")
+    bench_stitch.run("cpu", "tiny", **cuda_frame)
     if sweep_nodes:
-        bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
-                         matching_order="cells", sweep_nodes=sweep_nodes)
+        bench_stitch.run("cpu", "tiny", sweep_nodes=sweep_nodes, **cuda_frame)
     dtype = coststore.dtype_of(coststore.DEFAULT_PRECISION)
     pyr = aggregate.Pyramid(8, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30, small_threads=1)
     cost = coststore.empty(8, 12, 12, dtype, "cpu")

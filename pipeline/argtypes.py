@@ -9,7 +9,7 @@ import re
 DEVICE_PATTERN = re.compile(r"^(cpu|cuda(:\d+)?)$")
 # uwkernels.coststore.PRECISIONS and DEFAULT_PRECISION, named here so that parsing needs no Warp (a test
 # checks that they agree).
-COST_PRECISIONS = ("single", "half", "fixed16", "sqrt8", "fixed16x4")
+COST_PRECISIONS = ("single", "half", "fixed16", "sqrt8", "fixed16x4", "sqrt8x4")
 DEFAULT_COST_PRECISION = "fixed16x4"  # where the candidates are a multiple of 4; fixed16 otherwise
 COST_PRECISION_DEFAULT_TEXT = "fixed16x4 where the candidates are a multiple of 4, fixed16 otherwise"
 # uwkernels.sample.IMAGE_PRECISIONS, sample.SAMPLERS and sweep.MATCHING_ORDERS (checked by the same test;

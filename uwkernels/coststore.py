@@ -1,5 +1,6 @@
 """Storage of the matching cost volume and its pyramid: float32, float16, 16-bit fixed point (one candidate
-to an element, or four packed in a 64-bit word), or an 8-bit square-root code for the matching volume.
+to an element, or four packed in a 64-bit word), or an 8-bit square-root code for the matching volume (one
+candidate to an element, or four packed in a 32-bit word).
 
 Costs are mean absolute colour differences on the 0-255 scale (``sweep.INVALID_COST`` = 100 for a
 candidate no camera sees), always computed and aggregated in float32; only their storage changes:
@@ -18,6 +19,10 @@ candidate no camera sees), always computed and aggregated in float32; only their
 - ``fixed16x4``: fixed16's codes, four candidates of a cell packed in one uint64 word (candidate 4k + j in
   bits 16j of word k), so that a cell's kernel loads and stores four costs at a time; the same values as
   fixed16, bit for bit. Needs a multiple of four candidates; the coarse levels are packed too.
+- ``sqrt8x4``: sqrt8's codes, four candidates of a cell packed in one uint32 word (candidate 4k + j in bits
+  8j of word k), the coarse levels in ``fixed16x4``: the same values as sqrt8, bit for bit, with fixed16x4's
+  one load or store for four costs, and half its bytes in the matching volume. Needs a multiple of four
+  candidates.
 
 A volume of N candidates over an h x w grid is an (N / S, h, w) array of elements, S = the candidates an
 element holds (4 for fixed16x4, 1 otherwise; ``element_slices``); R references' volumes are stacked on
@@ -50,10 +55,12 @@ _SQRT_MAX = wp.constant(255.0)
 # (profiling/results/2026-12-23-h200).
 DIRECT_LOADS = 1
 PRECISIONS = {"single": wp.float32, "half": wp.float16, "fixed16": wp.uint16, "sqrt8": wp.uint8,
-              "fixed16x4": wp.uint64}
-PACK = 4  # fixed16x4 candidates per uint64 word; every element's costs fit a wp.vec4
-# The coarse levels' storage where it differs from the matching volume's.
-_LEVEL_PRECISION = {"sqrt8": "fixed16"}  # fixed16x4's levels are packed too: elements must match
+              "fixed16x4": wp.uint64, "sqrt8x4": wp.uint32}
+PACK = 4  # candidates per packed word (fixed16x4's uint64, sqrt8x4's uint32); every element's costs fit a wp.vec4
+PACKED_DTYPES = (wp.uint64, wp.uint32)
+# The coarse levels' storage where it differs from the matching volume's: a packed volume's levels are packed
+# too (a level's elements must hold the candidates of the volume's).
+_LEVEL_PRECISION = {"sqrt8": "fixed16", "sqrt8x4": "fixed16x4"}
 # The default storage: fixed16's codes (every stitching metric within 0.6 % of float32,
 # profiling/PERFORMANCE.md), packed four candidates to a word where the candidates fill whole words
 # (published frame on an H100 1.78 ms packed against 2.16 ms unpacked, profiling/results/2026-12-21-h100-packed).
@@ -116,10 +123,6 @@ def load_cost(a: wp.array3d(dtype=wp.uint16), i: int, y: int, x: int):
     return fixed16_value(a[i, y, x])
 
 
-@wp.func
-def load_cost(a: wp.array3d(dtype=wp.uint8), i: int, y: int, x: int):
-    q = float(a[i, y, x]) * (1.0 / SQRT_STEPS)
-    return q * q
 
 
 @wp.func
@@ -137,9 +140,6 @@ def store_cost(a: wp.array3d(dtype=wp.uint16), i: int, y: int, x: int, v: float)
     a[i, y, x] = fixed16_code(v)
 
 
-@wp.func
-def store_cost(a: wp.array3d(dtype=wp.uint8), i: int, y: int, x: int, v: float):
-    a[i, y, x] = wp.uint8(wp.clamp(wp.sqrt(wp.max(v, 0.0)) * SQRT_STEPS + 0.5, 0.0, _SQRT_MAX))
 
 
 @wp.func
@@ -154,6 +154,40 @@ def load_cost(a: wp.array3d(dtype=wp.uint64), i: int, y: int, x: int):
 
 
 @wp.func
+def sqrt8_value(code: wp.uint32):
+    """The cost an 8-bit square-root code (0..255, in a uint32) stands for: (code / 16)^2, exact."""
+    q = float(code) * (1.0 / SQRT_STEPS)
+    return q * q
+
+
+@wp.func
+def sqrt8_code(v: float):
+    """The 8-bit square-root code of cost v (rounded to nearest in the root, clamped), as sqrt8 stores it."""
+    return wp.uint32(wp.clamp(wp.sqrt(wp.max(v, 0.0)) * SQRT_STEPS + 0.5, 0.0, _SQRT_MAX))
+
+
+@wp.func
+def load_cost(a: wp.array3d(dtype=wp.uint8), i: int, y: int, x: int):
+    return sqrt8_value(wp.uint32(a[i, y, x]))
+
+
+@wp.func
+def store_cost(a: wp.array3d(dtype=wp.uint8), i: int, y: int, x: int, v: float):
+    a[i, y, x] = wp.uint8(sqrt8_code(v))
+
+
+@wp.func
+def _sqrt8_at(word: wp.uint32, j: int):
+    """Candidate j (0..3) of a sqrt8x4 word, decoded."""
+    return sqrt8_value((word >> wp.uint32(8 * j)) & wp.uint32(0xFF))
+
+
+@wp.func
+def load_cost(a: wp.array3d(dtype=wp.uint32), i: int, y: int, x: int):
+    return _sqrt8_at(a[i / PACK, y, x], i % PACK)
+
+
+@wp.func
 def element_slices(a: wp.array3d(dtype=Any)):
     """The candidates an element holds: one (element k is candidate k), as load_element's generic overload."""
     return 1
@@ -161,6 +195,11 @@ def element_slices(a: wp.array3d(dtype=Any)):
 
 @wp.func
 def element_slices(a: wp.array3d(dtype=wp.uint64)):
+    return PACK
+
+
+@wp.func
+def element_slices(a: wp.array3d(dtype=wp.uint32)):
     return PACK
 
 
@@ -178,6 +217,13 @@ def load_element(a: wp.array3d(dtype=wp.uint64), k: int, y: int, x: int):
 
 
 @wp.func
+def load_element(a: wp.array3d(dtype=wp.uint32), k: int, y: int, x: int):
+    """Word k of cell (y, x) of a sqrt8x4 volume: candidates 4k .. 4k + 3, decoded, in one load."""
+    word = a[k, y, x]
+    return wp.vec4(_sqrt8_at(word, 0), _sqrt8_at(word, 1), _sqrt8_at(word, 2), _sqrt8_at(word, 3))
+
+
+@wp.func
 def store_element(a: wp.array3d(dtype=Any), k: int, y: int, x: int, v: wp.vec4):
     """Element k of cell (y, x) from v's entry 0 (one-candidate storages)."""
     store_cost(a, k, y, x, v[0])
@@ -189,6 +235,15 @@ def store_element(a: wp.array3d(dtype=wp.uint64), k: int, y: int, x: int, v: wp.
     word = wp.uint64(0)
     for j in range(PACK):
         word = word | (wp.uint64(fixed16_code(v[j])) << wp.uint64(16 * j))
+    a[k, y, x] = word
+
+
+@wp.func
+def store_element(a: wp.array3d(dtype=wp.uint32), k: int, y: int, x: int, v: wp.vec4):
+    """Word k of cell (y, x) of a sqrt8x4 volume from v's four costs, coded as sqrt8, in one store."""
+    word = wp.uint32(0)
+    for j in range(PACK):
+        word = word | (sqrt8_code(v[j]) << wp.uint32(8 * j))
     a[k, y, x] = word
 
 
@@ -220,7 +275,7 @@ def element_bytes(a: wp.array3d(dtype=wp.uint64)):
 
 @wp.func
 def element_bytes(a: wp.array3d(dtype=wp.uint32)):
-    return 4  # the sweep grid's packed pixels (``sweep.pack_pixel``), addressed as the volumes are
+    return 4  # sqrt8x4's words, and the sweep grid's packed pixels (``sweep.pack_pixel``), addressed alike
 
 
 @wp.func
@@ -259,7 +314,7 @@ def store_element_at(a: wp.array3d(dtype=Any), address: wp.uint64, v: wp.vec4):
 
 def element_slices_of(dtype) -> int:
     """The candidates an element of a ``dtype`` volume holds (host twin of ``element_slices``)."""
-    return PACK if dtype == wp.uint64 else 1
+    return PACK if dtype in PACKED_DTYPES else 1
 
 
 def elements(slices: int, dtype) -> int:
@@ -267,8 +322,9 @@ def elements(slices: int, dtype) -> int:
     whole elements."""
     s = element_slices_of(dtype)
     if slices % s:
-        raise ValueError(f"fixed16x4 packs {s} candidates to a word: the candidates of a volume must be a "
-                         f"multiple of {s}, got {slices} (fixed16 stores any number)")
+        raise ValueError(f"{'fixed16x4' if dtype == wp.uint64 else 'sqrt8x4'} packs {s} candidates to a word: the "
+                         f"candidates of a volume must be a multiple of {s}, got {slices} "
+                         f"({'fixed16' if dtype == wp.uint64 else 'sqrt8'} stores any number)")
     return slices // s
 
 
@@ -295,6 +351,8 @@ def encode(values: np.ndarray, precision: str) -> np.ndarray:
     v = np.asarray(values, dtype=np.float32)
     if precision == "fixed16x4":
         return pack(encode(v, "fixed16"))
+    if precision == "sqrt8x4":
+        return pack(encode(v, "sqrt8"))
     if precision == "fixed16":
         return np.clip(np.floor(v * np.float32(FIXED_STEPS) + np.float32(0.5)), 0, _FIXED_MAX).astype(np.uint16)
     if precision == "sqrt8":
@@ -304,10 +362,10 @@ def encode(values: np.ndarray, precision: str) -> np.ndarray:
 
 
 def decode(stored: np.ndarray) -> np.ndarray:
-    """NumPy twin of ``load_cost``: stored costs (float32, float16, fixed16 uint16, sqrt8 uint8 or fixed16x4
-    uint64 words, unpacked to (N, ...)) as float32."""
+    """NumPy twin of ``load_cost``: stored costs (float32, float16, fixed16 uint16, sqrt8 uint8, or fixed16x4
+    uint64 and sqrt8x4 uint32 words, unpacked to (N, ...)) as float32."""
     s = np.asarray(stored)
-    if s.dtype == np.uint64:
+    if s.dtype in (np.uint64, np.uint32):
         return decode(unpack(s))
     if s.dtype == np.uint8:
         q = s.astype(np.float32) * np.float32(1.0 / SQRT_STEPS)
@@ -318,19 +376,26 @@ def decode(stored: np.ndarray) -> np.ndarray:
 
 
 def pack(codes: np.ndarray) -> np.ndarray:
-    """(N, ...) fixed16 codes -> (N / 4, ...) fixed16x4 words: candidate 4k + j in bits 16j of word k."""
-    c = np.asarray(codes, dtype=np.uint16)
+    """(N, ...) codes -> (N / 4, ...) words, candidate 4k + j in bits b j of word k: fixed16's uint16 codes
+    into fixed16x4's uint64 words (b = 16), sqrt8's uint8 codes into sqrt8x4's uint32 words (b = 8)."""
+    c = np.asarray(codes)
+    if c.dtype not in (np.uint16, np.uint8):
+        raise ValueError(f"pack takes fixed16 (uint16) or sqrt8 (uint8) codes, got {c.dtype}")
+    word, bits = (np.uint64, 16) if c.dtype == np.uint16 else (np.uint32, 8)
     elements(c.shape[0], wp.uint64)  # raises where N is not a multiple of 4
-    words = c.reshape((c.shape[0] // PACK, PACK) + c.shape[1:]).astype(np.uint64)
-    out = np.zeros((words.shape[0],) + c.shape[1:], dtype=np.uint64)
+    words = c.reshape((c.shape[0] // PACK, PACK) + c.shape[1:]).astype(word)
+    out = np.zeros((words.shape[0],) + c.shape[1:], dtype=word)
     for j in range(PACK):
-        out |= words[:, j] << np.uint64(16 * j)
+        out |= words[:, j] << word(bits * j)
     return out
 
 
 def unpack(words: np.ndarray) -> np.ndarray:
-    """``pack``'s inverse: (K, ...) words -> (4K, ...) fixed16 codes."""
-    w = np.asarray(words, dtype=np.uint64)
-    codes = np.stack([((w >> np.uint64(16 * j)) & np.uint64(0xFFFF)).astype(np.uint16) for j in range(PACK)],
-                     axis=1)
+    """``pack``'s inverse: (K, ...) words (uint64 or uint32) -> (4K, ...) codes (uint16 or uint8)."""
+    w = np.asarray(words)
+    if w.dtype not in (np.uint64, np.uint32):
+        raise ValueError(f"unpack takes fixed16x4 (uint64) or sqrt8x4 (uint32) words, got {w.dtype}")
+    word, bits, code = (np.uint64, 16, np.uint16) if w.dtype == np.uint64 else (np.uint32, 8, np.uint8)
+    mask = word((1 << bits) - 1)
+    codes = np.stack([((w >> word(bits * j)) & mask).astype(code) for j in range(PACK)], axis=1)
     return codes.reshape((w.shape[0] * PACK,) + w.shape[1:])

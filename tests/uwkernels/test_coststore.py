@@ -54,8 +54,9 @@ def test_store_and_load_match_numpy(device, rng, precision):
     np.testing.assert_array_equal(stored.numpy(), enc)
     np.testing.assert_array_equal(back.numpy(), coststore.decode(enc))
     np.testing.assert_array_equal(each.numpy(), back.numpy())
-    if precision == "fixed16x4":  # fixed16's codes, packed
-        np.testing.assert_array_equal(coststore.unpack(stored.numpy()), coststore.encode(v, "fixed16"))
+    if precision in ("fixed16x4", "sqrt8x4"):  # fixed16's or sqrt8's codes, packed
+        np.testing.assert_array_equal(coststore.unpack(stored.numpy()), coststore.encode(v, precision[:-2]))
+        np.testing.assert_array_equal(back.numpy(), coststore.decode(coststore.encode(v, precision[:-2])))
     b = back.numpy()
     assert b[0, 0, 4] == float(sweep.INVALID_COST)  # the invalid cost is exact in every storage
     inside = (v >= 0) & (v < 256 - 1 / 512)
@@ -64,7 +65,7 @@ def test_store_and_load_match_numpy(device, rng, precision):
         assert err.max() == 0
     elif precision == "half":
         assert (err <= np.abs(v[inside]) * 2.0**-11 + 1e-7).all()
-    elif precision == "sqrt8":
+    elif precision in ("sqrt8", "sqrt8x4"):
         top = (255 / coststore.SQRT_STEPS) ** 2  # code 255: 254.00390625
         inside = (v >= 0) & (v <= top)
         root_err = np.abs(np.sqrt(b[inside]) - np.sqrt(v[inside]))
@@ -96,6 +97,29 @@ def test_every_fixed16_code_decodes_exactly(device, rng):
     back = wp.zeros((4, 256, 256), dtype=wp.float32, device=device)
     wp.launch(_load_each, dim=back.shape, inputs=[words], outputs=[back], device=device)
     np.testing.assert_array_equal(back.numpy().reshape(4, -1).astype(np.float64), places.astype(np.float64) / 256.0)
+
+
+def test_every_sqrt8_code_decodes_exactly(device, rng):
+    """All 256 sqrt8 codes, alone (uint8) and in each of a sqrt8x4 word's four places (shuffled), load as
+    (code / 16)^2 exactly (float64 reference); each code's cost stores back as the same code, alone and
+    packed; candidate 4k + j of a sqrt8x4 volume sits in bits 8j of word k."""
+    codes = np.arange(256, dtype=np.uint8)
+    exact = (codes.astype(np.float64) / 16.0) ** 2
+    places = np.stack([rng.permutation(codes) for _ in range(coststore.PACK)]).reshape(4, 16, 16)
+    words = coststore.pack(places)
+    assert words.dtype == np.uint32 and words.shape == (1, 16, 16)
+    assert int(words[0, 3, 5]) >> 16 & 0xFF == int(places[2, 3, 5])
+    assert np.array_equal(coststore.unpack(words), places)
+    for stored, want in ((codes.reshape(1, 16, 16), exact.reshape(1, 16, 16)),
+                         (words, (places.astype(np.float64) / 16.0) ** 2)):
+        arr = wp.array(stored, dtype=wp.uint8 if stored.dtype == np.uint8 else wp.uint32, device=device)
+        each = wp.zeros(want.shape, dtype=wp.float32, device=device)
+        wp.launch(_load_each, dim=each.shape, inputs=[arr], outputs=[each], device=device)
+        np.testing.assert_array_equal(each.numpy().astype(np.float64), want)
+        again = wp.empty_like(arr)
+        back = wp.zeros(want.shape, dtype=wp.float32, device=device)
+        wp.launch(_round_trip, dim=arr.shape, inputs=[each], outputs=[again, back], device=device)
+        np.testing.assert_array_equal(again.numpy(), stored)
 
 
 def test_pack_round_trip_and_bit_order(rng):

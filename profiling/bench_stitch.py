@@ -22,7 +22,7 @@ import warp as wp
 
 from pipeline.argtypes import COST_PRECISION_DEFAULT_TEXT
 from pipeline.stitching.options import add_kernel_options, kernel_overrides
-from profiling.harness import StageTimer
+from profiling.harness import StageTimer, add_constant_option, apply_constants
 from uwkernels import coststore
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
@@ -130,10 +130,17 @@ def main(argv=None) -> int:
     ap.add_argument("--row-bands", type=int, default=None,
                     help="CPU threads for the banded per-frame kernels (default: the CPU count)")
     ap.add_argument("--json", default=None)
+    add_constant_option(ap)
     args = ap.parse_args(argv)
+    try:
+        constants = apply_constants(args.set)
+    except ValueError as exc:
+        ap.error(str(exc))
     setting = args.setting or ("published" if wp.get_device(args.device).is_cuda else "cpu")
     timer, info = run(args.device, setting, args.repeats, cost_precision=args.cost_precision,
                       row_bands=args.row_bands, **kernel_overrides(args))
+    if constants:
+        info["constants"] = constants
     print(timer.table())
     print(json.dumps(info))
     kind = "cpu" if args.device == "cpu" else wp.get_device(args.device).name.replace(" ", "-").lower()

@@ -54,6 +54,43 @@ def device_name(device: Any) -> str:
     return dev.alias
 
 
+def add_constant_option(ap) -> None:
+    """``--set MODULE.NAME=VALUE`` (repeatable) on an argparse parser: a module constant that the per-frame
+    code reads when it runs (``sweep.GUIDES_IN_MATCHING``, ``depth.VERTICES_IN_SELECTION``, the stitcher's
+    ``DEPTH_CLEAR_BESIDE``, ...), set before the benchmark, so that one tree times its variants."""
+    ap.add_argument("--set", action="append", default=[], metavar="MODULE.NAME=VALUE",
+                    help="set a module constant before the run (e.g. uwkernels.sweep.GUIDES_IN_MATCHING=0); "
+                         "only those read at run time, not those compiled into a kernel; repeatable")
+
+
+def apply_constants(settings: Sequence[str]) -> dict[str, Any]:
+    """Set each ``MODULE.NAME=VALUE`` of ``settings`` (VALUE a Python literal); {MODULE.NAME: value}.
+    ValueError naming the setting where it is malformed, the module does not import, or the module has no
+    such constant (a typo must not time the default under another name)."""
+    import ast
+    import importlib
+
+    applied = {}
+    for item in settings:
+        target, sep, text = item.partition("=")
+        module_name, dot, name = target.strip().rpartition(".")
+        if not sep or not dot or not name:
+            raise ValueError(f"--set {item!r}: expected MODULE.NAME=VALUE")
+        try:
+            value = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            raise ValueError(f"--set {item!r}: the value {text!r} is no Python literal") from None
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as exc:
+            raise ValueError(f"--set {item!r}: cannot import {module_name}: {exc}") from None
+        if not hasattr(module, name):
+            raise ValueError(f"--set {item!r}: {module_name} has no constant {name}")
+        setattr(module, name, value)
+        applied[target.strip()] = value
+    return applied
+
+
 def launch_timings(fn: Callable[[], Any], repeats: int, cuda_filter: int = wp.TIMING_KERNEL) -> list[list]:
     """Warp's CUDA activity timing of ``repeats`` runs of ``fn`` (warm it up first): per run, the list of
     its timed activities (``wp.timing_end``'s results: kernels by default, ``cuda_filter`` for others), in

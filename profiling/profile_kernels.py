@@ -22,7 +22,7 @@ import numpy as np
 import warp as wp
 
 from pipeline.stitching.options import KERNEL_FIELDS, add_kernel_options, kernel_overrides
-from profiling.harness import launch_timings
+from profiling.harness import add_constant_option, apply_constants, launch_timings
 from uwkernels import coststore
 
 
@@ -120,7 +120,12 @@ def main(argv=None) -> int:
                     help="StitchConfig.cost_precision (default: the config's)")
     add_kernel_options(ap)
     ap.add_argument("--json", default=None)
+    add_constant_option(ap)
     args = ap.parse_args(argv)
+    try:
+        constants = apply_constants(args.set)
+    except ValueError as exc:
+        ap.error(str(exc))
     if not wp.get_device(args.device).is_cuda:
         print("profile_kernels needs a CUDA device (Warp's activity timing is CUDA only)", file=sys.stderr)
         return 2
@@ -128,6 +133,8 @@ def main(argv=None) -> int:
     if args.cost_precision is not None:
         overrides["cost_precision"] = args.cost_precision
     rows, info = profile(args.device, args.setting, args.frames, args.repeats, overrides)
+    if constants:
+        info["constants"] = constants
     print(table(rows, info))
     if args.json:
         with open(args.json, "w") as f:

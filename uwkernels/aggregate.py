@@ -59,6 +59,11 @@ PYRAMID_REGISTERS = 64
 # H200's 132 SMs. Published frame, H200 (profiling/results/2026-12-23-h200): 1.338 ms with a launch per
 # level, 1.357 at 1024 threads, 1.372 at 512, 1.413 at 256; full setting 1.886 against 1.900 at 1024.
 SMALL_LEVEL_THREADS = 0
+# 1: the downsamplings into the levels run by slice (below SLICE_PARALLEL_CELLS) address a cell's neighbours by
+# offsets where they lie inside the grid, as the large levels do; 0: indexed and clamped, every cell alike. At a
+# small level most warps hold both edge and inner cells, and a warp with both runs both paths in turn. The same
+# volumes either way.
+SMALL_DOWN_BY_OFFSETS = 1
 
 
 @wp.func
@@ -557,7 +562,8 @@ class Pyramid:
             inputs = [self.costs[l - 1], self.guides[l - 1], self.inv_i]
             outputs = [self.costs[l], self.guides[l]]
             group = self._group(l)
-            launch_rows(downsample_cost[self.direct_for(l - 1)], self._grouped(l, group), inputs + [group], outputs,
+            direct = self.direct_for(l - 1) if SMALL_DOWN_BY_OFFSETS or not self._per_slice(l) else 0
+            launch_rows(downsample_cost[direct], self._grouped(l, group), inputs + [group], outputs,
                         self.device, self.row_bands, row_axis=1)
         upper = self.costs[-1]
         top = last - 1

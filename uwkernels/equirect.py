@@ -36,6 +36,34 @@ def dir_to_pixel(d: Any, width: int, height: int):
     return wp.vector(col, row)
 
 
+@wp.func
+def reference_vertex(d: float, o: wp.vec3, w: wp.vec3, R_rig_ref: wp.mat33, t_rig_ref: wp.vec3, centre: wp.vec3,
+                     width: int, height: int):
+    """The panorama vertex of a reference ray (origin o, direction w in the reference's frame, its pose in the
+    rig R_rig_ref, t_rig_ref) at distance d: (col, row, distance from the panorama centre) of its point, or
+    (0, 0, 0) where d is no distance (not > 0, NaN)."""
+    if not (d > 0.0):
+        return wp.vec3(0.0)
+    p = R_rig_ref * (o + d * w) + t_rig_ref - centre
+    uv = dir_to_pixel(p, width, height)
+    return wp.vec3(uv[0], uv[1], wp.length(p))
+
+
+@wp.kernel(enable_backward=False)
+def reference_vertices(distance: wp.array3d(dtype=wp.float32), origin: wp.array3d(dtype=wp.vec3),
+                       direction: wp.array3d(dtype=wp.vec3), R_rig_ref: wp.array(dtype=wp.mat33),
+                       t_rig_ref: wp.array(dtype=wp.vec3), centre: wp.vec3, width: int, height: int,
+                       vertex: wp.array3d(dtype=wp.vec3)):
+    """Each reference grid cell's point in the panorama: (col, row, distance from the panorama centre), or
+    (0, 0, 0) where the cell has no distance. Computed once per cell for the four quads that share it
+    (``stitch.rasterise_reference``). R references at once, launched (R, M, M): reference r's cells are plane r of
+    the (R, M, M) arrays, its pose in the rig R_rig_ref[r], t_rig_ref[r] (``reference_vertex``). The
+    fused selection can make them in its own pass (``depth.aggregate_and_select``'s ``vertices``)."""
+    r, y, x = wp.tid()
+    vertex[r, y, x] = reference_vertex(distance[r, y, x], origin[r, y, x], direction[r, y, x], R_rig_ref[r],
+                                       t_rig_ref[r], centre, width, height)
+
+
 def directions(width: int, height: int) -> np.ndarray:
     """(H, W, 3) float64 unit directions of every panorama pixel (host-side reference of pixel_to_dir)."""
     col, row = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))

@@ -25,7 +25,7 @@ import warp as wp
 
 from . import camera as camera_mod
 from .bands import as_planes
-from .equirect import dir_to_pixel, pixel_to_dir
+from .equirect import dir_to_pixel, pixel_to_dir, reference_vertices  # noqa: F401 (the stitcher's kernel)
 from .mathutil import catmull_rom
 from .sample import bilinear
 from .sweep import in_image_mask
@@ -61,11 +61,6 @@ def measured_mask(depth: wp.array2d(dtype=wp.float32), mask: wp.array2d(dtype=wp
         mask[y, x] = wp.uint8(1)
     else:
         mask[y, x] = wp.uint8(0)
-
-
-@wp.func
-def _pano_point(o: wp.vec3, w: wp.vec3, d: float, R_rig_ref: wp.mat33, t_rig_ref: wp.vec3, centre: wp.vec3):
-    return R_rig_ref * (o + d * w) + t_rig_ref - centre
 
 
 @wp.func
@@ -179,25 +174,6 @@ def _raster_quad(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: w
     inv1, inv2 = _quad_inverse_distances(r00, r01, r10, r11)
     _raster_triangle(depth, a, b, d, inv1, width, height)
     _raster_triangle(depth, a, d, c, inv2, width, height)
-
-
-@wp.kernel(enable_backward=False)
-def reference_vertices(distance: wp.array3d(dtype=wp.float32), origin: wp.array3d(dtype=wp.vec3),
-                       direction: wp.array3d(dtype=wp.vec3), R_rig_ref: wp.array(dtype=wp.mat33),
-                       t_rig_ref: wp.array(dtype=wp.vec3), centre: wp.vec3, width: int, height: int,
-                       vertex: wp.array3d(dtype=wp.vec3)):
-    """Each reference grid cell's point in the panorama: (col, row, distance from the panorama centre), or
-    (0, 0, 0) where the cell has no distance. Computed once per cell for the four quads that share it
-    (``rasterise_reference``). R references at once, launched (R, M, M): reference r's cells are plane r of
-    the (R, M, M) arrays, its pose in the rig R_rig_ref[r], t_rig_ref[r]."""
-    r, y, x = wp.tid()
-    d = distance[r, y, x]
-    if not (d > 0.0):
-        vertex[r, y, x] = wp.vec3(0.0)
-        return
-    p = _pano_point(origin[r, y, x], direction[r, y, x], d, R_rig_ref[r], t_rig_ref[r], centre)
-    uv = dir_to_pixel(p, width, height)
-    vertex[r, y, x] = wp.vec3(uv[0], uv[1], wp.length(p))
 
 
 @wp.func

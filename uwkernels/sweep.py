@@ -203,6 +203,16 @@ def _make_plan_kernels(lens: str, shape: str) -> dict:
 PLAN_KERNELS = {key: _make_plan_kernels(*key) for key in camera_mod.KERNELS}
 
 
+@wp.func
+def reference_colour(images: Any, cams: wp.array(dtype=wp.int32), grid_uv: wp.array3d(dtype=wp.vec2),
+                     valid: wp.array3d(dtype=wp.uint8), r: int, y: int, x: int):
+    """Reference r's camera's colour at cell (y, x) of its grid (black where the cell is not valid)."""
+    c = wp.vec3(0.0)
+    if valid[r, y, x] != wp.uint8(0):
+        c, ok = bilinear(images, cams[r], grid_uv[r, y, x])
+    return c
+
+
 @wp.kernel(enable_backward=False)
 def reference_colours(images: Any, cams: wp.array(dtype=wp.int32), grid_uv: wp.array3d(dtype=wp.vec2),
                       valid: wp.array3d(dtype=wp.uint8), guide: wp.array3d(dtype=wp.vec3)):
@@ -211,10 +221,7 @@ def reference_colours(images: Any, cams: wp.array(dtype=wp.int32), grid_uv: wp.a
     ``valid`` and ``guide``. images: the prepared images (``sample.IMAGE_PRECISIONS``) or
     ``sample.CameraTextures``, as the matching samples."""
     r, y, x = wp.tid()
-    c = wp.vec3(0.0)
-    if valid[r, y, x] != wp.uint8(0):
-        c, ok = bilinear(images, cams[r], grid_uv[r, y, x])
-    guide[r, y, x] = c
+    guide[r, y, x] = reference_colour(images, cams, grid_uv, valid, r, y, x)
 
 
 @wp.func
@@ -542,6 +549,32 @@ def _table_kernels(direct: int):
     return matching_cost_table, matching_cost_table_cells
 
 
+@wp.func
+def cell_costs(images: Any, g: wp.vec3, selected: wp.array3d(dtype=wp.int32), sweep_uv: wp.array3d(dtype=wp.uint32),
+               inv_scale: float, r: int, y: int, x: int, direct: int, cost: wp.array3d(dtype=Any)):
+    """eq. 17 for every candidate of reference r's cell (y, x) against its reference colour g, an element at a
+    time, into ``cost`` (``matching_cost_cells``); direct: the grid's and the volume's elements addressed by
+    offsets from the cell's (a compile-time constant of the calling kernel)."""
+    e = cost.shape[0] / selected.shape[0]
+    cam = selected[r, y, x]
+    if cam < 0:  # no camera sees the cell
+        store_unseen_cell(cost, r * e, e, y, x)
+        return
+    per = element_slices(cost)
+    if direct != 0:
+        uv_plane = plane_bytes(sweep_uv)
+        uv = element_address(sweep_uv, r * e * per, y, x)
+        out = element_address(cost, r * e, y, x)
+        out_plane = plane_bytes(cost)
+        for k in range(e):
+            store_element_at(cost, out + wp.uint64(k) * out_plane,
+                             element_costs_at(images, cam, uv + wp.uint64(k * per) * uv_plane, uv_plane, inv_scale,
+                                              g, per))
+    else:
+        for k in range(r * e, (r + 1) * e):
+            store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
+
+
 def _matching_kernels(direct: int):
     """The matching kernels with the sweep grid's and the volume's elements addressed by offsets from each
     cell's (direct 1: ``coststore.DIRECT_LOADS``, contiguous arrays only) or indexed (0), the choice
@@ -585,41 +618,41 @@ def _matching_kernels(direct: int):
         at a time (``coststore``)."""
         r, y, x = wp.tid()
         y = y + row0
-        e = cost.shape[0] / selected.shape[0]
-        cam = selected[r, y, x]
-        if cam < 0:  # no camera sees the cell
-            store_unseen_cell(cost, r * e, e, y, x)
-            return
-        per = element_slices(cost)
-        g = guide[r, y, x]
-        if wp.static(direct != 0):
-            uv_plane = plane_bytes(sweep_uv)
-            uv = element_address(sweep_uv, r * e * per, y, x)
-            out = element_address(cost, r * e, y, x)
-            out_plane = plane_bytes(cost)
-            for k in range(e):
-                store_element_at(cost, out + wp.uint64(k) * out_plane,
-                                 element_costs_at(images, cam, uv + wp.uint64(k * per) * uv_plane, uv_plane, inv_scale,
-                                                  g, per))
-        else:
-            for k in range(r * e, (r + 1) * e):
-                store_element(cost, k, y, x, element_costs(images, cam, sweep_uv, inv_scale, g, k * per, per, y, x))
+        cell_costs(images, guide[r, y, x], selected, sweep_uv, inv_scale, r, y, x, wp.static(direct), cost)
 
-    return matching_cost, matching_cost_cells
+    @wp.kernel(enable_backward=False, name="matching_cost_cells_guided", module="unique")
+    def matching_cost_cells_guided(images: Any, cams: wp.array(dtype=wp.int32), grid_uv: wp.array3d(dtype=wp.vec2),
+                                   valid: wp.array3d(dtype=wp.uint8), selected: wp.array3d(dtype=wp.int32),
+                                   sweep_uv: wp.array3d(dtype=wp.uint32), inv_scale: float, row0: int,
+                                   cost: wp.array3d(dtype=Any), guide: wp.array3d(dtype=wp.vec3)):
+        """``reference_colours`` and ``matching_cost_cells`` in one pass: each cell's reference colour is sampled,
+        stored in ``guide`` (the aggregation's guidance) and matched against its candidates. The same guides and
+        costs as the two kernels in turn, with one launch and one pass over the cells fewer."""
+        r, y, x = wp.tid()
+        y = y + row0
+        g = reference_colour(images, cams, grid_uv, valid, r, y, x)
+        guide[r, y, x] = g
+        cell_costs(images, g, selected, sweep_uv, inv_scale, r, y, x, wp.static(direct), cost)
+
+    return matching_cost, matching_cost_cells, matching_cost_cells_guided
 
 
 # Each compiled for one addressing, indexed [0] or by offsets [1], as ``aggregate.downsample_cost``.
-matching_cost, matching_cost_cells = zip(*(_matching_kernels(direct) for direct in (0, 1)))
+matching_cost, matching_cost_cells, matching_cost_cells_guided = zip(*(_matching_kernels(direct) for direct in (0, 1)))
 matching_cost_table, matching_cost_table_cells = zip(*(_table_kernels(direct) for direct in (0, 1)))
 
 
 MATCHING_ORDERS = ("candidates", "cells")  # matching_cost, matching_cost_cells
 DEFAULT_MATCHING_ORDER = "candidates"
+# 1: where ``launch_matching`` is also to make the guides (``colours``), the matching by cell from a sweep grid
+# samples each cell's reference colour itself (``matching_cost_cells_guided``); 0: ``reference_colours`` first,
+# as in every other case. The same guides and costs either way.
+GUIDES_IN_MATCHING = 1
 
 
 def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.array, inv_scale: float,
                     cost: wp.array, device, row_bands: int = 1, order: str = DEFAULT_MATCHING_ORDER,
-                    direct: int | None = None, seen: wp.array | None = None) -> None:
+                    direct: int | None = None, seen: wp.array | None = None, colours: tuple | None = None) -> None:
     """The matching cost of R references into ``cost`` (a ``coststore`` volume of R * N candidates over M x M
     cells, references stacked) from their stacked sweep grids (R * N, M, M), guides and selections (R, M, M),
     or of one reference from its (N, M, M) grid and (M, M) guide and selection; by ``order``
@@ -629,7 +662,11 @@ def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.ar
 
     ``sweep_uv`` may instead hold sweep tables of K nodes per cell (R * K, M, M) with MIN_TABLE_NODES <= K < N:
     the candidates' pixels are then interpolated between the nodes, and ``seen`` (R * visibility_words(N), M, M),
-    the grid's ``visibility_bits``, which the table needs, tells which candidates are seen."""
+    the grid's ``visibility_bits``, which the table needs, tells which candidates are seen.
+
+    ``colours`` (cams, grid_uv, valid), as ``reference_colours`` takes them: the guides are made first, into
+    ``guide``, from the same ``images``; by the matching's own pass where it runs by cell from a sweep grid
+    (GUIDES_IN_MATCHING), else by ``reference_colours``. Only launches (capturable)."""
     if order not in MATCHING_ORDERS:
         raise ValueError(f"matching order must be one of {', '.join(MATCHING_ORDERS)}, got {order!r}")
     guide, selected = as_planes(guide), as_planes(selected)
@@ -655,6 +692,19 @@ def launch_matching(images, guide: wp.array, selected: wp.array, sweep_uv: wp.ar
                              f"{None if seen is None else tuple(seen.shape)}")
         inputs.append(seen)
     direct = coststore.addressing(direct, sweep_uv, cost)
+    if colours is not None:
+        cams, grid_uv, valid = colours
+        grid_uv, valid = as_planes(grid_uv), as_planes(valid)
+        if tuple(grid_uv.shape) != planes or tuple(valid.shape) != planes or cams.shape[0] != references:
+            raise ValueError(f"the guides' colours need {references} camera(s) and grid pixels and validity "
+                             f"{planes}, got {cams.shape[0]}, {tuple(grid_uv.shape)} and {tuple(valid.shape)}")
+        if order == "cells" and not table and GUIDES_IN_MATCHING:
+            launch_rows(matching_cost_cells_guided[direct], planes,
+                        [images, cams, grid_uv, valid, selected, sweep_uv, inv_scale], [cost, guide], device,
+                        row_bands, row_axis=1)
+            return
+        wp.launch(reference_colours, dim=planes, device=device, inputs=[images, cams, grid_uv, valid],
+                  outputs=[guide])
     kernels = (matching_cost_table, matching_cost_table_cells) if table else (matching_cost, matching_cost_cells)
     if order == "candidates":
         launch_rows(kernels[0][direct], (elements, m_rows, m_cols), inputs, [cost], device, row_bands, row_axis=1)

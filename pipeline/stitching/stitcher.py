@@ -170,6 +170,11 @@ DEVICE_KERNEL_DEFAULTS = {
 # inverse-distance error grew by 7.8 %; profiling/results/2026-12-24-h200-sweep-table).
 DEVICE_SWEEP_NODES = {"cpu": 0, "cuda": 0}
 
+# 1: on CUDA the frame clears the depth buffer and the occupancy (``stitch.clear_depth``) on a branch of its own,
+# beside the matching and the aggregation, and joins it before the rasteriser (in a captured graph, two nodes
+# off the frame's chain); 0: in turn, before the rasteriser. The same buffers either way.
+DEPTH_CLEAR_BESIDE = 1
+
 # The configuration fields the plan depends on (the others only change the per-frame kernels).
 _PLAN_FIELDS = ("references", "candidates", "min_dist", "max_dist", "matching_size", "pano_width", "pano_height",
                 "motion_px", "feather_deg", "blend_nodes", "inpaint_steps", "sweep_nodes")
@@ -335,6 +340,8 @@ class Stitcher:
             self.sampled = self.images
         # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
         self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
+        # CUDA: the stream of the frame's side branch (``stages``), else None.
+        self._beside = wp.Stream(dev) if DEPTH_CLEAR_BESIDE and wp.get_device(dev).is_cuda else None
         self._graph = None
         self._measured_mask = None  # allocated by the first measured_mask()
         gains = np.ones((ncam, 3)) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
@@ -521,7 +528,12 @@ class Stitcher:
         centre = _vec3(self.centre)
         nb = self.row_bands
 
+        beside = self._beside
+
         def prepare():
+            if beside is not None:  # the depth clear on a branch of its own (it waits for the work so far)
+                with wp.ScopedStream(beside):
+                    stitch.clear_depth(self.depth_buffer, self.occupied)
             inputs = [frames, self.inv_gains, self.vignetting, 1 if cfg.vignetting is not None else 0]
             if self.images is None:  # CUDA textures: prepared straight into them
                 wp.launch(sample.prepare_textures, dim=(len(self.textures), self.height, self.width), device=dev,
@@ -532,20 +544,20 @@ class Stitcher:
             if self.textures:  # the CPU: no surfaces, the textures are copied
                 sample.fill_textures(self.textures, self.images)
 
-        def match():  # all references at once
-            wp.launch(sweep.reference_colours, dim=self.guides.shape, device=dev,
-                      inputs=[self.sampled, self.reference_cams, self.grid_uv, self.valid], outputs=[self.guides])
-            self.matching_into(self.sampled, self.costs)
+        def match():  # all references at once, the guides' colours with the costs
+            self.matching_into(self.sampled, self.costs, colours=True)
 
-        def aggregate_and_select():
+        def aggregate_and_select():  # the distances, and from them the panorama vertices of the rasteriser
             depth.aggregate_and_select(self.pyramid, self.costs, self.guides, self.selected, self.valid,
-                                       self.inv_near, self.inv_far, self.distances, nb)
+                                       self.inv_near, self.inv_far, self.distances, nb,
+                                       vertices=(self.origins, self.directions, self.R_rig_ref, self.t_rig_ref, centre,
+                                                 W, H, self.vertices))
 
         def rasterise():
-            stitch.clear_depth(self.depth_buffer, self.occupied)
-            wp.launch(stitch.reference_vertices, dim=self.vertices.shape, device=dev,  # all references at once
-                      inputs=[self.distances, self.origins, self.directions, self.R_rig_ref, self.t_rig_ref, centre, W,
-                              H], outputs=[self.vertices])
+            if beside is None:
+                stitch.clear_depth(self.depth_buffer, self.occupied)
+            else:  # the branch joined
+                wp.get_stream(dev).wait_stream(beside)
             stitch.launch_rasterise(self.vertices, cfg.max_depth_ratio, cfg.max_quad_span_px, self.depth_bits,
                                     self.quad_lists, self.quad_counts, dev)
             wp.launch(stitch.mark_occupancy, dim=(H, W // self.tile), device=dev,
@@ -580,13 +592,16 @@ class Stitcher:
         return [("prepare", prepare), ("match", match), ("aggregate_wta", aggregate_and_select),
                 ("rasterise_inpaint", rasterise), ("blend", blend)]
 
-    def matching_into(self, images, out: wp.array, order: str | None = None) -> None:
+    def matching_into(self, images, out: wp.array, order: str | None = None, colours: bool = False) -> None:
         """The matching cost of every reference (one launch, ``sweep.launch_matching``) from the plan's sweep
         grids or tables and the guides' colours into ``out`` (a volume like ``costs``, in any storage), sampling
-        ``images`` (``sampled``, or an image array); order: the configuration's matching order (None) or another."""
+        ``images`` (``sampled``, or an image array); order: the configuration's matching order (None) or another;
+        colours: the guides' colours sampled from ``images`` first (into ``guides``; by the same launch where the
+        matching runs by cell), else those already there."""
         sweep.launch_matching(images, self.guides, self.selected, self.sweep_uv, 1.0 / self.pack_scale, out,
                               self.device, self.row_bands, order or self.config.matching_order,
-                              seen=self.sweep_seen if self.config.sweep_nodes else None)
+                              seen=self.sweep_seen if self.config.sweep_nodes else None,
+                              colours=(self.reference_cams, self.grid_uv, self.valid) if colours else None)
 
     def __call__(self, frames: wp.array) -> StitchOutput:
         """frames: (ncam, H, W, 3) uint8 BGR on the stitcher's device. Only kernel launches (capturable)."""

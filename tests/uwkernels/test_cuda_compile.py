@@ -14,6 +14,7 @@ set of modules does not depend on which tests ran before.
 import itertools
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -60,15 +61,23 @@ def _exercise():
         camera.ray_table(cam, "cpu", "float32")
         if shape != housing.NONE:  # the projection through the housing (each shape's from_water)
             camera.project(cam, wp.array(np.array([[0.1, 0.05, 2.0]]), dtype=wp.vec3, device="cpu"))
-    # The cost kernels compiled for the other addressing (coststore.DIRECT_LOADS: the default's in the runs above).
+    # The cost kernels compiled for the other addressing (coststore.DIRECT_LOADS: the default's in the runs above),
+    # and in both, the matching and the selection without the passes they take over (the guides' colours, the
+    # panorama vertices).
+    from uwkernels import depth, sweep
+
     default = coststore.DIRECT_LOADS
+    fused = sweep.GUIDES_IN_MATCHING, depth.VERTICES_IN_SELECTION
     try:
-        coststore.DIRECT_LOADS = 1 - default
-        bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
-                         matching_order="cells")
-        bench_stitch.run("cpu", "tiny", repeats=1, warmup=1)
+        for direct, passes in ((1 - default, 1), (1 - default, 0), (default, 0)):
+            coststore.DIRECT_LOADS = direct
+            sweep.GUIDES_IN_MATCHING = depth.VERTICES_IN_SELECTION = passes
+            bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
+                             matching_order="cells")
+            bench_stitch.run("cpu", "tiny", repeats=1, warmup=1)
     finally:
         coststore.DIRECT_LOADS = default
+        sweep.GUIDES_IN_MATCHING, depth.VERTICES_IN_SELECTION = fused
     # The pyramid's per-slice kernels and its small levels in one launch, which only CUDA runs by default, in
     # every cost storage and both addressings.
     from uwkernels import aggregate
@@ -119,10 +128,12 @@ def test_kernels_compile_for_cuda(tmp_path):
     # The exercise reached what it is meant to cover (else the check would pass on nothing).
     for expected in ("uwkernels.stitch", "uwkernels.sweep", "uwkernels.render", "render_camera", "blend_table"):
         assert any(expected in n for n in names), f"{expected} was not loaded by the exercise: {sorted(names)}"
-    # The cost kernels, one module for each addressing (indexed, by offsets).
-    for expected in ("matching_cost_cells", "downsample_cost", "upsample_mix", "small_levels",
-                     "upsample_winner_takes_all"):
-        assert sum(n.startswith(expected + "_") for n in names) == 2, (expected, sorted(names))
+    # The cost kernels, one module for each addressing (indexed, by offsets): a kernel's own module is named
+    # after it and its hash.
+    for expected in ("matching_cost_cells", "matching_cost_cells_guided", "downsample_cost", "upsample_mix",
+                     "small_levels", "upsample_winner_takes_all", "upsample_winner_takes_all_vertices"):
+        own = [n for n in names if re.fullmatch(re.escape(expected) + "_[0-9a-f]{8}", n)]
+        assert len(own) == 2, (expected, sorted(names))
     pairs = len(MODELS) + len(housing.SHAPES)  # every lens in air, the fisheye in every housing shape
     assert sum("ray_table" in n for n in names) == pairs, sorted(names)
     assert sum("project_points" in n for n in names) >= len(housing.SHAPES), sorted(names)

@@ -312,6 +312,32 @@ def test_stacked_references_match_as_each_alone(device, rng, order):
         ok = (valid[r] > 0) & ~np.isnan(ref[..., 0])
         np.testing.assert_allclose(got[r][ok], ref[ok], atol=2e-3)
         assert (got[r][valid[r] == 0] == 0).all() and ok.mean() > 0.6
+    # the matching that also makes the guides (``colours``: by its own pass where it runs by cell, else by
+    # reference_colours first) gives those guides and the volume matched against them, to the bit
+    colours = (wp.array(cams, device=device), wp.array(grid, dtype=wp.vec2, device=device),
+               wp.array(valid, device=device))
+    sel, grid_px = wp.array(selected, device=device), wp.array(packed, dtype=wp.uint32, device=device)
+    want = coststore.empty(R * n, h, w, wp.uint64, device)
+    sweep.launch_matching(images, out, sel, grid_px, 1.0 / scale, want, device, 1, order)
+    for fused, direct, bands_ in ((1, 1, 1), (1, 0, 2), (0, 1, 1)):
+        made = wp.array(np.full((R, h, w, 3), np.nan, np.float32), dtype=wp.vec3, device=device)
+        cost = coststore.empty(R * n, h, w, wp.uint64, device)
+        saved = sweep.GUIDES_IN_MATCHING
+        sweep.GUIDES_IN_MATCHING = fused
+        try:
+            sweep.launch_matching(images, made, sel, grid_px, 1.0 / scale, cost, device, bands_, order, direct=direct,
+                                  colours=colours)
+        finally:
+            sweep.GUIDES_IN_MATCHING = saved
+        np.testing.assert_array_equal(made.numpy(), got, err_msg=f"guides, fused {fused}, direct {direct}")
+        if direct == 1 or device == "cpu":
+            np.testing.assert_array_equal(cost.numpy(), want.numpy(), err_msg=f"costs, fused {fused}")
+        else:  # the indexed branch: the compiler may contract its arithmetic differently
+            np.testing.assert_allclose(coststore.decode(cost.numpy()), coststore.decode(want.numpy()), rtol=1e-5,
+                                       atol=1.5 / 256)
+    with pytest.raises(ValueError, match="the guides' colours need 2 camera"):
+        sweep.launch_matching(images, out, sel, grid_px, 1.0 / scale, want, device, 1, order,
+                              colours=(colours[0], colours[1][0], colours[2]))
 
 
 def _smooth_images(rng, ncam, h, w):
@@ -549,9 +575,10 @@ def test_packed_sweep_pixels_round_trip(device, rng):
 # volume's coarse levels are fixed16 (coststore.level_precision).
 _STORE_TOL = {"single": dict(rtol=1e-4, atol=1e-3), "half": dict(rtol=1e-3, atol=1e-3),
               "fixed16": dict(rtol=1e-4, atol=1e-3 + 0.5 / coststore.FIXED_STEPS)}
-# The storages of one candidate an element, against the float64 reference; fixed16x4 (fixed16's codes,
-# packed) is held to fixed16's volumes bit for bit (test_packed_storage_equals_fixed16).
-_STORAGES = [p for p in coststore.PRECISIONS if p != "fixed16x4"]
+# The storages of one candidate an element, against the float64 reference; fixed16x4 and sqrt8x4 (fixed16's
+# and sqrt8's codes, packed) are held to their unpacked storages' volumes bit for bit
+# (test_packed_storage_equals_unpacked).
+_STORAGES = [p for p in coststore.PRECISIONS if coststore.element_slices_of(coststore.dtype_of(p)) == 1]
 
 
 def _level(precision):
@@ -891,9 +918,11 @@ def test_pyramid_of_stacked_references_equals_each_alone(device, rng, slice_cell
     assert (distance.numpy()[1, :4, :4] == 0).all() and (distance.numpy() > 0).mean() > 0.5
 
 
-def test_packed_storage_equals_fixed16(device, rng):
+@pytest.mark.parametrize("unpacked, packed", [("fixed16", "fixed16x4"), ("sqrt8", "sqrt8x4")])
+def test_packed_storage_equals_unpacked(device, rng, unpacked, packed):
     """fixed16x4 (four candidates a uint64 word) gives fixed16's matching volume, pyramid levels,
-    aggregated volume and distances: the matching in both orders and CPU row bands, the pyramid per cell and
+    aggregated volume and distances, and sqrt8x4 (four 8-bit codes a uint32 word, its levels fixed16x4)
+    sqrt8's (its levels fixed16): the matching in both orders and CPU row bands, the pyramid per cell and
     per element, two references stacked, the fused selection and the plain winner-takes-all, on odd grid
     sizes and with unseen cells. The same float32 arithmetic per candidate: equal to the bit on the CPU; on
     CUDA the compiler may contract each kernel's sums differently."""
@@ -920,20 +949,21 @@ def test_packed_storage_equals_fixed16(device, rng):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1.5 / 256, err_msg=what)
 
     volumes = {}
-    for name in ("fixed16", "fixed16x4"):
+    for name in (unpacked, packed):
         dt = coststore.dtype_of(name)
         for order, bands_, direct in (("candidates", 1, 0), ("cells", 1, 0), ("candidates", 3, 0), ("cells", 2, 0),
                                       ("cells", 2, 1), ("candidates", 1, 1)):
             c = coststore.empty(n, h, w, dt, device)
             sweep.launch_matching(images, guide, sel, sweep_uv, 1.0 / scale, c, device, bands_, order, direct=direct)
             volumes[name, order, bands_, direct] = coststore.decode(c.numpy())
-    ref = volumes["fixed16", "candidates", 1, 0]
+    ref = volumes[unpacked, "candidates", 1, 0]
     assert (ref[:, 0, :3] == float(sweep.INVALID_COST)).all() and ref[3, 4, 5] == float(sweep.INVALID_COST)
     assert 0 < np.median(ref) < 80
     for key, v in volumes.items():
         same(v, ref, f"matching {key}")
     with pytest.raises(ValueError, match="sweep grid has 8 candidates, the cost volume 4"):
-        sweep.launch_matching(images, guide, sel, sweep_uv, 1.0, coststore.empty(4, h, w, wp.uint64, device), device)
+        sweep.launch_matching(images, guide, sel, sweep_uv, 1.0,
+                              coststore.empty(4, h, w, coststore.dtype_of(packed), device), device)
 
     # Two references' volumes stacked, each with its parabola and some unseen cells, through the pyramid.
     vertex = rng.uniform(0.5, n - 1.5, size=(R, h, w))
@@ -946,11 +976,10 @@ def test_packed_storage_equals_fixed16(device, rng):
     for slice_cells in (0, 40, 1 << 30):
         out = {}
         # the packed words indexed, and addressed by offsets from each cell (DIRECT_LOADS)
-        for name, direct in (("fixed16", 0), ("fixed16x4", 0), ("fixed16x4", 1)):
-            dt = coststore.dtype_of(name)
-            c = wp.array(coststore.encode(cost, name), dtype=dt, device=device)
-            pyr = aggregate.Pyramid(n, h, w, device, dtype=dt, slice_cells=slice_cells, references=R, row_bands=2,
-                                    direct_loads=direct)
+        for name, direct in ((unpacked, 0), (packed, 0), (packed, 1)):
+            c = wp.array(coststore.encode(cost, name), dtype=coststore.dtype_of(name), device=device)
+            pyr = aggregate.Pyramid(n, h, w, device, dtype=coststore.dtype_of(coststore.level_precision(name)),
+                                    slice_cells=slice_cells, references=R, row_bands=2, direct_loads=direct)
             d = wp.zeros((R, h, w), dtype=wp.float32, device=device)
             depth.aggregate_and_select(pyr, c, guides, planes_sel, planes_val, inv_near, inv_far, d, row_bands=2)
             volume = pyr.run(c, guides)
@@ -959,9 +988,9 @@ def test_packed_storage_equals_fixed16(device, rng):
                       inputs=[volume, c, planes_sel, planes_val, inv_near, inv_far], outputs=[one])
             out[name, direct] = ([coststore.decode(l.numpy()) for l in pyr.costs[1:]],
                                  coststore.decode(volume.numpy()), d.numpy(), one.numpy())
-        a = out["fixed16", 0]
+        a = out[unpacked, 0]
         for direct in (0, 1):
-            b = out["fixed16x4", direct]
+            b = out[packed, direct]
             for l, (x, y) in enumerate(zip(a[0], b[0])):
                 same(y, x, f"level {l + 1}, slice_cells {slice_cells}, direct {direct}")
             same(b[1], a[1], f"aggregated volume, slice_cells {slice_cells}, direct {direct}")
@@ -971,11 +1000,13 @@ def test_packed_storage_equals_fixed16(device, rng):
                 else:
                     assert np.mean(np.abs(y - x) <= 1e-4 * x + 1e-6) > 0.99, f"{what}, direct {direct}"
         assert (a[2][1, :4, :4] == 0).all() and (a[2] > 0).mean() > 0.5
+    with pytest.raises(ValueError, match=f"{packed} packs 4 candidates to a word.*multiple of 4"):
+        coststore.empty(6, h, w, coststore.dtype_of(packed), device)
     with pytest.raises(ValueError, match="multiple of 4"):
         aggregate.Pyramid(6, h, w, device, dtype=wp.uint64)
     pyr = aggregate.Pyramid(n, h, w, device, dtype=wp.uint64)
     with pytest.raises(ValueError, match="both must be packed or neither"):
-        pyr.run(wp.zeros((n, h, w), dtype=wp.uint16, device=device), guide)
+        pyr.run(wp.zeros((n, h, w), dtype=coststore.dtype_of(unpacked), device=device), guide)
 
 
 def test_pyramid_refuses_inputs_of_another_shape(device):
@@ -993,3 +1024,102 @@ def test_pyramid_refuses_inputs_of_another_shape(device):
                                    wp.zeros((16, 16), dtype=wp.float32, device=device))
     with pytest.raises(ValueError, match="at least one reference"):
         aggregate.Pyramid(4, 16, 16, device, references=0)
+
+
+@pytest.mark.parametrize("min_size", [4, 64])
+def test_selection_makes_the_panorama_vertices(device, rng, min_size):
+    """``aggregate_and_select`` with ``vertices``: each cell's panorama vertex from its distance, by the fused
+    selection's own pass (VERTICES_IN_SELECTION) or by ``equirect.reference_vertices`` after it (and where the
+    pyramid has one level, min_size 64): the same distances as without, the same vertices as the kernel gives
+    from them, to the bit on the CPU, and those against a float64 reference (every direction of the sphere,
+    cells with no distance (0, 0, 0)); a mismatched target is refused."""
+    h = w = 23
+    n, R, W, H = 8, 2, 64, 32
+    inv_near, inv_far = 1 / 0.55, 1 / 100.0
+    vertex = rng.uniform(0.5, n - 1.5, size=(R, h, w))
+    cost = 2.0 * (np.arange(n)[None, :, None, None] - vertex[:, None]) ** 2 + rng.uniform(0, 6, size=(R, n, h, w))
+    cost[1, :, :4, :4] = float(sweep.INVALID_COST)
+    c = wp.array(coststore.encode(cost.reshape(R * n, h, w), "fixed16x4"), dtype=wp.uint64, device=device)
+    guides = wp.array(rng.uniform(0, 255, size=(R, h, w, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+    sel = wp.array(rng.integers(-1, 2, size=(R, h, w)).astype(np.int32), device=device)
+    val = wp.array((rng.uniform(size=(R, h, w)) > 0.05).astype(np.uint8), device=device)
+    o = rng.normal(0, 0.05, size=(R, h, w, 3))
+    d = rng.normal(size=(R, h, w, 3))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    angles = rng.uniform(-np.pi, np.pi, size=(R, 3))
+    Rs = np.stack([_rotation(a) for a in angles])
+    ts = rng.normal(0, 0.1, size=(R, 3))
+    centre = rng.normal(0, 0.02, size=3)
+    rays = [wp.array(a.astype(np.float32), dtype=wp.vec3, device=device) for a in (o, d)]
+    poses = [wp.array(Rs.astype(np.float32), dtype=wp.mat33, device=device),
+             wp.array(ts.astype(np.float32), dtype=wp.vec3, device=device)]
+    pyr = aggregate.Pyramid(n, h, w, device, dtype=wp.uint64, min_size=min_size, references=R)
+    plain = wp.zeros((R, h, w), dtype=wp.float32, device=device)
+    depth.aggregate_and_select(pyr, c, guides, sel, val, inv_near, inv_far, plain)
+    want = wp.zeros((R, h, w), dtype=wp.vec3, device=device)
+    wp.launch(equirect.reference_vertices, dim=(R, h, w), device=device,
+              inputs=[plain, *rays, *poses, wp.vec3(*centre.astype(np.float32)), W, H], outputs=[want])
+    dist = plain.numpy()
+    assert (dist == 0).mean() > 0.05 and (dist > 0).mean() > 0.5
+    # the float64 reference of the vertices
+    p = np.einsum("rij,rhwj->rhwi", Rs, o + dist[..., None] * d) + ts[:, None, None] - centre
+    lon = np.arctan2(p[..., 0], p[..., 2])
+    lat = np.arctan2(-p[..., 1], np.hypot(p[..., 0], p[..., 2]))
+    ref = np.stack([(lon + np.pi) / (2 * np.pi) * W - 0.5, (np.pi / 2 - lat) / np.pi * H - 0.5,
+                    np.linalg.norm(p, axis=-1)], axis=-1)
+    got = want.numpy()
+    has = dist > 0
+    assert (got[~has] == 0).all()
+    seam = np.abs(np.abs(lon) - np.pi) < 1e-4  # a column either side of the longitude seam
+    np.testing.assert_allclose(got[has & ~seam], ref[has & ~seam], rtol=1e-5, atol=2e-4)
+    for fused in (1, 0):
+        saved = depth.VERTICES_IN_SELECTION
+        depth.VERTICES_IN_SELECTION = fused
+        try:
+            dd = wp.zeros((R, h, w), dtype=wp.float32, device=device)
+            vv = wp.array(np.full((R, h, w, 3), np.nan, np.float32), dtype=wp.vec3, device=device)
+            depth.aggregate_and_select(pyr, c, guides, sel, val, inv_near, inv_far, dd,
+                                       vertices=(*rays, *poses, wp.vec3(*centre.astype(np.float32)), W, H, vv))
+        finally:
+            depth.VERTICES_IN_SELECTION = saved
+        np.testing.assert_array_equal(dd.numpy(), dist, err_msg=f"distances, fused {fused}")
+        if device == "cpu":
+            np.testing.assert_array_equal(vv.numpy(), got, err_msg=f"vertices, fused {fused}")
+        else:  # another kernel: the compiler may contract the point's arithmetic differently
+            np.testing.assert_allclose(vv.numpy(), got, rtol=1e-5, atol=1e-4, err_msg=f"vertices, fused {fused}")
+    with pytest.raises(ValueError, match="the vertices need rays and vertices"):
+        depth.aggregate_and_select(pyr, c, guides, sel, val, inv_near, inv_far, plain,
+                                   vertices=(*rays, *poses, wp.vec3(0.0), W, H, want[0]))
+
+
+def _rotation(a):
+    """The rotation of Euler angles a (x, then y, then z)."""
+    cx, cy, cz = np.cos(a)
+    sx, sy, sz = np.sin(a)
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def test_small_levels_indexed_give_the_same_volumes(device, rng):
+    """The downsamplings into the levels run by slice, indexed and clamped (SMALL_DOWN_BY_OFFSETS 0) or by
+    offsets where the neighbours lie inside (1): the same levels, aggregated volume and distances."""
+    h, w, n, R = 37, 29, 8, 2
+    cost = rng.uniform(0, 60, size=(R * n, h, w)).astype(np.float32)
+    c = wp.array(coststore.encode(cost, "fixed16x4"), dtype=wp.uint64, device=device)
+    guides = wp.array(rng.uniform(0, 255, size=(R, h, w, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+    out = {}
+    for by_offsets in (1, 0):
+        saved = aggregate.SMALL_DOWN_BY_OFFSETS
+        aggregate.SMALL_DOWN_BY_OFFSETS = by_offsets
+        try:
+            pyr = aggregate.Pyramid(n, h, w, device, dtype=wp.uint64, slice_cells=200, references=R)
+            assert 1 < pyr.first_small < pyr.levels - 1  # levels of both kinds
+            volume = pyr.run(c, guides).numpy().copy()
+            # copies: the small levels are views of the pyramid's buffers, freed with it
+            out[by_offsets] = [l.numpy().copy() for l in pyr.costs[1:]] + [volume]
+        finally:
+            aggregate.SMALL_DOWN_BY_OFFSETS = saved
+    for a, b in zip(out[1], out[0]):
+        _assert_same_volume(a, b, device)

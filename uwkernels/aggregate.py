@@ -59,11 +59,15 @@ PYRAMID_REGISTERS = 64
 # H200's 132 SMs. Published frame, H200 (profiling/results/2026-12-23-h200): 1.338 ms with a launch per
 # level, 1.357 at 1024 threads, 1.372 at 512, 1.413 at 256; full setting 1.886 against 1.900 at 1024.
 SMALL_LEVEL_THREADS = 0
+# Where ``small_levels`` runs (SMALL_LEVEL_THREADS > 0), the levels of fewer cells than this are its (0: those run
+# by slice, below SLICE_PARALLEL_CELLS); the levels between run by slice in a launch each. A block of a thousand
+# threads takes a 32 x 32 level in one step, where the 64 x 64 level took four.
+SMALL_LEVEL_CELLS = 0
 # 1: the downsamplings into the levels run by slice (below SLICE_PARALLEL_CELLS) address a cell's neighbours by
 # offsets where they lie inside the grid, as the large levels do; 0: indexed and clamped, every cell alike. At a
 # small level most warps hold both edge and inner cells, and a warp with both runs both paths in turn. The same
 # volumes either way.
-SMALL_DOWN_BY_OFFSETS = 1
+SMALL_DOWN_BY_OFFSETS = 0
 
 
 @wp.func
@@ -445,9 +449,10 @@ class Pyramid:
     (default: SLICE_PARALLEL_CELLS on CUDA, none on the CPU, whose one thread per band gains nothing from
     it), the others one thread per cell and ``element_group`` elements (default: ELEMENT_GROUP on CUDA, all
     of a reference's on the CPU; the largest divisor of a reference's elements up to it, 0 all). The levels
-    run by slice are all one launch of ``small_levels`` with blocks of ``small_threads`` threads per element
-    (default: SMALL_LEVEL_THREADS on CUDA; on the CPU 0, a launch per level, or 1); ``first_small`` is the
-    first of them (``levels`` where none). ``direct_loads`` (default ``coststore.DIRECT_LOADS``) has the cost kernels
+    run by slice, or of them those of fewer than ``small_cells`` cells (default SMALL_LEVEL_CELLS; 0: all), are
+    one launch of ``small_levels`` with blocks of ``small_threads`` threads per element (default:
+    SMALL_LEVEL_THREADS on CUDA; on the CPU 0, a launch per level, or 1); ``first_small`` is the first of them
+    (``levels`` where none). ``direct_loads`` (default ``coststore.DIRECT_LOADS``) has the cost kernels
     address a cell's neighbourhood by offsets (the caller's volume only where it is contiguous). The
     volumes are the same whichever way.
     """
@@ -455,7 +460,7 @@ class Pyramid:
     def __init__(self, n: int, height: int, width: int, device, sigma_i: float = SIGMA_I, sigma_s: float = SIGMA_S,
                  min_size: int = 4, dtype=wp.float32, row_bands: int = 1, slice_cells: int | None = None,
                  references: int = 1, element_group: int | None = None, small_threads: int | None = None,
-                 direct_loads: int | None = None):
+                 direct_loads: int | None = None, small_cells: int | None = None):
         if references < 1:
             raise ValueError(f"a pyramid aggregates at least one reference, got {references}")
         self.device = device
@@ -480,10 +485,16 @@ class Pyramid:
         per_reference = coststore.elements(n, dtype)
         cap = per_reference if element_group <= 0 else min(int(element_group), per_reference)
         self.group = max(d for d in range(1, cap + 1) if per_reference % d == 0)
-        # The levels run by slice, from ``first_small`` on, lie in three buffers (``small_levels``).
-        self.first_small = next((l for l in range(1, len(self.shapes)) if self._per_slice(l)), len(self.shapes))
+        # The levels of ``small_levels`` (the levels run by slice, or those of fewer than ``small_cells`` cells
+        # where fewer), from ``first_small`` on, lie in three buffers.
         if small_threads is None:
             small_threads = SMALL_LEVEL_THREADS if cuda else 0
+        if small_cells is None:
+            small_cells = SMALL_LEVEL_CELLS
+        fused_cells = self.slice_cells if int(small_threads) <= 0 or not small_cells else min(self.slice_cells,
+                                                                                               int(small_cells))
+        self.first_small = next((l for l in range(1, len(self.shapes)) if self.cells(l) < fused_cells),
+                                len(self.shapes))
         self.small_threads = int(small_threads) if self.first_small < len(self.shapes) else 0
         self.direct = coststore.addressing(direct_loads)
         if not cuda and self.small_threads > 1:
@@ -602,9 +613,12 @@ class Pyramid:
         """The launch of a level's kernels at ``group`` elements a thread: (R * E / group, h, w)."""
         return (self.references * coststore.elements(self.n, self.dtype) // group, *self.shapes[level])
 
-    def _per_slice(self, level: int) -> bool:
+    def cells(self, level: int) -> int:
         h, w = self.shapes[level]
-        return h * w < self.slice_cells
+        return h * w
+
+    def _per_slice(self, level: int) -> bool:
+        return self.cells(level) < self.slice_cells
 
     def run(self, cost: wp.array, guide: wp.array) -> wp.array:
         if len(self.shapes) == 1:

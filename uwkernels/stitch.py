@@ -738,27 +738,19 @@ def _march_step(march: wp.array2d(dtype=wp.float32), exact: bool, g: wp.vec3, t:
     return k + 1 + skip, found, k_found
 
 
-@wp.kernel(enable_backward=False, cuda_max_registers=INPAINT_REGISTERS or None)
-def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
-                             axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
-                             coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
-                             mode: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32), row0: int,
-                             out: wp.array2d(dtype=wp.float32)):
-    """``inpaint_parallax`` with the path plan (``inpaint_path_plan``) and the frame's march map
-    (``march_map``): the probes of a cubic path cost a few multiply-adds, and after a probe that finds
-    nothing the steps that stay in its empty square are not probed (``_march_probe``), so that each side
-    finds the distance the march step by step finds. row0: the first row of the launch
-    (``bands.launch_rows``)."""
-    y, x = wp.tid()
-    y = y + row0
+@wp.func
+def planned_distance(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
+                     axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
+                     coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
+                     mode: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32), y: int, x: int):
+    """Panorama pixel (x, y)'s distance: the depth buffer's where a reference measured one, else the planned
+    march's fill (``inpaint_parallax_planned``), 0 where the plan has no path."""
     d0 = depth[y, x]
     if d0 < FAR_SENTINEL:
-        out[y, x] = d0
-        return
+        return d0
     m = mode[y, x]
     if m == PATH_NONE:
-        out[y, x] = 0.0
-        return
+        return 0.0
     height = depth.shape[0]
     width = depth.shape[1]
     exact_pos = (m & PATH_EXACT_POS) != wp.uint8(0)
@@ -789,7 +781,23 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
         if next_neg <= max_steps:
             next_neg, found_neg, k_neg = _march_step(march, exact_neg, g, t, cnx, cny, p0, -1.0, inv_neg, next_neg,
                                                      found_neg, k_neg, max_steps, width, height)
-    out[y, x] = fill_hole(found_pos, k_pos, found_neg, k_neg, blend_ratio)
+    return fill_hole(found_pos, k_pos, found_neg, k_neg, blend_ratio)
+
+
+@wp.kernel(enable_backward=False, cuda_max_registers=INPAINT_REGISTERS or None)
+def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
+                             axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
+                             coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
+                             mode: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32), row0: int,
+                             out: wp.array2d(dtype=wp.float32)):
+    """``inpaint_parallax`` with the path plan (``inpaint_path_plan``) and the frame's march map
+    (``march_map``): the probes of a cubic path cost a few multiply-adds, and after a probe that finds
+    nothing the steps that stay in its empty square are not probed (``_march_probe``), so that each side
+    finds the distance the march step by step finds (``planned_distance``). row0: the first row of the launch
+    (``bands.launch_rows``)."""
+    y, x = wp.tid()
+    y = y + row0
+    out[y, x] = planned_distance(depth, baselines, axes, max_steps, blend_ratio, coeffs, speed, mode, march, y, x)
 
 
 def _make_blend_kernels(lens: str, shape: str) -> dict:
@@ -929,6 +937,25 @@ def blend_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_fa
     y, x = wp.tid()
     y = y + row0
     d = distance[y, x]
+    finish_pixel(table_colours(table, inv_near, inv_far, d, images, mask, weights, y, x), d, centre, y, x, rgb,
+                 points)
+
+
+@wp.kernel(enable_backward=False, cuda_max_registers=INPAINT_REGISTERS or None)
+def inpaint_and_blend(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
+                      axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
+                      coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
+                      mode: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32),
+                      table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float, images: Any,
+                      mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32), centre: wp.vec3,
+                      row0: int, distance: wp.array2d(dtype=wp.float32), rgb: wp.array3d(dtype=wp.uint8),
+                      points: wp.array2d(dtype=wp.vec3)):
+    """``inpaint_parallax_planned`` and ``blend_colour_table`` in one pass: each pixel's distance (stored in
+    ``distance``) and, from it, its colour and point, as the two kernels in turn give them."""
+    y, x = wp.tid()
+    y = y + row0
+    d = planned_distance(depth, baselines, axes, max_steps, blend_ratio, coeffs, speed, mode, march, y, x)
+    distance[y, x] = d
     finish_pixel(table_colours(table, inv_near, inv_far, d, images, mask, weights, y, x), d, centre, y, x, rgb,
                  points)
 

@@ -170,10 +170,9 @@ DEVICE_KERNEL_DEFAULTS = {
 # inverse-distance error grew by 7.8 %; profiling/results/2026-12-24-h200-sweep-table).
 DEVICE_SWEEP_NODES = {"cpu": 0, "cuda": 0}
 
-# 1: on CUDA the frame clears the depth buffer and the occupancy (``stitch.clear_depth``) on a branch of its own,
-# beside the matching and the aggregation, and joins it before the rasteriser (in a captured graph, two nodes
-# off the frame's chain); 0: in turn, before the rasteriser. The same buffers either way.
-DEPTH_CLEAR_BESIDE = 1
+# 1: where the blend reads the blend table, the inpainting and the blend are one pass (``stitch.inpaint_and_blend``,
+# in the blend stage); 0: the inpainting's kernel in the rasterisation stage, then the blend's. The same panorama.
+INPAINT_WITH_BLEND = 1
 
 # The configuration fields the plan depends on (the others only change the per-frame kernels).
 _PLAN_FIELDS = ("references", "candidates", "min_dist", "max_dist", "matching_size", "pano_width", "pano_height",
@@ -340,8 +339,6 @@ class Stitcher:
             self.sampled = self.images
         # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
         self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
-        # CUDA: the stream of the frame's side branch (``stages``), else None.
-        self._beside = wp.Stream(dev) if DEPTH_CLEAR_BESIDE and wp.get_device(dev).is_cuda else None
         self._graph = None
         self._measured_mask = None  # allocated by the first measured_mask()
         gains = np.ones((ncam, 3)) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
@@ -528,12 +525,12 @@ class Stitcher:
         centre = _vec3(self.centre)
         nb = self.row_bands
 
-        beside = self._beside
+        inpainting = [self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps, float(cfg.inpaint_blend_ratio),
+                      self.inpaint_coeffs, self.inpaint_speed, self.inpaint_mode, self.march]
+        table_blend = [self.blend_table, self.inv_near, self.inv_far, self.sampled, self.masks, self.weights, centre]
+        fused_blend = self.blend_table is not None and INPAINT_WITH_BLEND
 
         def prepare():
-            if beside is not None:  # the depth clear on a branch of its own (it waits for the work so far)
-                with wp.ScopedStream(beside):
-                    stitch.clear_depth(self.depth_buffer, self.occupied)
             inputs = [frames, self.inv_gains, self.vignetting, 1 if cfg.vignetting is not None else 0]
             if self.images is None:  # CUDA textures: prepared straight into them
                 wp.launch(sample.prepare_textures, dim=(len(self.textures), self.height, self.width), device=dev,
@@ -554,10 +551,7 @@ class Stitcher:
                                                  W, H, self.vertices))
 
         def rasterise():
-            if beside is None:
-                stitch.clear_depth(self.depth_buffer, self.occupied)
-            else:  # the branch joined
-                wp.get_stream(dev).wait_stream(beside)
+            stitch.clear_depth(self.depth_buffer, self.occupied)
             stitch.launch_rasterise(self.vertices, cfg.max_depth_ratio, cfg.max_quad_span_px, self.depth_bits,
                                     self.quad_lists, self.quad_counts, dev)
             wp.launch(stitch.mark_occupancy, dim=(H, W // self.tile), device=dev,
@@ -566,16 +560,18 @@ class Stitcher:
                       outputs=[self.empty_run])
             wp.launch(stitch.march_map, dim=self.occupied.shape, device=dev,
                       inputs=[self.empty_run, self.skip_cap, self.depth_buffer, self.tile], outputs=[self.march])
-            bands.launch_rows(stitch.inpaint_parallax_planned, (H, W),
-                              [self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps,
-                               float(cfg.inpaint_blend_ratio), self.inpaint_coeffs, self.inpaint_speed,
-                               self.inpaint_mode, self.march], [self.pano_distance], dev, nb)
+            if not fused_blend:
+                bands.launch_rows(stitch.inpaint_parallax_planned, (H, W), inpainting, [self.pano_distance], dev, nb)
 
         def blend():
+            if fused_blend:  # the inpainting's distances, the colours and the finish in one pass
+                bands.launch_rows(stitch.inpaint_and_blend, (H, W), inpainting + table_blend,
+                                  [self.pano_distance, self.rgb, self.points], dev, nb)
+                return
             if self.blend_table is not None:  # colours and finish in one pass, no accumulator
                 bands.launch_rows(stitch.blend_colour_table, (H, W),
-                                  [self.blend_table, self.inv_near, self.inv_far, self.pano_distance, self.sampled,
-                                   self.masks, self.weights, centre], [self.rgb, self.points], dev, nb)
+                                  [self.blend_table, self.inv_near, self.inv_far, self.pano_distance] + table_blend[3:],
+                                  [self.rgb, self.points], dev, nb)
                 return
             wp.launch(stitch.clear_accumulator, dim=(H, W), device=dev, outputs=[self.acc])
             for c, cam in enumerate(self.rig.cameras):

@@ -485,3 +485,34 @@ def test_plan_cache_round_trip(scene, stitched, tmp_path, monkeypatch):
     with pytest.warns(UserWarning, match="cached stitching plan unreadable"):
         c = Stitcher(rig, _config(), "cpu").build(cache_dir=tmp_path)
     assert np.array_equal(c.stitch_numpy(frames)["distance"], ref["distance"])
+
+
+def test_fused_passes_give_the_same_frame(scene, stitched):
+    """The frame's fused passes (the guides' colours in the matching by cell, the panorama vertices in the
+    selection, the inpainting with the blend), each turned off in turn and all together: the same distances,
+    colours, points, reference distances and measured mask, to the bit; and the matching by cell gives the
+    frame of the matching by candidate."""
+    from pipeline.stitching import stitcher as stitcher_mod
+    from uwkernels import depth
+
+    rig, frames, _ = scene
+    _, want = stitched
+    st = Stitcher(rig, _config(matching_order="cells"), "cpu").build()
+    switches = [(sweep, "GUIDES_IN_MATCHING"), (depth, "VERTICES_IN_SELECTION"), (stitcher_mod, "INPAINT_WITH_BLEND")]
+    saved = [getattr(m, n) for m, n in switches]
+    assert all(v == 1 for v in saved)
+    try:
+        for off in [(0,), (1,), (2,), (0, 1, 2), ()]:
+            for i, (m, n) in enumerate(switches):
+                setattr(m, n, 0 if i in off else 1)
+            got = st.stitch_numpy(frames)
+            assert set(got) == set(want)
+            for key in want:
+                if key == "reference_distance":
+                    for a, b in zip(got[key], want[key]):
+                        np.testing.assert_array_equal(a, b, err_msg=f"{key}, off {off}")
+                else:
+                    np.testing.assert_array_equal(got[key], want[key], err_msg=f"{key}, off {off}")
+    finally:
+        for (m, n), v in zip(switches, saved):
+            setattr(m, n, v)

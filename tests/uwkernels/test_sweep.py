@@ -842,11 +842,16 @@ def test_pyramid_slice_parallel_levels_equal_the_per_cell_kernels(device, rng, p
     assert mixed.first_small == 3 and per_slice.first_small == 1 and per_cell.first_small == per_cell.levels
     fused = [aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=cells, small_threads=threads)
              for cells in (100, m * m) for threads in ((32, 1024, 0) if cuda else (1,))]
+    # and only the smaller of the levels run by slice in one launch (small_cells), the others a launch each
+    below = [aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=m * m, small_threads=threads,
+                               small_cells=small) for small in (30, 101) for threads in ((256,) if cuda else (1,))]
+    assert [p.first_small for p in below] == [3, 2] and below[0]._per_slice(1)
+    assert aggregate.Pyramid(n, m, m, device, slice_cells=m * m, small_threads=0, small_cells=30).first_small == 1
     # the costs addressed by offsets from each cell (DIRECT_LOADS), a level at a time and in one launch
     direct = [aggregate.Pyramid(n, m, m, device, dtype=level_dtype, slice_cells=100, small_threads=threads,
                                 direct_loads=1 - per_cell.direct) for threads in ((0, 1024) if cuda else (0, 1))]
     ref = per_cell.run(cost, guide).numpy()
-    for pyr in (per_slice, mixed, grouped, *fused, *direct):
+    for pyr in (per_slice, mixed, grouped, *fused, *direct, *below):
         out = pyr.run(cost, guide).numpy()
         if device == "cpu":
             np.testing.assert_array_equal(out, ref)

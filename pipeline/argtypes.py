@@ -11,7 +11,9 @@ DEVICE_PATTERN = re.compile(r"^(cpu|cuda(:\d+)?)$")
 # checks that they agree).
 COST_PRECISIONS = ("single", "half", "fixed16", "sqrt8", "fixed16x4", "sqrt8x4")
 DEFAULT_COST_PRECISION = "fixed16x4"  # where the candidates are a multiple of 4; fixed16 otherwise
-COST_PRECISION_DEFAULT_TEXT = "fixed16x4 where the candidates are a multiple of 4, fixed16 otherwise"
+CUDA_COST_PRECISION = "sqrt8x4"  # the same on CUDA
+COST_PRECISION_DEFAULT_TEXT = ("where the candidates are a multiple of 4, fixed16x4 on the CPU and sqrt8x4 on CUDA; "
+                               "fixed16 otherwise")
 # uwkernels.sample.IMAGE_PRECISIONS, sample.SAMPLERS and sweep.MATCHING_ORDERS (checked by the same test;
 # their defaults depend on the device: pipeline.stitching.stitcher.DEVICE_KERNEL_DEFAULTS).
 IMAGE_PRECISIONS = ("single", "half")

@@ -66,6 +66,11 @@ _LEVEL_PRECISION = {"sqrt8": "fixed16", "sqrt8x4": "fixed16x4"}
 # (published frame on an H100 1.78 ms packed against 2.16 ms unpacked, profiling/results/2026-12-21-h100-packed).
 DEFAULT_PRECISION = "fixed16x4"
 UNPACKED_DEFAULT = "fixed16"  # the default where the candidates do not fill whole words
+# The default on CUDA where the candidates fill whole words: sqrt8's codes, packed. On an H200 the published frame
+# 1.104 -> 1.090 ms and the full 1.485 -> 1.446 ms against fixed16x4, every stitching metric as close to float32's
+# as fixed16x4's (profiling/results/2026-12-24-h200-fusions). The CPU keeps fixed16x4: its square roots cost
+# more there than the bytes they save, and sqrt8's rarest error shares at the CPU's small scales move more.
+CUDA_PRECISION = "sqrt8x4"
 
 
 def dtype_of(precision: str):
@@ -84,10 +89,11 @@ def addressing(direct, *arrays) -> int:
     return int(bool(direct) and all(a.is_contiguous for a in arrays))
 
 
-def default_precision(candidates: int) -> str:
-    """The default storage of a volume of ``candidates`` candidates: DEFAULT_PRECISION where they fill whole
-    words, UNPACKED_DEFAULT (the same costs) otherwise."""
-    return DEFAULT_PRECISION if candidates % element_slices_of(dtype_of(DEFAULT_PRECISION)) == 0 else UNPACKED_DEFAULT
+def default_precision(candidates: int, cuda: bool = False) -> str:
+    """The default storage of a volume of ``candidates`` candidates: where they fill whole words,
+    DEFAULT_PRECISION, or CUDA_PRECISION on a CUDA device; UNPACKED_DEFAULT (fixed16's costs) otherwise."""
+    packed = CUDA_PRECISION if cuda else DEFAULT_PRECISION
+    return packed if candidates % element_slices_of(dtype_of(packed)) == 0 else UNPACKED_DEFAULT
 
 
 def level_precision(precision: str) -> str:

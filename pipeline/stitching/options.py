@@ -45,8 +45,8 @@ def add_stitch_options(group, defaults: dict) -> None:
                        help=f"farthest candidate in metres (default: {DEFAULT_MAX_DIST_M:g})")
     group.add_argument("--cost-precision", choices=COST_PRECISIONS, default=None,
                        help="storage of the cost volume and its pyramid: float32, float16, 16-bit fixed point, the "
-                            "volume in an 8-bit square-root code and the pyramid in fixed point, or 16-bit fixed "
-                            f"point packed four candidates to a word (default: {COST_PRECISION_DEFAULT_TEXT})")
+                            "volume in an 8-bit square-root code and the pyramid in fixed point, or either packed "
+                            f"four candidates to a word (default: {COST_PRECISION_DEFAULT_TEXT})")
     group.add_argument("--inpaint-blend-ratio", type=float, default=None, metavar="R",
                        help=f"a hole whose parallax march finds distances on both sides, the farther less than R "
                             "times the nearer, takes their interpolation; else the farther (1: the farther "

@@ -33,12 +33,13 @@ class StitchConfig:
     pyramid_min_size: int = 4
     # Storage of the cost volume and its pyramid (uwkernels.coststore): "fixed16" (uint16, 1/256 of a colour
     # level), "half" (float16), "single" (float32), "sqrt8" (the matching volume in an 8-bit square-root
-    # code, the coarse levels in fixed16), or "fixed16x4" (fixed16's costs, four candidates to a 64-bit
-    # word: one load or store for four; candidates a multiple of 4); the 16-bit ones halve the bytes of the
-    # matching and aggregation passes, sqrt8 halves the matching volume's again. fixed16 keeps every
-    # stitching metric within 0.6 % of float32, float16 moves some by up to 1.8 % (profiling/PERFORMANCE.md).
-    # None (default): fixed16x4 where the candidates are a multiple of 4, fixed16 otherwise
-    # (coststore.default_precision; the same costs), set by ``for_device``.
+    # code, the coarse levels in fixed16), "fixed16x4" (fixed16's costs, four candidates to a 64-bit
+    # word: one load or store for four; candidates a multiple of 4) or "sqrt8x4" (sqrt8's, four to a 32-bit
+    # word, the coarse levels in fixed16x4); the 16-bit ones halve the bytes of the matching and aggregation
+    # passes, sqrt8 halves the matching volume's again. fixed16 and sqrt8 keep every stitching metric within
+    # about 1 % of float32, float16 moves some by up to 1.8 % (profiling/PERFORMANCE.md).
+    # None (default): where the candidates are a multiple of 4, fixed16x4 on the CPU and sqrt8x4 on CUDA, else
+    # fixed16 (coststore.default_precision), set by ``for_device``.
     cost_precision: str | None = None
     # The three fields below change only how the matching runs, not what it computes beyond rounding; each
     # None (default) takes the device's choice, DEVICE_KERNEL_DEFAULTS (``for_device``).
@@ -78,12 +79,12 @@ class StitchConfig:
         """This configuration with every kernel field left None (image_precision, sampler, matching_order)
         set to the choice of ``device`` ("cpu", "cuda:0", a Warp device): DEVICE_KERNEL_DEFAULTS of its
         kind, except that the texture sampler is taken only where it applies (float16 images, at most
-        four cameras), the kernel sampler otherwise; and cost_precision left None to the default storage
+        four cameras), the kernel sampler otherwise; and cost_precision left None to the device's default storage
         of its candidates (``coststore.default_precision``). Fields already set are kept as they are."""
         table = DEVICE_KERNEL_DEFAULTS["cuda" if wp.get_device(device).is_cuda else "cpu"]
         fields = {}
         if self.cost_precision is None:
-            fields["cost_precision"] = coststore.default_precision(self.candidates)
+            fields["cost_precision"] = coststore.default_precision(self.candidates, wp.get_device(device).is_cuda)
         image_precision = self.image_precision or table["image_precision"]
         if self.image_precision is None:
             fields["image_precision"] = image_precision

@@ -38,9 +38,10 @@ def test_cpu_and_cuda_agree(underwater):
     if not wp.is_cuda_available():
         pytest.skip("needs a CUDA device")
     rig, frames, truth = underwater
-    # The same kernels on both devices (left unset, CUDA would sample float16 images through its textures).
+    # The same kernels and cost storage on both devices (left unset, CUDA would sample float16 images through its
+    # textures and store the matching volume in sqrt8x4).
     cfg = StitchConfig(candidates=24, matching_size=96, pano_width=256, pano_height=128, image_precision="single",
-                       sampler="kernel", matching_order="candidates")
+                       sampler="kernel", matching_order="candidates", cost_precision="fixed16x4")
     _, cpu, _ = eval_stitch.evaluate(rig, frames, *truth, cfg, "cpu", "cpu")
     _, gpu, _ = eval_stitch.evaluate(rig, frames, *truth, cfg, "cuda:0", "cuda")
     agree = compare_devices.agreement(cpu, gpu)

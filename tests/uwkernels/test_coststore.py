@@ -154,10 +154,13 @@ def test_command_line_names_agree_with_the_storages():
 
     assert argtypes.COST_PRECISIONS == tuple(coststore.PRECISIONS)
     assert argtypes.DEFAULT_COST_PRECISION == coststore.DEFAULT_PRECISION
+    assert argtypes.CUDA_COST_PRECISION == coststore.CUDA_PRECISION
     assert coststore.default_precision(32) == coststore.default_precision(64) == "fixed16x4"
-    assert coststore.default_precision(30) == coststore.UNPACKED_DEFAULT == "fixed16"
+    assert coststore.default_precision(32, cuda=True) == coststore.default_precision(64, cuda=True) == "sqrt8x4"
+    assert coststore.default_precision(30) == coststore.default_precision(30, cuda=True) == "fixed16"
+    assert coststore.UNPACKED_DEFAULT == "fixed16"
     text = argtypes.COST_PRECISION_DEFAULT_TEXT
-    assert "fixed16x4" in text and "fixed16 otherwise" in text
+    assert "fixed16x4 on the CPU" in text and "sqrt8x4 on CUDA" in text and "fixed16 otherwise" in text
     from uwkernels import sample, sweep
 
     assert argtypes.IMAGE_PRECISIONS == tuple(sample.IMAGE_PRECISIONS)

@@ -79,19 +79,6 @@ def depth_min(depth_bits: wp.array2d(dtype=wp.int32), y: int, x: int, d: float):
 
 
 @wp.func
-def depth_mark(depth_bits: wp.array2d(dtype=wp.int32), occupied: wp.array2d(dtype=wp.uint8), tile: int, y: int,
-               x: int, d: float):
-    """``depth_min``, and where tile > 0 the occupancy tile of (y, x) marked (``mark_occupancy``'s tiles) where d
-    is a distance below FAR_SENTINEL. The buffer cleared to FAR_SENTINEL, and positive floats ordering as their
-    bits, it ends below FAR_SENTINEL exactly where such a d was written: the tiles marked are those that
-    ``mark_occupancy`` finds after the drawing."""
-    if d > 0.0:
-        wp.atomic_min(depth_bits, y, x, wp.cast(d, wp.int32))
-        if tile > 0 and d < FAR_SENTINEL:
-            occupied[y / tile, x / tile] = wp.uint8(1)
-
-
-@wp.func
 def _triangle_box(a: wp.vec2, b: wp.vec2, c: wp.vec2, height: int):
     """The pixel box (x0, x1, y0, y1) of the triangle abc, rows clamped to the panorama (columns wrap)."""
     x0 = int(wp.ceil(wp.min(a[0], wp.min(b[0], c[0]))))
@@ -126,13 +113,12 @@ def _triangle_weights(row: wp.vec3, wx: wp.vec3, i: float):
 
 
 @wp.func
-def _raster_weights_at(depth: wp.array2d(dtype=wp.int32), occupied: wp.array2d(dtype=wp.uint8), tile: int,
-                       w: wp.vec3, inv_dist: wp.vec3, yy: int, col: int):
+def _raster_weights_at(depth: wp.array2d(dtype=wp.int32), w: wp.vec3, inv_dist: wp.vec3, yy: int, col: int):
     """The depth test at panorama pixel (col, yy) of a triangle whose barycentric weights there are w
     (corner inverse distances inv_dist): written where the pixel is inside (or on an edge, weights >= -1e-6),
     the inverse distance interpolated (perspective-correct along the surface)."""
     if w[0] >= -1.0e-6 and w[1] >= -1.0e-6 and w[2] >= -1.0e-6:
-        depth_mark(depth, occupied, tile, yy, col, 1.0 / wp.dot(w, inv_dist))
+        depth_min(depth, yy, col, 1.0 / wp.dot(w, inv_dist))
 
 
 @wp.func
@@ -147,8 +133,8 @@ def _wrap_col(xx: int, width: int):
 
 
 @wp.func
-def _raster_triangle(depth: wp.array2d(dtype=wp.int32), occupied: wp.array2d(dtype=wp.uint8), tile: int,
-                     a: wp.vec2, b: wp.vec2, c: wp.vec2, inv_dist: wp.vec3, width: int, height: int):
+def _raster_triangle(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2, inv_dist: wp.vec3,
+                     width: int, height: int):
     """The triangle abc (corner inverse distances inv_dist) drawn by one thread over its pixel box
     (``_triangle_box``), row by row."""
     x0, x1, y0, y1 = _triangle_box(a, b, c, height)
@@ -164,7 +150,7 @@ def _raster_triangle(depth: wp.array2d(dtype=wp.int32), occupied: wp.array2d(dty
         col = col0
         i = float(0.0)
         for xx in range(x0, x1 + 1):
-            _raster_weights_at(depth, occupied, tile, _triangle_weights(row, wx, i), inv_dist, yy, col)
+            _raster_weights_at(depth, _triangle_weights(row, wx, i), inv_dist, yy, col)
             i = i + 1.0
             col = col + 1
             if col == width:
@@ -181,14 +167,13 @@ def _quad_inverse_distances(r00: float, r01: float, r10: float, r11: float):
 
 
 @wp.func
-def _raster_quad(depth: wp.array2d(dtype=wp.int32), occupied: wp.array2d(dtype=wp.uint8), tile: int,
-                 a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2, r00: float, r01: float, r10: float, r11: float,
-                 width: int, height: int):
+def _raster_quad(depth: wp.array2d(dtype=wp.int32), a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2, r00: float,
+                 r01: float, r10: float, r11: float, width: int, height: int):
     """A grid quad (corners a = 00, b = 01, c = 10, d = 11 and their distances) drawn by one thread as the
     triangles (a, b, d) and (a, d, c)."""
     inv1, inv2 = _quad_inverse_distances(r00, r01, r10, r11)
-    _raster_triangle(depth, occupied, tile, a, b, d, inv1, width, height)
-    _raster_triangle(depth, occupied, tile, a, d, c, inv2, width, height)
+    _raster_triangle(depth, a, b, d, inv1, width, height)
+    _raster_triangle(depth, a, d, c, inv2, width, height)
 
 
 @wp.func
@@ -231,8 +216,8 @@ def _quad_corners(vertex: wp.array3d(dtype=wp.vec3), r: int, y: int, x: int, max
 
 
 @wp.kernel(enable_backward=False, cuda_max_registers=RASTER_REGISTERS or None)
-def rasterise_reference(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_span: float, tile: int,
-                        depth: wp.array2d(dtype=wp.int32), occupied: wp.array2d(dtype=wp.uint8)):
+def rasterise_reference(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_span: float,
+                        depth: wp.array2d(dtype=wp.int32)):
     """Draw the references' grid quads (corners from ``reference_vertices``, (R, M, M), see
     ``_quad_corners``) into the depth buffer (viewed as int32, see ``depth_min``), one thread per quad
     (launched like the vertices), as two triangles (a, b, d) and (a, d, c): the rasteriser in one pass
@@ -243,7 +228,7 @@ def rasterise_reference(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max
     width = depth.shape[1]
     drawn, a, b, c, d, r00, r01, r10, r11 = _quad_corners(vertex, r, y, x, max_ratio, max_span, width)
     if drawn:
-        _raster_quad(depth, occupied, tile, a, b, c, d, r00, r01, r10, r11, width, depth.shape[0])
+        _raster_quad(depth, a, b, c, d, r00, r01, r10, r11, width, depth.shape[0])
 
 
 @wp.func
@@ -292,22 +277,20 @@ def _listed_corners(vertex: wp.array3d(dtype=wp.vec3), q: int, max_ratio: float,
 
 
 @wp.func
-def _raster_box_pixel(depth: wp.array2d(dtype=wp.int32), occupied: wp.array2d(dtype=wp.uint8), tile: int,
-                      box: wp.vec4i, valid: bool, w: wp.vec3, wx: wp.vec3,
+def _raster_box_pixel(depth: wp.array2d(dtype=wp.int32), box: wp.vec4i, valid: bool, w: wp.vec3, wx: wp.vec3,
                       wy: wp.vec3, inv_dist: wp.vec3, xx: int, yy: int, width: int):
     """The depth test of a triangle (``_triangle_plane`` set up at its box's first pixel) at pixel (xx, yy),
     xx not wrapped, where the pixel is in its box: the same weights, to the bit, and the same write as
     ``_raster_triangle`` gives there."""
     if valid and xx >= box[0] and xx <= box[1] and yy >= box[2] and yy <= box[3]:
         row = w + float(yy - box[2]) * wy
-        _raster_weights_at(depth, occupied, tile, _triangle_weights(row, wx, float(xx - box[0])), inv_dist, yy,
-                           _wrap_col(xx, width))
+        _raster_weights_at(depth, _triangle_weights(row, wx, float(xx - box[0])), inv_dist, yy, _wrap_col(xx, width))
 
 
 @wp.kernel(enable_backward=False)
 def rasterise_listed(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_span: float,
-                     listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32), tile: int,
-                     depth: wp.array2d(dtype=wp.int32), occupied: wp.array2d(dtype=wp.uint8)):
+                     listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32),
+                     depth: wp.array2d(dtype=wp.int32)):
     """Draw the quads of list 0 of ``rasterise_classify``, one thread each (launched over the list's
     capacity; threads past ``counts[0]`` return), as two triangles (a, b, d) and (a, d, c) into the depth
     buffer (viewed as int32, see ``depth_min``)."""
@@ -316,7 +299,7 @@ def rasterise_listed(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_sp
         return
     width = depth.shape[1]
     drawn, a, b, c, d, r00, r01, r10, r11 = _listed_corners(vertex, listed[0, i], max_ratio, max_span, width)
-    _raster_quad(depth, occupied, tile, a, b, c, d, r00, r01, r10, r11, width, depth.shape[0])
+    _raster_quad(depth, a, b, c, d, r00, r01, r10, r11, width, depth.shape[0])
 
 
 RASTER_LANES = wp.constant(32)  # threads that share a large quad's pixels (one warp on CUDA)
@@ -325,7 +308,7 @@ RASTER_LANES = wp.constant(32)  # threads that share a large quad's pixels (one 
 @wp.kernel(enable_backward=False)
 def rasterise_deferred(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_span: float,
                        listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32), groups: int,
-                       tile: int, depth: wp.array2d(dtype=wp.int32), occupied: wp.array2d(dtype=wp.uint8)):
+                       depth: wp.array2d(dtype=wp.int32)):
     """Draw the quads of list 1 of ``rasterise_classify`` (the large boxes): ``groups`` groups of
     RASTER_LANES threads (the launch's size), group g taking listed quads g, g + groups, ..., its lanes the
     box's pixels in turn. Each pixel is tested and written as ``_raster_quad`` would."""
@@ -345,8 +328,8 @@ def rasterise_deferred(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_
         for p in range(lane, n, RASTER_LANES):
             xx = bx + p % bw
             yy = by + p / bw
-            _raster_box_pixel(depth, occupied, tile, box1, valid1, w1, wx1, wy1, inv1, xx, yy, width)
-            _raster_box_pixel(depth, occupied, tile, box2, valid2, w2, wx2, wy2, inv2, xx, yy, width)
+            _raster_box_pixel(depth, box1, valid1, w1, wx1, wy1, inv1, xx, yy, width)
+            _raster_box_pixel(depth, box2, valid2, w2, wx2, wy2, inv2, xx, yy, width)
 
 
 # The rasteriser's passes (``launch_rasterise``): 0 draws every quad by its own thread in one pass
@@ -364,8 +347,7 @@ DEFERRED_GROUPS = {"cuda": 2048, "cpu": 4}
 
 
 def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_bits: wp.array,
-                     listed: wp.array, counts: wp.array, device, large_px: int = LARGE_QUAD_PX,
-                     occupied: wp.array | None = None, tile: int = 0):
+                     listed: wp.array, counts: wp.array, device, large_px: int = LARGE_QUAD_PX):
     """Draw the references' grid quads (vertices (R, M, M), or one reference's (M, M)) into the depth
     buffer's bits: large_px 0 in one pass
     (``rasterise_reference``), else in three: ``rasterise_classify`` lists the quads that are drawn,
@@ -373,37 +355,23 @@ def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_
     the larger ones with their pixels spread over lanes. The same pixels are drawn either way, with the same
     distances to the bit on the CPU and within a few ulp on CUDA (whose compiler contracts the interpolation's
     multiply-adds differently in each kernel).
-    ``listed`` (2, >= vertex.size) and ``counts`` (2,) int32 are the three passes' scratch. ``occupied`` and
-    ``tile`` (> 0): the drawing marks the occupancy tiles too, as ``mark_occupancy`` marks them after it
-    (``depth_mark``; ``occupied`` zero before). Only launches and a memset (capturable)."""
+    ``listed`` (2, >= vertex.size) and ``counts`` (2,) int32 are the three passes' scratch. Only launches
+    and a memset (capturable)."""
     device = wp.get_device(device)
     vertex = as_planes(vertex)
-    if occupied is None or tile <= 0:
-        occupied, tile = _no_occupancy(device), 0
     if large_px <= 0:
-        wp.launch(rasterise_reference, dim=vertex.shape, device=device, inputs=[vertex, max_ratio, max_span, tile],
-                  outputs=[depth_bits, occupied])
+        wp.launch(rasterise_reference, dim=vertex.shape, device=device, inputs=[vertex, max_ratio, max_span],
+                  outputs=[depth_bits])
         return
     counts.zero_()
     height, width = depth_bits.shape
     wp.launch(rasterise_classify, dim=vertex.shape, device=device,
               inputs=[vertex, max_ratio, max_span, large_px, width, height], outputs=[listed, counts])
-    wp.launch(rasterise_listed, dim=vertex.size, device=device,
-              inputs=[vertex, max_ratio, max_span, listed, counts, tile], outputs=[depth_bits, occupied])
+    wp.launch(rasterise_listed, dim=vertex.size, device=device, inputs=[vertex, max_ratio, max_span, listed, counts],
+              outputs=[depth_bits])
     groups = DEFERRED_GROUPS["cuda" if device.is_cuda else "cpu"]
     wp.launch(rasterise_deferred, dim=groups * RASTER_LANES, device=device,
-              inputs=[vertex, max_ratio, max_span, listed, counts, groups, tile], outputs=[depth_bits, occupied])
-
-
-_NO_OCCUPANCY = {}
-
-
-def _no_occupancy(device) -> wp.array:
-    """A 1 x 1 occupancy the rasteriser is given where it marks none (tile 0), one per device."""
-    key = str(device)
-    if key not in _NO_OCCUPANCY:
-        _NO_OCCUPANCY[key] = wp.zeros((1, 1), dtype=wp.uint8, device=device)
-    return _NO_OCCUPANCY[key]
+              inputs=[vertex, max_ratio, max_span, listed, counts, groups], outputs=[depth_bits])
 
 
 @wp.func

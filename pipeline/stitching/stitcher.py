@@ -174,9 +174,6 @@ DEVICE_SWEEP_NODES = {"cpu": 0, "cuda": 0}
 # 1: where the blend reads the blend table, the inpainting and the blend are one pass (``stitch.inpaint_and_blend``,
 # in the blend stage); 0: the inpainting's kernel in the rasterisation stage, then the blend's. The same panorama.
 INPAINT_WITH_BLEND = 1
-# 1: the rasteriser marks the march map's occupancy tiles as it draws (``stitch.depth_mark``); 0: a pass of its own
-# after the drawing (``stitch.mark_occupancy``). The same tiles.
-RASTER_MARKS_OCCUPANCY = 1
 
 # The configuration fields the plan depends on (the others only change the per-frame kernels).
 _PLAN_FIELDS = ("references", "candidates", "min_dist", "max_dist", "matching_size", "pano_width", "pano_height",
@@ -557,11 +554,9 @@ class Stitcher:
         def rasterise():
             stitch.clear_depth(self.depth_buffer, self.occupied)
             stitch.launch_rasterise(self.vertices, cfg.max_depth_ratio, cfg.max_quad_span_px, self.depth_bits,
-                                    self.quad_lists, self.quad_counts, dev, occupied=self.occupied,
-                                    tile=self.tile if RASTER_MARKS_OCCUPANCY else 0)
-            if not RASTER_MARKS_OCCUPANCY:
-                wp.launch(stitch.mark_occupancy, dim=(H, W // self.tile), device=dev,
-                          inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
+                                    self.quad_lists, self.quad_counts, dev)
+            wp.launch(stitch.mark_occupancy, dim=(H, W // self.tile), device=dev,
+                      inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
             wp.launch(stitch.empty_rows, dim=self.occupied.shape, device=dev, inputs=[self.occupied, self.skip_cap],
                       outputs=[self.empty_run])
             wp.launch(stitch.march_map, dim=self.occupied.shape, device=dev,

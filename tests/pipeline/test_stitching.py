@@ -489,8 +489,7 @@ def test_plan_cache_round_trip(scene, stitched, tmp_path, monkeypatch):
 
 def test_fused_passes_give_the_same_frame(scene, stitched):
     """The frame's fused passes (the guides' colours in the matching by cell, the panorama vertices in the
-    selection, the inpainting with the blend, the occupancy marked by the rasteriser), each turned off in turn
-    and all together: the same distances,
+    selection, the inpainting with the blend), each turned off in turn and all together: the same distances,
     colours, points, reference distances and measured mask, to the bit; and the matching by cell gives the
     frame of the matching by candidate."""
     from pipeline.stitching import stitcher as stitcher_mod
@@ -499,12 +498,11 @@ def test_fused_passes_give_the_same_frame(scene, stitched):
     rig, frames, _ = scene
     _, want = stitched
     st = Stitcher(rig, _config(matching_order="cells"), "cpu").build()
-    switches = [(sweep, "GUIDES_IN_MATCHING"), (depth, "VERTICES_IN_SELECTION"), (stitcher_mod, "INPAINT_WITH_BLEND"),
-                (stitcher_mod, "RASTER_MARKS_OCCUPANCY")]
+    switches = [(sweep, "GUIDES_IN_MATCHING"), (depth, "VERTICES_IN_SELECTION"), (stitcher_mod, "INPAINT_WITH_BLEND")]
     saved = [getattr(m, n) for m, n in switches]
     assert all(v == 1 for v in saved)
     try:
-        for off in [(0,), (1,), (2,), (3,), (0, 1, 2, 3), ()]:
+        for off in [(0,), (1,), (2,), (0, 1, 2), ()]:
             for i, (m, n) in enumerate(switches):
                 setattr(m, n, 0 if i in off else 1)
             got = st.stitch_numpy(frames)

@@ -38,16 +38,7 @@ def _rasterise(vertex_np, device, large_px):
     depth = wp.full((H, W), float(stitch.FAR_SENTINEL), dtype=wp.float32, device=device)
     listed = wp.full((2, M * M), -1, dtype=wp.int32, device=device)
     counts = wp.full(2, 12345, dtype=wp.int32, device=device)  # stale: the launch clears them
-    tile = stitch.occupancy_tile(W)
-    marked = wp.zeros((H // tile, W // tile), dtype=wp.uint8, device=device)
-    stitch.launch_rasterise(vertex, MAX_RATIO, MAX_SPAN, depth.view(wp.int32), listed, counts, device, large_px,
-                            occupied=marked, tile=tile)
-    # the tiles the drawing marked are those mark_occupancy finds in the buffer after it
-    after = wp.zeros_like(marked)
-    wp.launch(stitch.mark_occupancy, dim=(H, W // tile), device=device, inputs=[depth, tile], outputs=[after])
-    np.testing.assert_array_equal(marked.numpy(), after.numpy())
-    drawn = (depth.numpy() < np.float32(stitch.FAR_SENTINEL)).any()
-    assert after.numpy().any() == drawn and (after.numpy().mean() < 1 or not drawn)
+    stitch.launch_rasterise(vertex, MAX_RATIO, MAX_SPAN, depth.view(wp.int32), listed, counts, device, large_px)
     if large_px == 0:  # one pass: no lists
         assert (counts.numpy() == 12345).all()
         return depth.numpy(), [[], []]

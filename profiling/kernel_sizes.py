@@ -1,7 +1,7 @@
 """Registers, stack frame and static instruction count of the frame's CUDA kernels, without a GPU.
 
 Warp's CUDA codegen and NVRTC run without a driver: this exercises the stitcher's CUDA configuration (float16
-images, the texture sampler, one thread per cell, the default cost storage) and the pyramid's fused small
+images, the texture sampler, one thread per cell, CUDA's default cost storage) and the pyramid's fused small
 levels at tiny sizes on the CPU, so that their modules load and their generic overloads are instantiated,
 compiles every loaded module for one architecture, and reads each kernel's figures from the cubin:
 - registers per thread (EIATTR_REGCOUNT), which set the occupancy: on sm_90, 65536 registers an SM, so
@@ -89,13 +89,23 @@ def exercise(sweep_nodes: int = 0) -> None:
     from profiling import bench_stitch
     from uwkernels import aggregate, coststore
 
-    cuda_frame = dict(repeats=1, warmup=1, image_precision="half", sampler="texture", matching_order="cells")
+    cuda_frame = dict(repeats=1, warmup=1, image_precision="half", sampler="texture", matching_order="cells",
+                      cost_precision=coststore.CUDA_PRECISION)
+    from pipeline.stitching import stitcher
+
     bench_stitch.run("cpu", "tiny", **cuda_frame)
+    saved = stitcher.INPAINT_WITH_BLEND
+    try:  # and the inpainting with the blend, which no default runs yet
+        stitcher.INPAINT_WITH_BLEND = 1
+        bench_stitch.run("cpu", "tiny", **cuda_frame)
+    finally:
+        stitcher.INPAINT_WITH_BLEND = saved
     if sweep_nodes:
         bench_stitch.run("cpu", "tiny", sweep_nodes=sweep_nodes, **cuda_frame)
-    dtype = coststore.dtype_of(coststore.DEFAULT_PRECISION)
+    dtype = coststore.dtype_of(coststore.level_precision(coststore.CUDA_PRECISION))
+    volume = coststore.dtype_of(coststore.CUDA_PRECISION)
     pyr = aggregate.Pyramid(8, 12, 12, "cpu", dtype=dtype, slice_cells=1 << 30, small_threads=1)
-    cost = coststore.empty(8, 12, 12, dtype, "cpu")
+    cost = coststore.empty(8, 12, 12, volume, "cpu")
     cost.zero_()
     pyr.run(cost, wp.zeros((12, 12), dtype=wp.vec3, device="cpu"))
 

@@ -172,8 +172,11 @@ DEVICE_KERNEL_DEFAULTS = {
 DEVICE_SWEEP_NODES = {"cpu": 0, "cuda": 0}
 
 # 1: where the blend reads the blend table, the inpainting and the blend are one pass (``stitch.inpaint_and_blend``,
-# in the blend stage); 0: the inpainting's kernel in the rasterisation stage, then the blend's. The same panorama.
-INPAINT_WITH_BLEND = 1
+# in the blend stage: one launch and one read of the panorama's distances fewer); 0: the inpainting's kernel in
+# the rasterisation stage, then the blend's. The same panorama (to the bit on the CPU). Not yet timed on a GPU:
+# off until it is (``bench_stitch --set pipeline.stitching.stitcher.INPAINT_WITH_BLEND=1``). sm_90: 56
+# registers, a 48-byte frame (the inpainting alone 56 and 32, the blend 48 and 32).
+INPAINT_WITH_BLEND = 0
 
 # The configuration fields the plan depends on (the others only change the per-frame kernels).
 _PLAN_FIELDS = ("references", "candidates", "min_dist", "max_dist", "matching_size", "pano_width", "pano_height",

@@ -500,7 +500,6 @@ def test_fused_passes_give_the_same_frame(scene, stitched):
     st = Stitcher(rig, _config(matching_order="cells"), "cpu").build()
     switches = [(sweep, "GUIDES_IN_MATCHING"), (depth, "VERTICES_IN_SELECTION"), (stitcher_mod, "INPAINT_WITH_BLEND")]
     saved = [getattr(m, n) for m, n in switches]
-    assert all(v == 1 for v in saved)
     try:
         for off in [(0,), (1,), (2,), (0, 1, 2), ()]:
             for i, (m, n) in enumerate(switches):

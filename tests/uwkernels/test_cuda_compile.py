@@ -64,20 +64,21 @@ def _exercise():
     # The cost kernels compiled for the other addressing (coststore.DIRECT_LOADS: the default's in the runs above),
     # and in both, the matching and the selection without the passes they take over (the guides' colours, the
     # panorama vertices).
+    from pipeline.stitching import stitcher
     from uwkernels import depth, sweep
 
     default = coststore.DIRECT_LOADS
-    fused = sweep.GUIDES_IN_MATCHING, depth.VERTICES_IN_SELECTION
+    fused = sweep.GUIDES_IN_MATCHING, depth.VERTICES_IN_SELECTION, stitcher.INPAINT_WITH_BLEND
     try:
-        for direct, passes in ((1 - default, 1), (1 - default, 0), (default, 0)):
+        for direct, passes in ((1 - default, 1), (1 - default, 0), (default, 0), (default, 1)):
             coststore.DIRECT_LOADS = direct
-            sweep.GUIDES_IN_MATCHING = depth.VERTICES_IN_SELECTION = passes
+            sweep.GUIDES_IN_MATCHING = depth.VERTICES_IN_SELECTION = stitcher.INPAINT_WITH_BLEND = passes
             bench_stitch.run("cpu", "tiny", repeats=1, warmup=1, image_precision="half", sampler="texture",
                              matching_order="cells")
             bench_stitch.run("cpu", "tiny", repeats=1, warmup=1)
     finally:
         coststore.DIRECT_LOADS = default
-        sweep.GUIDES_IN_MATCHING, depth.VERTICES_IN_SELECTION = fused
+        sweep.GUIDES_IN_MATCHING, depth.VERTICES_IN_SELECTION, stitcher.INPAINT_WITH_BLEND = fused
     # The pyramid's per-slice kernels and its small levels in one launch, which only CUDA runs by default, in
     # every cost storage and both addressings.
     from uwkernels import aggregate

@@ -307,3 +307,34 @@ def test_launch_timings_run_fn_once_per_repeat_and_list_its_launches(device):
     expected = 2 if wp.get_device(device).is_cuda else 0
     assert all(len(run) == expected for run in runs)
     assert all("_add_one" in r.name and r.elapsed > 0 for run in runs for r in run)
+
+
+def test_constants_are_set_and_bad_ones_named():
+    """``--set MODULE.NAME=VALUE`` sets an existing module constant to a Python literal and returns what it set;
+    a malformed item, a value that is no literal, a module that does not import or a constant it lacks is
+    refused with the item named (a typo must not time the default under another name)."""
+    import argparse
+
+    from profiling import harness
+    from uwkernels import sweep
+
+    ap = argparse.ArgumentParser()
+    harness.add_constant_option(ap)
+    args = ap.parse_args(["--set", "uwkernels.sweep.GUIDES_IN_MATCHING=0",
+                          "--set", "uwkernels.sweep.GUIDES_IN_MATCHING = 1"])
+    saved = sweep.GUIDES_IN_MATCHING
+    try:
+        assert harness.apply_constants(args.set[:1]) == {"uwkernels.sweep.GUIDES_IN_MATCHING": 0}
+        assert sweep.GUIDES_IN_MATCHING == 0
+        assert harness.apply_constants(args.set[1:]) == {"uwkernels.sweep.GUIDES_IN_MATCHING": 1}
+        assert sweep.GUIDES_IN_MATCHING == 1
+        for item, message in (("GUIDES_IN_MATCHING=0", "expected MODULE.NAME=VALUE"),
+                              ("uwkernels.sweep.GUIDES_IN_MATCHING", "expected MODULE.NAME=VALUE"),
+                              ("uwkernels.sweep.GUIDES_IN_MATCHING=on", "no Python literal"),
+                              ("uwkernels.nowhere.X=1", "cannot import uwkernels.nowhere"),
+                              ("uwkernels.sweep.GUIDES_IN_MATCHIN=0", "has no constant GUIDES_IN_MATCHIN")):
+            with pytest.raises(ValueError, match=message):
+                harness.apply_constants([item])
+        assert sweep.GUIDES_IN_MATCHING == 1
+    finally:
+        sweep.GUIDES_IN_MATCHING = saved

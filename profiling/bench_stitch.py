@@ -22,7 +22,7 @@ import warp as wp
 
 from pipeline.argtypes import COST_PRECISION_DEFAULT_TEXT
 from pipeline.stitching.options import add_kernel_options, kernel_overrides
-from profiling.harness import StageTimer, add_constant_option, apply_constants
+from profiling.harness import StageTimer, add_constant_option, set_constants
 from uwkernels import coststore
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
@@ -132,10 +132,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     add_constant_option(ap)
     args = ap.parse_args(argv)
-    try:
-        constants = apply_constants(args.set)
-    except ValueError as exc:
-        ap.error(str(exc))
+    constants = set_constants(ap, args)
     setting = args.setting or ("published" if wp.get_device(args.device).is_cuda else "cpu")
     timer, info = run(args.device, setting, args.repeats, cost_precision=args.cost_precision,
                       row_bands=args.row_bands, **kernel_overrides(args))

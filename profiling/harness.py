@@ -57,7 +57,8 @@ def device_name(device: Any) -> str:
 def add_constant_option(ap) -> None:
     """``--set MODULE.NAME=VALUE`` (repeatable) on an argparse parser: a module constant that the per-frame
     code reads when it runs (``sweep.GUIDES_IN_MATCHING``, ``depth.VERTICES_IN_SELECTION``, the stitcher's
-    ``DEPTH_CLEAR_BESIDE``, ...), set before the benchmark, so that one tree times its variants."""
+    ``INPAINT_WITH_BLEND``, ...), set before the benchmark (``set_constants``), so that one tree times its
+    variants."""
     ap.add_argument("--set", action="append", default=[], metavar="MODULE.NAME=VALUE",
                     help="set a module constant before the run (e.g. uwkernels.sweep.GUIDES_IN_MATCHING=0); "
                          "only those read at run time, not those compiled into a kernel; repeatable")
@@ -89,6 +90,15 @@ def apply_constants(settings: Sequence[str]) -> dict[str, Any]:
         setattr(module, name, value)
         applied[target.strip()] = value
     return applied
+
+
+def set_constants(ap, args) -> dict[str, Any]:
+    """``apply_constants`` of the ``--set`` items of parsed ``args``, a bad one reported as ``ap``'s usage
+    error."""
+    try:
+        return apply_constants(args.set)
+    except ValueError as exc:
+        ap.error(str(exc))
 
 
 def launch_timings(fn: Callable[[], Any], repeats: int, cuda_filter: int = wp.TIMING_KERNEL) -> list[list]:

@@ -86,13 +86,12 @@ def exercise(sweep_nodes: int = 0) -> None:
     of its matching from a sweep table of that many nodes)."""
     import warp as wp
 
+    from pipeline.stitching import stitcher
     from profiling import bench_stitch
     from uwkernels import aggregate, coststore
 
     cuda_frame = dict(repeats=1, warmup=1, image_precision="half", sampler="texture", matching_order="cells",
                       cost_precision=coststore.CUDA_PRECISION)
-    from pipeline.stitching import stitcher
-
     bench_stitch.run("cpu", "tiny", **cuda_frame)
     saved = stitcher.INPAINT_WITH_BLEND
     try:  # and the inpainting with the blend, which no default runs yet

@@ -22,7 +22,7 @@ import numpy as np
 import warp as wp
 
 from pipeline.stitching.options import KERNEL_FIELDS, add_kernel_options, kernel_overrides
-from profiling.harness import add_constant_option, apply_constants, launch_timings
+from profiling.harness import add_constant_option, launch_timings, set_constants
 from uwkernels import coststore
 
 
@@ -122,10 +122,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     add_constant_option(ap)
     args = ap.parse_args(argv)
-    try:
-        constants = apply_constants(args.set)
-    except ValueError as exc:
-        ap.error(str(exc))
+    constants = set_constants(ap, args)
     if not wp.get_device(args.device).is_cuda:
         print("profile_kernels needs a CUDA device (Warp's activity timing is CUDA only)", file=sys.stderr)
         return 2

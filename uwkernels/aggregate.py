@@ -491,8 +491,9 @@ class Pyramid:
             small_threads = SMALL_LEVEL_THREADS if cuda else 0
         if small_cells is None:
             small_cells = SMALL_LEVEL_CELLS
-        fused_cells = self.slice_cells if int(small_threads) <= 0 or not small_cells else min(self.slice_cells,
-                                                                                               int(small_cells))
+        fused_cells = self.slice_cells
+        if int(small_threads) > 0 and small_cells:
+            fused_cells = min(fused_cells, int(small_cells))
         self.first_small = next((l for l in range(1, len(self.shapes)) if self.cells(l) < fused_cells),
                                 len(self.shapes))
         self.small_threads = int(small_threads) if self.first_small < len(self.shapes) else 0

@@ -57,7 +57,9 @@ DIRECT_LOADS = 1
 PRECISIONS = {"single": wp.float32, "half": wp.float16, "fixed16": wp.uint16, "sqrt8": wp.uint8,
               "fixed16x4": wp.uint64, "sqrt8x4": wp.uint32}
 PACK = 4  # candidates per packed word (fixed16x4's uint64, sqrt8x4's uint32); every element's costs fit a wp.vec4
-PACKED_DTYPES = (wp.uint64, wp.uint32)
+# The packed storages and the one-candidate storage whose codes each packs.
+PACKED = {"fixed16x4": "fixed16", "sqrt8x4": "sqrt8"}
+PACKED_DTYPES = tuple(PRECISIONS[p] for p in PACKED)
 # The coarse levels' storage where it differs from the matching volume's: a packed volume's levels are packed
 # too (a level's elements must hold the candidates of the volume's).
 _LEVEL_PRECISION = {"sqrt8": "fixed16", "sqrt8x4": "fixed16x4"}
@@ -129,8 +131,6 @@ def load_cost(a: wp.array3d(dtype=wp.uint16), i: int, y: int, x: int):
     return fixed16_value(a[i, y, x])
 
 
-
-
 @wp.func
 def store_cost(a: wp.array3d(dtype=wp.float32), i: int, y: int, x: int, v: float):
     a[i, y, x] = v
@@ -144,8 +144,6 @@ def store_cost(a: wp.array3d(dtype=wp.float16), i: int, y: int, x: int, v: float
 @wp.func
 def store_cost(a: wp.array3d(dtype=wp.uint16), i: int, y: int, x: int, v: float):
     a[i, y, x] = fixed16_code(v)
-
-
 
 
 @wp.func
@@ -328,9 +326,9 @@ def elements(slices: int, dtype) -> int:
     whole elements."""
     s = element_slices_of(dtype)
     if slices % s:
-        raise ValueError(f"{'fixed16x4' if dtype == wp.uint64 else 'sqrt8x4'} packs {s} candidates to a word: the "
-                         f"candidates of a volume must be a multiple of {s}, got {slices} "
-                         f"({'fixed16' if dtype == wp.uint64 else 'sqrt8'} stores any number)")
+        packed = next(p for p in PACKED if PRECISIONS[p] == dtype)
+        raise ValueError(f"{packed} packs {s} candidates to a word: the candidates of a volume must be a multiple "
+                         f"of {s}, got {slices} ({PACKED[packed]} stores any number)")
     return slices // s
 
 
@@ -355,10 +353,8 @@ def encode(values: np.ndarray, precision: str) -> np.ndarray:
     for fixed16x4)."""
     dtype_of(precision)  # raises with the valid names
     v = np.asarray(values, dtype=np.float32)
-    if precision == "fixed16x4":
-        return pack(encode(v, "fixed16"))
-    if precision == "sqrt8x4":
-        return pack(encode(v, "sqrt8"))
+    if precision in PACKED:
+        return pack(encode(v, PACKED[precision]))
     if precision == "fixed16":
         return np.clip(np.floor(v * np.float32(FIXED_STEPS) + np.float32(0.5)), 0, _FIXED_MAX).astype(np.uint16)
     if precision == "sqrt8":

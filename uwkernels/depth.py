@@ -222,12 +222,13 @@ def aggregate_and_select(pyramid: Pyramid, cost: wp.array, guide: wp.array, sele
         if tuple(a.shape) != planes:
             raise ValueError(f"{name} must be {planes} for this pyramid, got {tuple(a.shape)}")
     if vertices is not None:
-        vertices = (*vertices[:7], as_planes(vertices[7]))
-        shapes = [tuple(as_planes(a).shape) for a in (vertices[0], vertices[1], vertices[7])]
-        if any(s != planes for s in shapes) or vertices[2].shape[0] != planes[0] or vertices[3].shape[0] != planes[0]:
+        origin, direction, R_rig_ref, t_rig_ref, centre, width, height, vertex = vertices
+        origin, direction, vertex = as_planes(origin), as_planes(direction), as_planes(vertex)
+        shapes = [tuple(a.shape) for a in (origin, direction, vertex)]
+        if any(s != planes for s in shapes) or R_rig_ref.shape[0] != planes[0] or t_rig_ref.shape[0] != planes[0]:
             raise ValueError(f"the vertices need rays and vertices {planes} and {planes[0]} pose(s), got "
-                             f"{shapes} and {vertices[2].shape[0]}, {vertices[3].shape[0]}")
-        vertices = (as_planes(vertices[0]), as_planes(vertices[1]), *vertices[2:])
+                             f"{shapes} and {R_rig_ref.shape[0]}, {t_rig_ref.shape[0]}")
+        vertices = (origin, direction, R_rig_ref, t_rig_ref, centre, width, height, vertex)
     if pyramid.levels == 1:
         pyramid.check_inputs(cost, guide)
         wp.launch(winner_takes_all, dim=planes, device=dev,

@@ -25,7 +25,7 @@ import warp as wp
 
 from . import camera as camera_mod
 from .bands import as_planes
-from .equirect import dir_to_pixel, pixel_to_dir, reference_vertices  # noqa: F401 (the stitcher's kernel)
+from .equirect import dir_to_pixel, pixel_to_dir
 from .mathutil import catmull_rom
 from .sample import bilinear
 from .sweep import in_image_mask
@@ -218,7 +218,7 @@ def _quad_corners(vertex: wp.array3d(dtype=wp.vec3), r: int, y: int, x: int, max
 @wp.kernel(enable_backward=False, cuda_max_registers=RASTER_REGISTERS or None)
 def rasterise_reference(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_span: float,
                         depth: wp.array2d(dtype=wp.int32)):
-    """Draw the references' grid quads (corners from ``reference_vertices``, (R, M, M), see
+    """Draw the references' grid quads (corners from ``equirect.reference_vertices``, (R, M, M), see
     ``_quad_corners``) into the depth buffer (viewed as int32, see ``depth_min``), one thread per quad
     (launched like the vertices), as two triangles (a, b, d) and (a, d, c): the rasteriser in one pass
     (``launch_rasterise`` with large_px 0)."""
@@ -246,7 +246,7 @@ def _quad_boxes(a: wp.vec2, b: wp.vec2, c: wp.vec2, d: wp.vec2, height: int):
 def rasterise_classify(vertex: wp.array3d(dtype=wp.vec3), max_ratio: float, max_span: float, large_px: int,
                        width: int, height: int, listed: wp.array2d(dtype=wp.int32), counts: wp.array(dtype=wp.int32)):
     """The first pass of the rasteriser (``launch_rasterise``), one thread per quad of the reference grid
-    (corners from ``reference_vertices``, see ``_quad_corners``): each quad that is drawn is appended (its
+    (corners from ``equirect.reference_vertices``, see ``_quad_corners``): each quad that is drawn is appended (its
     index (r * rows + y) * columns + x) to list 0 if its pixel box holds at most ``large_px`` pixels, else
     to list 1, not at all if the box is empty; ``counts`` (zero before the launch) counts them. Most quads of a frame
     are not drawn (no distance, a discontinuity) and box sizes vary: one thread per grid quad drawing its

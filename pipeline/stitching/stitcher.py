@@ -531,7 +531,8 @@ class Stitcher:
 
         inpainting = [self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps, float(cfg.inpaint_blend_ratio),
                       self.inpaint_coeffs, self.inpaint_speed, self.inpaint_mode, self.march]
-        table_blend = [self.blend_table, self.inv_near, self.inv_far, self.sampled, self.masks, self.weights, centre]
+        sources = [self.sampled, self.masks, self.weights, centre]  # what the table's blend samples and weighs
+        table_blend = [self.blend_table, self.inv_near, self.inv_far, *sources]
         fused_blend = self.blend_table is not None and INPAINT_WITH_BLEND
 
         def prepare():
@@ -574,7 +575,7 @@ class Stitcher:
                 return
             if self.blend_table is not None:  # colours and finish in one pass, no accumulator
                 bands.launch_rows(stitch.blend_colour_table, (H, W),
-                                  [self.blend_table, self.inv_near, self.inv_far, self.pano_distance] + table_blend[3:],
+                                  [self.blend_table, self.inv_near, self.inv_far, self.pano_distance, *sources],
                                   [self.rgb, self.points], dev, nb)
                 return
             wp.launch(stitch.clear_accumulator, dim=(H, W), device=dev, outputs=[self.acc])

@@ -336,5 +336,8 @@ def test_constants_are_set_and_bad_ones_named():
             with pytest.raises(ValueError, match=message):
                 harness.apply_constants([item])
         assert sweep.GUIDES_IN_MATCHING == 1
+        with pytest.raises(SystemExit):  # a command line's bad item is its usage error
+            harness.set_constants(ap, ap.parse_args(["--set", "uwkernels.sweep.NO_SUCH=1"]))
+        assert harness.set_constants(ap, args) == {"uwkernels.sweep.GUIDES_IN_MATCHING": 1}
     finally:
         sweep.GUIDES_IN_MATCHING = saved

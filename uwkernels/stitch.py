@@ -46,18 +46,19 @@ BLEND_REGISTERS = 0
 
 def clear_depth(depth: wp.array, occupied: wp.array) -> None:
     """The depth buffer to FAR_SENTINEL and every occupancy tile (see ``mark_occupancy``) to 0, by Warp's fill
-    and a memset (capturable): 8 and 3 µs at the published setting on an H200, where one kernel writing both
-    took 15 µs (PERFORMANCE.md, 2026-12-23)."""
+    and a memset (capturable). Needed once, before the first frame: each frame's ``march_map`` reads the two
+    and leaves them so for the next (8 and 3 µs a frame at the published setting on an H200 as two launches
+    of their own, where one kernel writing both took 15 µs: PERFORMANCE.md, 2026-12-23)."""
     depth.fill_(float(FAR_SENTINEL))
     occupied.zero_()
 
 
 @wp.kernel(enable_backward=False)
-def measured_mask(depth: wp.array2d(dtype=wp.float32), mask: wp.array2d(dtype=wp.uint8)):
-    """mask[y, x] = 1 where the depth buffer holds a distance that a reference measured (below
-    FAR_SENTINEL), else 0 (inpainted or unknown; NaN too): a quarter of the depth buffer's bytes."""
+def measured_mask(march: wp.array2d(dtype=wp.float32), mask: wp.array2d(dtype=wp.uint8)):
+    """mask[y, x] = 1 where the frame's march map (``march_map``) holds a distance that a reference measured
+    (positive), else 0 (inpainted or unknown; NaN too): a quarter of the march map's bytes."""
     y, x = wp.tid()
-    if depth[y, x] < FAR_SENTINEL:
+    if march[y, x] > 0.0:
         mask[y, x] = wp.uint8(1)
     else:
         mask[y, x] = wp.uint8(0)
@@ -678,12 +679,15 @@ def tile_reach(d: int, tile: int, col: int, row: int, height: int):
 
 
 @wp.kernel(enable_backward=False)
-def march_map(run: wp.array2d(dtype=wp.uint8), cap: int, depth: wp.array2d(dtype=wp.float32), tile: int,
-              march: wp.array2d(dtype=wp.float32)):
+def march_map(run: wp.array2d(dtype=wp.uint8), cap: int, tile: int, depth: wp.array2d(dtype=wp.float32),
+              occupied: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32)):
     """One thread per tile: its Chebyshev distance in tiles (columns wrapping) to the nearest occupied
     tile, at most ``cap`` (the minimum over the rows within it of max(run, the row distance); ``empty_rows``),
     then each of its pixels' march value: the distance where the depth buffer holds one the march takes
-    (positive, below FAR_SENTINEL), else -1 - its ``tile_reach`` (0 on an occupied tile)."""
+    (positive, below FAR_SENTINEL), else -1 - its ``tile_reach`` (0 on an occupied tile). The march map is
+    all the inpainting reads of the depth buffer, so the kernel consumes it: each pixel it reads goes back to
+    FAR_SENTINEL and its tile's occupancy to 0, as ``clear_depth`` leaves them, for the next frame's
+    rasterisation (no clear of their own a frame)."""
     ty, tx = wp.tid()
     tiles_y = run.shape[0]
     d = int(run[ty, tx])
@@ -701,6 +705,7 @@ def march_map(run: wp.array2d(dtype=wp.uint8), cap: int, depth: wp.array2d(dtype
             for j in range(tile):
                 col = tx * tile + j
                 v = depth[row, col]
+                depth[row, col] = FAR_SENTINEL
                 if v > 0.0 and v < FAR_SENTINEL:
                     march[row, col] = v
                 else:
@@ -708,6 +713,7 @@ def march_map(run: wp.array2d(dtype=wp.uint8), cap: int, depth: wp.array2d(dtype
                     if d > 0:
                         reach = tile_reach(d, tile, col, row, height)
                     march[row, col] = -1.0 - float(reach)
+    occupied[ty, tx] = wp.uint8(0)
 
 
 @wp.func
@@ -739,20 +745,20 @@ def _march_step(march: wp.array2d(dtype=wp.float32), exact: bool, g: wp.vec3, t:
 
 
 @wp.func
-def planned_distance(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
+def planned_distance(baselines: wp.array(dtype=wp.vec3),
                      axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
                      coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
                      mode: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32), y: int, x: int):
-    """Panorama pixel (x, y)'s distance: the depth buffer's where a reference measured one, else the planned
-    march's fill (``inpaint_parallax_planned``), 0 where the plan has no path."""
-    d0 = depth[y, x]
-    if d0 < FAR_SENTINEL:
+    """Panorama pixel (x, y)'s distance: the one a reference measured where the march map holds one, else the
+    planned march's fill (``inpaint_parallax_planned``), 0 where the plan has no path."""
+    d0 = march[y, x]
+    if d0 > 0.0:
         return d0
     m = mode[y, x]
     if m == PATH_NONE:
         return 0.0
-    height = depth.shape[0]
-    width = depth.shape[1]
+    height = march.shape[0]
+    width = march.shape[1]
     exact_pos = (m & PATH_EXACT_POS) != wp.uint8(0)
     exact_neg = (m & PATH_EXACT_NEG) != wp.uint8(0)
     g = wp.vec3(0.0, 0.0, 0.0)
@@ -785,9 +791,8 @@ def planned_distance(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dt
 
 
 @wp.kernel(enable_backward=False, cuda_max_registers=INPAINT_REGISTERS or None)
-def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
-                             axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
-                             coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
+def inpaint_parallax_planned(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.vec3), max_steps: int,
+                             blend_ratio: float, coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
                              mode: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32), row0: int,
                              out: wp.array2d(dtype=wp.float32)):
     """``inpaint_parallax`` with the path plan (``inpaint_path_plan``) and the frame's march map
@@ -797,7 +802,7 @@ def inpaint_parallax_planned(depth: wp.array2d(dtype=wp.float32), baselines: wp.
     (``bands.launch_rows``)."""
     y, x = wp.tid()
     y = y + row0
-    out[y, x] = planned_distance(depth, baselines, axes, max_steps, blend_ratio, coeffs, speed, mode, march, y, x)
+    out[y, x] = planned_distance(baselines, axes, max_steps, blend_ratio, coeffs, speed, mode, march, y, x)
 
 
 def _make_blend_kernels(lens: str, shape: str) -> dict:
@@ -942,9 +947,8 @@ def blend_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_fa
 
 
 @wp.kernel(enable_backward=False, cuda_max_registers=INPAINT_REGISTERS or None)
-def inpaint_and_blend(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(dtype=wp.vec3),
-                      axes: wp.array(dtype=wp.vec3), max_steps: int, blend_ratio: float,
-                      coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
+def inpaint_and_blend(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=wp.vec3), max_steps: int,
+                      blend_ratio: float, coeffs: wp.array3d(dtype=wp.vec3), speed: wp.array2d(dtype=wp.vec2),
                       mode: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32),
                       table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float, images: Any,
                       mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32), centre: wp.vec3,
@@ -954,7 +958,7 @@ def inpaint_and_blend(depth: wp.array2d(dtype=wp.float32), baselines: wp.array(d
     ``distance``) and, from it, its colour and point, as the two kernels in turn give them."""
     y, x = wp.tid()
     y = y + row0
-    d = planned_distance(depth, baselines, axes, max_steps, blend_ratio, coeffs, speed, mode, march, y, x)
+    d = planned_distance(baselines, axes, max_steps, blend_ratio, coeffs, speed, mode, march, y, x)
     distance[y, x] = d
     finish_pixel(table_colours(table, inv_near, inv_far, d, images, mask, weights, y, x), d, centre, y, x, rgb,
                  points)

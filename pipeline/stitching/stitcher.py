@@ -190,17 +190,14 @@ class StitchOutput:
     rgb (H, W, 3) uint8 equirectangular panorama; distance (H, W) float32 metres from the panorama centre
     (0 = unknown); points (H, W) vec3 rig-frame points; reference_distance[r] (M, M) float32 distance along
     each reference grid cell's water ray (0 = unknown); measured (H, W) float32 the distances the references
-    measured, before the inpainting filled the holes (``UNMEASURED`` or more where none: ``distance`` there
-    is inpainted or unknown)."""
+    measured, before the inpainting filled the holes, where positive (zero or negative where none: ``distance``
+    there is inpainted or unknown; the inpainting's march map, ``stitch.march_map``)."""
 
     rgb: wp.array
     distance: wp.array
     points: wp.array
     reference_distance: list
     measured: wp.array
-
-
-UNMEASURED = float(np.float32(stitch.FAR_SENTINEL))  # StitchOutput.measured where no reference measured the pixel
 
 
 def _mat33(R):
@@ -315,6 +312,9 @@ class Stitcher:
         self.empty_run = wp.empty(tiles, dtype=wp.uint8, device=dev)
         self.march = wp.empty((H, W), dtype=wp.float32, device=dev)
         self.depth_buffer = wp.empty((H, W), dtype=wp.float32, device=dev)
+        # Cleared once here; each frame's march map consumes both and leaves them cleared for the next.
+        stitch.clear_depth(self.depth_buffer, self.occupied)
+        self._drawn = False  # a frame stopped between its rasterisation and its march map left them drawn on
         self.vertices = wp.empty((R, M, M), dtype=wp.vec3, device=dev)  # the references' cells in the panorama
         self.depth_bits = self.depth_buffer.view(wp.int32)  # the rasteriser's depth test (stitch.depth_min)
         # the rasteriser's lists of drawn quads, used where it runs in three passes (stitch.LARGE_QUAD_PX)
@@ -529,8 +529,8 @@ class Stitcher:
         centre = _vec3(self.centre)
         nb = self.row_bands
 
-        inpainting = [self.depth_buffer, self.baselines, self.axes, cfg.inpaint_steps, float(cfg.inpaint_blend_ratio),
-                      self.inpaint_coeffs, self.inpaint_speed, self.inpaint_mode, self.march]
+        inpainting = [self.baselines, self.axes, cfg.inpaint_steps, float(cfg.inpaint_blend_ratio), self.inpaint_coeffs,
+                      self.inpaint_speed, self.inpaint_mode, self.march]
         sources = [self.sampled, self.masks, self.weights, centre]  # what the table's blend samples and weighs
         table_blend = [self.blend_table, self.inv_near, self.inv_far, *sources]
         fused_blend = self.blend_table is not None and INPAINT_WITH_BLEND
@@ -556,15 +556,19 @@ class Stitcher:
                                                  W, H, self.vertices))
 
         def rasterise():
-            stitch.clear_depth(self.depth_buffer, self.occupied)
+            if self._drawn:
+                stitch.clear_depth(self.depth_buffer, self.occupied)
+            self._drawn = True
             stitch.launch_rasterise(self.vertices, cfg.max_depth_ratio, cfg.max_quad_span_px, self.depth_bits,
                                     self.quad_lists, self.quad_counts, dev)
             wp.launch(stitch.mark_occupancy, dim=(H, W // self.tile), device=dev,
                       inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
             wp.launch(stitch.empty_rows, dim=self.occupied.shape, device=dev, inputs=[self.occupied, self.skip_cap],
                       outputs=[self.empty_run])
-            wp.launch(stitch.march_map, dim=self.occupied.shape, device=dev,
-                      inputs=[self.empty_run, self.skip_cap, self.depth_buffer, self.tile], outputs=[self.march])
+            wp.launch(stitch.march_map, dim=self.occupied.shape, device=dev,  # the depth buffer consumed
+                      inputs=[self.empty_run, self.skip_cap, self.tile],
+                      outputs=[self.depth_buffer, self.occupied, self.march])
+            self._drawn = False
             if not fused_blend:
                 bands.launch_rows(stitch.inpaint_parallax_planned, (H, W), inpainting, [self.pano_distance], dev, nb)
 
@@ -635,11 +639,11 @@ class Stitcher:
         """(H, W) bool on the host, a new array: True where the references measured the last frame's
         distance, False where it was inpainted or is unknown. On a GPU the mask is made there as uint8
         (kernel ``stitch.measured_mask``, after the frame, not part of the graph): a quarter of the bytes of
-        ``StitchOutput.measured`` to copy back. On the CPU the depth buffer is compared in place."""
+        ``StitchOutput.measured`` to copy back. On the CPU the march map is compared in place."""
         if not self.built:
             raise Uw360Error("Stitcher.build() must run before the first frame")
-        if not self.depth_buffer.device.is_cuda:
-            return self.depth_buffer.numpy() < UNMEASURED
+        if not self.march.device.is_cuda:
+            return self.march.numpy() > 0.0
         return self.measured_mask_device().numpy().view(np.bool_)
 
     def measured_mask_device(self):
@@ -649,14 +653,13 @@ class Stitcher:
         if not self.built:
             raise Uw360Error("Stitcher.build() must run before the first frame")
         if self._measured_mask is None:
-            self._measured_mask = wp.empty(self.depth_buffer.shape, dtype=wp.uint8, device=self.device)
-        wp.launch(stitch.measured_mask, dim=self.depth_buffer.shape, inputs=[self.depth_buffer],
-                  outputs=[self._measured_mask], device=self.device)
+            self._measured_mask = wp.empty(self.march.shape, dtype=wp.uint8, device=self.device)
+        wp.launch(stitch.measured_mask, dim=self.march.shape, inputs=[self.march], outputs=[self._measured_mask],
+                  device=self.device)
         return self._measured_mask
 
     def _output(self) -> StitchOutput:
-        return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs],
-                            self.depth_buffer)
+        return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs], self.march)
 
     def stitch_numpy(self, frames: list) -> dict:
         """Convenience for files and tests: a list of (H, W, 3) uint8 BGR images -> NumPy outputs."""

@@ -16,7 +16,6 @@ from pipeline.presets import make
 from pipeline.rig import Rig
 from pipeline.stitching import StitchConfig, Stitcher
 from pipeline.stitching import metrics
-from pipeline.stitching.stitcher import UNMEASURED
 from uwkernels import camera as kc
 from uwkernels import equirect
 from uwkernels import stitch, sweep
@@ -84,16 +83,18 @@ def test_sphere_distances_recovered(scene, stitched):
 
 
 def test_measured_distances_are_those_before_the_inpainting(scene, stitched):
-    """``measured`` marks the pixels whose distance the references measured (the rasterised depth buffer);
-    the inpainting fills others and changes none of these."""
+    """``measured`` marks the pixels whose distance the references measured (the rasterised depth buffer, as
+    the march map holds it); the inpainting fills others and changes none of these. The march map leaves the
+    depth buffer and the occupancy cleared for the next frame."""
     _, frames, _ = scene
     st, ref = stitched
     out = st.stitch_numpy(frames)  # this frame's depth buffer (other tests stitch other frames)
     assert np.array_equal(out["measured"], ref["measured"])
     measured, dist = out["measured"], out["distance"]
-    depth = st.depth_buffer.numpy()
-    assert measured.dtype == bool and np.array_equal(measured, depth < UNMEASURED)
-    assert np.array_equal(dist[measured], depth[measured])
+    march = st.march.numpy()
+    assert measured.dtype == bool and np.array_equal(measured, march > 0)
+    assert np.array_equal(dist[measured], march[measured])
+    assert np.all(st.depth_buffer.numpy() == np.float32(stitch.FAR_SENTINEL)) and not st.occupied.numpy().any()
     filled = (dist > 0) & ~measured
     assert 0.3 < measured.mean() and filled.any()
     truth = np.full(dist.shape, RADIUS_M)
@@ -515,3 +516,27 @@ def test_fused_passes_give_the_same_frame(scene, stitched):
     finally:
         for (m, n), v in zip(switches, saved):
             setattr(m, n, v)
+
+
+def test_a_frame_stopped_after_drawing_leaves_the_next_frame_whole(scene, stitched, monkeypatch):
+    """The march map consumes the depth buffer and the occupancy (each frame leaves them cleared for the
+    next); a frame that stops between its rasterisation and its march map (here an error raised after
+    drawing other frames) leaves them drawn on, and the next frame clears them first: its panorama is the
+    one a fresh stitcher gives."""
+    rig, frames, _ = scene
+    st, want = stitched
+    other = [np.ascontiguousarray(np.roll(f, 7, axis=1)) for f in frames]
+    draw = stitch.launch_rasterise
+
+    def draw_then_fail(*args, **kwargs):
+        draw(*args, **kwargs)
+        raise RuntimeError("stopped after drawing")
+
+    monkeypatch.setattr(stitch, "launch_rasterise", draw_then_fail)
+    with pytest.raises(RuntimeError, match="stopped after drawing"):
+        st.stitch_numpy(other)
+    assert (st.depth_buffer.numpy() < np.float32(stitch.FAR_SENTINEL)).mean() > 0.2  # left drawn on
+    monkeypatch.setattr(stitch, "launch_rasterise", draw)
+    got = st.stitch_numpy(frames)
+    for key in ("distance", "rgb", "points", "measured"):
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)

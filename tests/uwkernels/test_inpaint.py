@@ -47,19 +47,23 @@ def _plan(baselines, axes, device):
 
 
 def _march_map(dep, device):
-    """(occupied, march) of the depth buffer ``dep`` as the stitcher makes them: the occupancy cleared with
-    the depth buffer (here a scratch one, over stale marks) and marked after the rasterisation, then the
-    rows' distances and the march map (over stale values)."""
+    """(occupied, march) of the depth buffer ``dep`` (a device array) as the stitcher makes them: the
+    occupancy cleared with the depth buffer (here a scratch one, over stale marks) and marked after the
+    rasterisation (a NumPy copy), then the rows' distances and the march map (over stale values), which
+    consumes ``dep`` and the occupancy: both left as the clear leaves them, for the next frame."""
     occ = wp.full(TILES, 1, dtype=wp.uint8, device=device)
     scratch = wp.empty((H, W), dtype=wp.float32, device=device)
     stitch.clear_depth(scratch, occ)
-    assert (occ.numpy() == 0).all() and (scratch.numpy() == np.float32(stitch.FAR_SENTINEL)).all()
+    far = np.float32(stitch.FAR_SENTINEL)
+    assert (occ.numpy() == 0).all() and (scratch.numpy() == far).all()
     wp.launch(stitch.mark_occupancy, dim=(H, W // TILE), device=device, inputs=[dep, TILE], outputs=[occ])
+    marked = occ.numpy().copy()
     run = wp.full(TILES, 77, dtype=wp.uint8, device=device)
     march = wp.full((H, W), 77.0, dtype=wp.float32, device=device)
     wp.launch(stitch.empty_rows, dim=TILES, device=device, inputs=[occ, CAP], outputs=[run])
-    wp.launch(stitch.march_map, dim=TILES, device=device, inputs=[run, CAP, dep, TILE], outputs=[march])
-    return occ, march
+    wp.launch(stitch.march_map, dim=TILES, device=device, inputs=[run, CAP, TILE], outputs=[dep, occ, march])
+    assert (occ.numpy() == 0).all() and (dep.numpy() == far).all()
+    return marked, march
 
 
 BLENDS = (1.0, 2.0)  # the farther side everywhere; the default blend of one surface's two sides
@@ -70,10 +74,10 @@ def _inpaint(kernel, depth_np, baselines, axes, device, plan=None, blend=1.0, sk
     one that gives every hole a reach of 0, so that it probes every step."""
     dep = wp.array(depth_np, dtype=wp.float32, device=device)
     out = wp.empty((H, W), dtype=wp.float32, device=device)
-    inputs = [dep, wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device), STEPS,
+    inputs = [wp.array(baselines, dtype=wp.vec3, device=device), wp.array(axes, dtype=wp.vec3, device=device), STEPS,
               blend]
-    if plan is None:
-        wp.launch(kernel, dim=(H, W), device=device, inputs=inputs, outputs=[out])
+    if plan is None:  # the exact march reads the depth buffer itself
+        wp.launch(kernel, dim=(H, W), device=device, inputs=[dep, *inputs], outputs=[out])
     else:  # in three row bands, as the stitcher launches it on the CPU
         if skip:
             march = _march_map(dep, device)[1]
@@ -224,20 +228,21 @@ def test_fill_hole_against_reference(device, rng, ratio):
 
 
 def test_measured_mask_marks_the_distances_the_references_measured(device, rng):
-    """1 exactly where the depth buffer holds a distance below FAR_SENTINEL: not at the sentinel, +inf or
-    NaN; the largest float32 below the sentinel and 0 count as measured."""
+    """1 exactly where the march map holds a distance the depth buffer had: positive and below
+    FAR_SENTINEL; not at the sentinel, +-inf, NaN or 0; the largest float32 below the sentinel and the
+    smallest positive ones count as measured."""
     dep = _depth(rng, 0.4, block=4)
     far = np.float32(3.0e38)
-    edges = np.array([np.nan, np.inf, -np.inf, far, np.nextafter(far, np.float32(0)), 0.0, 1e-30], np.float32)
+    edges = np.array([np.nan, np.inf, -np.inf, far, np.nextafter(far, np.float32(0)), 0.0, 1e-30, -2.0], np.float32)
     idx = rng.choice(H * W, size=(len(edges), 50), replace=False)
     for value, where in zip(edges, idx):
         dep.flat[where] = value
+    march = _march_map(wp.array(dep, dtype=wp.float32, device=device), device)[1]
     mask = wp.empty((H, W), dtype=wp.uint8, device=device)
-    wp.launch(stitch.measured_mask, dim=(H, W), device=device, inputs=[wp.array(dep, dtype=wp.float32, device=device)],
-              outputs=[mask])
+    wp.launch(stitch.measured_mask, dim=(H, W), device=device, inputs=[march], outputs=[mask])
     got = mask.numpy()
     with np.errstate(invalid="ignore"):
-        want = dep < far
+        want = (dep > 0) & (dep < far)
     assert set(np.unique(got)) <= {0, 1} and 0.2 < want.mean() < 0.6
     np.testing.assert_array_equal(got.astype(bool), want)
 
@@ -293,7 +298,8 @@ def test_march_map_against_reference(device, rng, fill):
     dep = _depth(rng, fill, block=4)
     dep[rng.random((H, W)) < 0.05] = np.nan
     dep[rng.random((H, W)) < 0.01] = 0.0  # below the sentinel, but no distance the march takes
-    occ, march = (a.numpy() for a in _march_map(wp.array(dep, dtype=wp.float32, device=device), device))
+    occ, march = _march_map(wp.array(dep, dtype=wp.float32, device=device), device)
+    march = march.numpy()
     _check_march_map(dep, occ, march, rng)
     if 0 < fill < 1:
         assert len(np.unique(march[march < 0])) > 4
@@ -308,7 +314,8 @@ def test_march_map_across_the_seam_and_at_the_poles(device, rng):
     dep[rows[3:], W - 1] = 3.0
     dep[0, rng.integers(0, W, 2)] = 4.0
     dep[H - 1, rng.integers(0, W, 2)] = 5.0
-    occ, march = (a.numpy() for a in _march_map(wp.array(dep, dtype=wp.float32, device=device), device))
+    occ, march = _march_map(wp.array(dep, dtype=wp.float32, device=device), device)
+    march = march.numpy()
     _check_march_map(dep, occ, march, rng)
     near_seam = -1.0 - march[rows[0], [1, 2, W - 2, W - 3]]
     assert np.all(near_seam <= 2 * TILE)

@@ -212,22 +212,74 @@ def inverse_gains(gains) -> np.ndarray:
     return (1.0 / np.asarray(gains, dtype=np.float64)).astype(np.float32)
 
 
+# 1: where a frame's rows hold a whole number of 4-byte words (width a multiple of 4, contiguous, aligned), the
+# preparation runs one thread per four pixels, their twelve bytes in three word loads (``frame_words``,
+# ``prepare_images_quads``, ``prepare_textures_quads``): the thread's index arithmetic and the launch's
+# division of the thread index into (camera, row, column) are shared by four pixels. 0: a thread per pixel,
+# three byte loads. The same texels to the bit.
+PREPARE_QUADS = 1
+
+
 @wp.func
-def _prepared(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=wp.vec3),
-              vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int, c: int, y: int, x: int):
-    """Texel (x, y) of camera c prepared (``prepare_images``): RGB on 0-255, gain and vignetting divided out
-    (times the camera's inverse gains and one reciprocal of the vignetting: no division per channel)."""
-    rgb = wp.vec3(float(raw[c, y, x, 2]), float(raw[c, y, x, 1]), float(raw[c, y, x, 0]))
-    rgb = wp.cw_mul(rgb, inv_gain[c])
+def prepared_colour(b: float, g: float, r: float, inv_gain: wp.array(dtype=wp.vec3),
+                    vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int, c: int, y: int, x: int,
+                    h: float, w: float):
+    """The prepared RGB (``prepare_images``) of camera c's pixel (x, y) of BGR levels (b, g, r) in an h x w
+    frame: gain and vignetting divided out (times the camera's inverse gains and one reciprocal of the
+    vignetting: no division per channel)."""
+    rgb = wp.cw_mul(wp.vec3(r, g, b), inv_gain[c])
     if use_vignetting != 0:
-        h = float(raw.shape[1])
-        w = float(raw.shape[2])
         dx = float(x) - vignetting[c, 3]
         dy = float(y) - vignetting[c, 4]
         r2 = (dx * dx + dy * dy) / (0.25 * (w * w + h * h))
         v = 1.0 + r2 * (vignetting[c, 0] + r2 * (vignetting[c, 1] + r2 * vignetting[c, 2]))
         rgb = rgb * (1.0 / wp.max(v, 1.0e-3))
     return rgb
+
+
+@wp.func
+def _prepared(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=wp.vec3),
+              vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int, c: int, y: int, x: int):
+    """Texel (x, y) of camera c prepared (``prepared_colour``), its three bytes loaded one by one."""
+    return prepared_colour(float(raw[c, y, x, 0]), float(raw[c, y, x, 1]), float(raw[c, y, x, 2]), inv_gain,
+                           vignetting, use_vignetting, c, y, x, float(raw.shape[1]), float(raw.shape[2]))
+
+
+@wp.func
+def _byte(word: wp.uint32, i: int):
+    """Byte i (0: the lowest, the first in memory on a little-endian device) of a word, as a float."""
+    return float((word >> wp.uint32(8 * i)) & wp.uint32(255))
+
+
+@wp.func
+def _quad_colours(words: wp.array3d(dtype=wp.uint32), inv_gain: wp.array(dtype=wp.vec3),
+                  vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int, c: int, y: int, q: int):
+    """The prepared RGB of pixels 4q .. 4q + 3 of camera c's row y from the three words that hold their
+    twelve BGR bytes (``frame_words``)."""
+    w0 = words[c, y, 3 * q]
+    w1 = words[c, y, 3 * q + 1]
+    w2 = words[c, y, 3 * q + 2]
+    h = float(words.shape[1])
+    w = float(words.shape[2] / 3 * 4)
+    x = 4 * q
+    return (prepared_colour(_byte(w0, 0), _byte(w0, 1), _byte(w0, 2), inv_gain, vignetting, use_vignetting, c, y,
+                            x, h, w),
+            prepared_colour(_byte(w0, 3), _byte(w1, 0), _byte(w1, 1), inv_gain, vignetting, use_vignetting, c, y,
+                            x + 1, h, w),
+            prepared_colour(_byte(w1, 2), _byte(w1, 3), _byte(w2, 0), inv_gain, vignetting, use_vignetting, c, y,
+                            x + 2, h, w),
+            prepared_colour(_byte(w2, 1), _byte(w2, 2), _byte(w2, 3), inv_gain, vignetting, use_vignetting, c, y,
+                            x + 3, h, w))
+
+
+def frame_words(frames: wp.array):
+    """The (ncam, H, W, 3) uint8 frames as (ncam, H, 3 W / 4) uint32 words, four pixels to three words, a view
+    of the same memory (valid while ``frames`` lives), or None where the layout does not allow it: the width
+    not a multiple of 4, the array not contiguous or not 4-byte aligned, or PREPARE_QUADS off."""
+    n, h, w, _ = frames.shape
+    if not PREPARE_QUADS or w % 4 or not frames.is_contiguous or frames.ptr % 4:
+        return None
+    return wp.array(ptr=frames.ptr, shape=(n, h, 3 * w // 4), dtype=wp.uint32, device=frames.device)
 
 
 @wp.kernel(enable_backward=False)
@@ -262,3 +314,54 @@ def prepare_textures(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=w
     c, y, x = wp.tid()
     if c < surfaces.shape[0]:
         _surface_store(surfaces[c], x, y, half_texel(_prepared(raw, inv_gain, vignetting, use_vignetting, c, y, x)))
+
+
+@wp.kernel(enable_backward=False)
+def prepare_images_quads(words: wp.array3d(dtype=wp.uint32), inv_gain: wp.array(dtype=wp.vec3),
+                         vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int, out: wp.array3d(dtype=Any)):
+    """``prepare_images`` one thread per four pixels of a row, from the frames' words (``frame_words``),
+    launched (ncam, H, W / 4): the same texels."""
+    c, y, q = wp.tid()
+    a, b, d, e = _quad_colours(words, inv_gain, vignetting, use_vignetting, c, y, q)
+    x = 4 * q
+    store_texel(out, c, y, x, a)
+    store_texel(out, c, y, x + 1, b)
+    store_texel(out, c, y, x + 2, d)
+    store_texel(out, c, y, x + 3, e)
+
+
+@wp.kernel(enable_backward=False)
+def prepare_textures_quads(words: wp.array3d(dtype=wp.uint32), inv_gain: wp.array(dtype=wp.vec3),
+                           vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int,
+                           surfaces: wp.array(dtype=wp.uint64)):
+    """``prepare_textures`` one thread per four pixels of a row, from the frames' words (``frame_words``),
+    launched (ncam, H, W / 4): the same texels."""
+    c, y, q = wp.tid()
+    if c < surfaces.shape[0]:
+        a, b, d, e = _quad_colours(words, inv_gain, vignetting, use_vignetting, c, y, q)
+        s = surfaces[c]
+        x = 4 * q
+        _surface_store(s, x, y, half_texel(a))
+        _surface_store(s, x + 1, y, half_texel(b))
+        _surface_store(s, x + 2, y, half_texel(d))
+        _surface_store(s, x + 3, y, half_texel(e))
+
+
+def launch_prepare(frames: wp.array, inv_gain: wp.array, vignetting: wp.array, use_vignetting: int, device,
+                   images: wp.array | None = None, surfaces: wp.array | None = None) -> None:
+    """The frames prepared into ``images`` (``prepare_images``) or, given ``surfaces``, into the textures
+    behind them (``prepare_textures``), a thread per four pixels where ``frame_words`` allows it, else per
+    pixel."""
+    inputs = [inv_gain, vignetting, use_vignetting]
+    n, h, w, _ = frames.shape
+    words = frame_words(frames)
+    if surfaces is not None:
+        if words is not None:
+            wp.launch(prepare_textures_quads, dim=(n, h, w // 4), device=device, inputs=[words, *inputs, surfaces])
+        else:
+            wp.launch(prepare_textures, dim=(n, h, w), device=device, inputs=[frames, *inputs, surfaces])
+        return
+    if words is not None:
+        wp.launch(prepare_images_quads, dim=(n, h, w // 4), device=device, inputs=[words, *inputs], outputs=[images])
+    else:
+        wp.launch(prepare_images, dim=images.shape, device=device, inputs=[frames, *inputs], outputs=[images])

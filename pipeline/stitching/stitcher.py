@@ -535,14 +535,12 @@ class Stitcher:
         table_blend = [self.blend_table, self.inv_near, self.inv_far, *sources]
         fused_blend = self.blend_table is not None and INPAINT_WITH_BLEND
 
-        def prepare():
+        def prepare():  # a thread per four pixels where the frames' rows allow it (sample.frame_words)
             inputs = [frames, self.inv_gains, self.vignetting, 1 if cfg.vignetting is not None else 0]
             if self.images is None:  # CUDA textures: prepared straight into them
-                wp.launch(sample.prepare_textures, dim=(len(self.textures), self.height, self.width), device=dev,
-                          inputs=[*inputs, self.surfaces])
+                sample.launch_prepare(*inputs, dev, surfaces=self.surfaces)
                 return
-            wp.launch(sample.prepare_images, dim=self.images.shape, device=dev, inputs=inputs,
-                      outputs=[self.images])
+            sample.launch_prepare(*inputs, dev, images=self.images)
             if self.textures:  # the CPU: no surfaces, the textures are copied
                 sample.fill_textures(self.textures, self.images)
 

@@ -167,11 +167,52 @@ def test_prepare_matches_the_float64_preparation(device, rng):
         assert (got[want == 0] == 0).all()
 
 
-def test_prepare_writes_the_textures_through_their_surfaces(device, rng):
+@pytest.mark.parametrize("dtype", (wp.vec3, wp.vec4h))
+def test_prepare_by_quads_gives_the_texels_of_a_thread_per_pixel(device, rng, dtype):
+    """``prepare_images_quads`` (a thread per four pixels, their bytes in three words) writes the texels of
+    ``prepare_images`` to the bit, with and without vignetting, at every pixel of a frame whose width is a
+    multiple of 4; ``frame_words`` declines the others (a width of 37, a non-contiguous view, the switch
+    off), for which ``launch_prepare`` takes the thread per pixel."""
+    ncam, h, w = 3, 19, 36
+    raw_np = rng.integers(0, 256, (ncam, h, w, 3)).astype(np.uint8)
+    raw_np[1, 4, 8:12] = [[0, 0, 0], [255, 255, 255], [1, 128, 254], [255, 0, 7]]  # every byte place
+    raw = wp.array(raw_np, dtype=wp.uint8, device=device)
+    inv_gain = wp.array(sample.inverse_gains(rng.uniform(0.5, 2.0, (ncam, 3))), dtype=wp.vec3, device=device)
+    vig = wp.array(_vignetting(rng, ncam, h, w), dtype=wp.float32, device=device)
+    words = sample.frame_words(raw)
+    assert words is not None and words.shape == (ncam, h, 27) and words.ptr == raw.ptr
+    for use in (0, 1):
+        want = wp.zeros((ncam, h, w), dtype=dtype, device=device)
+        got = wp.zeros((ncam, h, w), dtype=dtype, device=device)
+        wp.launch(sample.prepare_images, dim=want.shape, inputs=[raw, inv_gain, vig, use], outputs=[want],
+                  device=device)
+        sample.launch_prepare(raw, inv_gain, vig, use, device, images=got)
+        a, b = want.numpy(), got.numpy()
+        assert np.abs(a).max() > 100
+        assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), use
+    odd = wp.array(raw_np[:, :, :35].copy(), dtype=wp.uint8, device=device)
+    assert sample.frame_words(odd) is None and sample.frame_words(raw[:, :, 1:]) is None
+    saved = sample.PREPARE_QUADS
+    try:
+        sample.PREPARE_QUADS = 0
+        assert sample.frame_words(raw) is None
+    finally:
+        sample.PREPARE_QUADS = saved
+    got = wp.zeros((ncam, h, 35), dtype=dtype, device=device)
+    want = wp.zeros((ncam, h, 35), dtype=dtype, device=device)
+    sample.launch_prepare(odd, inv_gain, vig, 1, device, images=got)
+    wp.launch(sample.prepare_images, dim=want.shape, inputs=[odd, inv_gain, vig, 1], outputs=[want], device=device)
+    assert np.array_equal(want.numpy().view(np.uint8), got.numpy().view(np.uint8))
+
+
+@pytest.mark.parametrize("w", (37, 36))
+def test_prepare_writes_the_textures_through_their_surfaces(device, rng, w):
     """``prepare_textures`` writes the float16 texels of ``prepare_images`` (gains and vignetting applied)
     into each camera's texture through its surface on CUDA, to the bit, with no image array; on the CPU there
-    are no surfaces and the kernel leaves the textures alone: ``fill_textures`` copies prepared images in."""
-    ncam, h, w = 3, 23, 37
+    are no surfaces and the kernel leaves the textures alone: ``fill_textures`` copies prepared images in.
+    ``launch_prepare`` runs it a thread per pixel at a width of 37, and per four pixels
+    (``prepare_textures_quads``) at 36."""
+    ncam, h = 3, 23
     raw = wp.array(rng.integers(0, 256, (ncam, h, w, 3)).astype(np.uint8), dtype=wp.uint8, device=device)
     inv_gain = wp.array(sample.inverse_gains(rng.uniform(0.7, 1.3, (ncam, 3))), dtype=wp.vec3, device=device)
     vig = wp.array(_vignetting(rng, ncam, h, w), dtype=wp.float32, device=device)
@@ -181,7 +222,8 @@ def test_prepare_writes_the_textures_through_their_surfaces(device, rng):
     sample.fill_textures(textures, wp.zeros((ncam, h, w), dtype=wp.vec4h, device=device))
     surfaces = sample.texture_surfaces(textures)
     assert surfaces.shape == ((ncam,) if device != "cpu" else (0,))
-    wp.launch(sample.prepare_textures, dim=(ncam, h, w), inputs=[raw, inv_gain, vig, 1, surfaces], device=device)
+    assert (sample.frame_words(raw) is not None) == (w % 4 == 0)
+    sample.launch_prepare(raw, inv_gain, vig, 1, device, surfaces=surfaces)
     texels = want.numpy()
     assert np.abs(texels).max() > 100
     back = wp.zeros((h, w, 4), dtype=wp.float16, device=device)

@@ -658,12 +658,12 @@ class StitchStage:
         if self.is_cuda:
             mask = self.stitcher.measured_mask_device() if want_measured else None
             rgb, distance, points, measured = self._downloads(
-                [out.rgb, out.distance, out.points if want_points else None, mask])
+                [out.rgb, out.distance, self.stitcher.points_device() if want_points else None, mask])
             if measured is not None:
                 measured = measured.view(np.bool_)
         else:  # CPU arrays are views of buffers the next set overwrites
             rgb, distance = out.rgb.numpy().copy(), out.distance.numpy().copy()
-            points = out.points.numpy().copy() if want_points else None
+            points = self.stitcher.points_device().numpy().copy() if want_points else None
             measured = self.stitcher.measured_mask() if want_measured else None
         if points is not None:
             points = points.reshape(*self.pano_shape, 3)

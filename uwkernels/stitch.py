@@ -935,15 +935,17 @@ def table_colours(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: fl
 def blend_colour_table(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float,
                        distance: wp.array2d(dtype=wp.float32), images: Any,
                        mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32), centre: wp.vec3,
-                       row0: int, rgb: wp.array3d(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3)):
-    """The panorama's colours and points from the blend table in one pass: ``table_colours`` of every pixel,
-    finished as ``finish_panorama`` finishes the accumulator (which this path never writes); one thread
-    per panorama pixel, no housing solve per frame. row0: the first row of the launch."""
+                       write_points: int, row0: int, rgb: wp.array3d(dtype=wp.uint8),
+                       points: wp.array2d(dtype=wp.vec3)):
+    """The panorama's colours (and points, where write_points) from the blend table in one pass:
+    ``table_colours`` of every pixel, finished as ``finish_panorama`` finishes the accumulator (which this
+    path never writes); one thread per panorama pixel, no housing solve per frame. row0: the first row of the
+    launch."""
     y, x = wp.tid()
     y = y + row0
     d = distance[y, x]
     finish_pixel(table_colours(table, inv_near, inv_far, d, images, mask, weights, y, x), d, centre, y, x, rgb,
-                 points)
+                 points, write_points)
 
 
 @wp.kernel(enable_backward=False, cuda_max_registers=INPAINT_REGISTERS or None)
@@ -952,16 +954,17 @@ def inpaint_and_blend(baselines: wp.array(dtype=wp.vec3), axes: wp.array(dtype=w
                       mode: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32),
                       table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far: float, images: Any,
                       mask: wp.array3d(dtype=wp.uint8), weights: wp.array3d(dtype=wp.float32), centre: wp.vec3,
-                      row0: int, distance: wp.array2d(dtype=wp.float32), rgb: wp.array3d(dtype=wp.uint8),
-                      points: wp.array2d(dtype=wp.vec3)):
+                      write_points: int, row0: int, distance: wp.array2d(dtype=wp.float32),
+                      rgb: wp.array3d(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3)):
     """``inpaint_parallax_planned`` and ``blend_colour_table`` in one pass: each pixel's distance (stored in
-    ``distance``) and, from it, its colour and point, as the two kernels in turn give them."""
+    ``distance``) and, from it, its colour and point (where write_points), as the two kernels in turn give
+    them."""
     y, x = wp.tid()
     y = y + row0
     d = planned_distance(baselines, axes, max_steps, blend_ratio, coeffs, speed, mode, march, y, x)
     distance[y, x] = d
     finish_pixel(table_colours(table, inv_near, inv_far, d, images, mask, weights, y, x), d, centre, y, x, rgb,
-                 points)
+                 points, write_points)
 
 
 @wp.kernel(enable_backward=False)
@@ -995,23 +998,40 @@ def clear_accumulator(acc: wp.array2d(dtype=wp.vec4)):
 
 @wp.func
 def finish_pixel(a: wp.vec4, d: float, centre: wp.vec3, y: int, x: int, rgb: wp.array3d(dtype=wp.uint8),
-                 points: wp.array2d(dtype=wp.vec3)):
-    """Pixel (x, y) of the 8-bit RGB panorama from its accumulated (weight x RGB, weight), and its 3-D point
-    at distance d along the panorama ray (the centre where d is 0)."""
+                 points: wp.array2d(dtype=wp.vec3), write_points: int):
+    """Pixel (x, y) of the 8-bit RGB panorama from its accumulated (weight x RGB, weight), and, where
+    write_points, its 3-D point at distance d along the panorama ray (``panorama_point``)."""
     c = wp.vec3(0.0)
     if a[3] > 0.0:
         c = wp.vec3(a[0], a[1], a[2]) / a[3]
     for j in range(3):
         rgb[y, x, j] = wp.uint8(int(wp.clamp(c[j] + 0.5, 0.0, 255.0)))
-    g = pixel_to_dir(float(x), float(y), points.shape[1], points.shape[0])
-    points[y, x] = centre + d * g
+    if write_points != 0:
+        points[y, x] = panorama_point(d, centre, y, x, points.shape[1], points.shape[0])
+
+
+@wp.func
+def panorama_point(d: float, centre: wp.vec3, y: int, x: int, width: int, height: int):
+    """The rig-frame point of panorama pixel (x, y) at distance d from the centre (the centre where d is 0)."""
+    return centre + d * pixel_to_dir(float(x), float(y), width, height)
+
+
+@wp.kernel(enable_backward=False)
+def panorama_points(distance: wp.array2d(dtype=wp.float32), centre: wp.vec3, row0: int,
+                    points: wp.array2d(dtype=wp.vec3)):
+    """The panorama's 3-D points from its distances (``panorama_point``), for a frame whose blend did not write
+    them: the points ``finish_pixel`` writes, to the bit. row0: the first row of the launch."""
+    y, x = wp.tid()
+    y = y + row0
+    points[y, x] = panorama_point(distance[y, x], centre, y, x, points.shape[1], points.shape[0])
 
 
 @wp.kernel(enable_backward=False)
 def finish_panorama(acc: wp.array2d(dtype=wp.vec4), distance: wp.array2d(dtype=wp.float32), centre: wp.vec3,
-                    row0: int, rgb: wp.array3d(dtype=wp.uint8), points: wp.array2d(dtype=wp.vec3)):
-    """Normalise the blended colours into an 8-bit RGB panorama; 3-D points in the rig frame (NaN-free:
-    invalid pixels get the centre and distance 0). row0: the first row of the launch."""
+                    write_points: int, row0: int, rgb: wp.array3d(dtype=wp.uint8),
+                    points: wp.array2d(dtype=wp.vec3)):
+    """Normalise the blended colours into an 8-bit RGB panorama; where write_points, 3-D points in the rig
+    frame (NaN-free: invalid pixels get the centre and distance 0). row0: the first row of the launch."""
     y, x = wp.tid()
     y = y + row0
-    finish_pixel(acc[y, x], distance[y, x], centre, y, x, rgb, points)
+    finish_pixel(acc[y, x], distance[y, x], centre, y, x, rgb, points, write_points)

@@ -178,6 +178,13 @@ DEVICE_SWEEP_NODES = {"cpu": 0, "cuda": 0}
 # registers, a 48-byte frame (the inpainting alone 56 and 32, the blend 48 and 32).
 INPAINT_WITH_BLEND = 0
 
+# 1: the blend writes every pixel's 3-D point each frame (``StitchOutput.points``); 0: the frame makes none, and
+# ``Stitcher.points_device`` makes the last frame's from its distances when asked (``stitch.panorama_points``,
+# outside the frame's graph: the same points, to the bit): most frames of a live run are shown or saved
+# without their point cloud, whose 24 MB at the published setting the blend would write and the trigonometry
+# of whose directions it would evaluate every frame.
+POINTS_IN_FRAME = 0
+
 # The configuration fields the plan depends on (the others only change the per-frame kernels).
 _PLAN_FIELDS = ("references", "candidates", "min_dist", "max_dist", "matching_size", "pano_width", "pano_height",
                 "motion_px", "feather_deg", "blend_nodes", "inpaint_steps", "sweep_nodes")
@@ -189,7 +196,8 @@ class StitchOutput:
 
     rgb (H, W, 3) uint8 equirectangular panorama; distance (H, W) float32 metres from the panorama centre
     (0 = unknown); points (H, W) vec3 rig-frame points; reference_distance[r] (M, M) float32 distance along
-    each reference grid cell's water ray (0 = unknown); measured (H, W) float32 the distances the references
+    each reference grid cell's water ray (0 = unknown), points None where the frame made none
+    (``POINTS_IN_FRAME`` 0: ``Stitcher.points_device`` makes them); measured (H, W) float32 the distances the references
     measured, before the inpainting filled the holes, where positive (zero or negative where none: ``distance``
     there is inpainted or unknown; the inpainting's march map, ``stitch.march_map``)."""
 
@@ -344,6 +352,7 @@ class Stitcher:
         # The frames of a captured graph are read from this fixed buffer (see ``run_graph``).
         self.frame_buffer = wp.zeros((ncam, self.height, self.width, 3), dtype=wp.uint8, device=dev)
         self._graph = None
+        self._points_in_frame = False  # whether the last frame's blend wrote its points (POINTS_IN_FRAME)
         self._measured_mask = None  # allocated by the first measured_mask()
         gains = np.ones((ncam, 3)) if self.config.gains is None else np.asarray(self.config.gains, np.float32)
         self.inv_gains = wp.array(sample.inverse_gains(gains), dtype=wp.vec3, device=dev)
@@ -534,6 +543,8 @@ class Stitcher:
         sources = [self.sampled, self.masks, self.weights, centre]  # what the table's blend samples and weighs
         table_blend = [self.blend_table, self.inv_near, self.inv_far, *sources]
         fused_blend = self.blend_table is not None and INPAINT_WITH_BLEND
+        points = int(POINTS_IN_FRAME != 0)
+        self._points_in_frame = bool(points)
 
         def prepare():  # a thread per four pixels where the frames' rows allow it (sample.frame_words)
             inputs = [frames, self.inv_gains, self.vignetting, 1 if cfg.vignetting is not None else 0]
@@ -572,13 +583,13 @@ class Stitcher:
 
         def blend():
             if fused_blend:  # the inpainting's distances, the colours and the finish in one pass
-                bands.launch_rows(stitch.inpaint_and_blend, (H, W), inpainting + table_blend,
+                bands.launch_rows(stitch.inpaint_and_blend, (H, W), inpainting + table_blend + [points],
                                   [self.pano_distance, self.rgb, self.points], dev, nb)
                 return
             if self.blend_table is not None:  # colours and finish in one pass, no accumulator
                 bands.launch_rows(stitch.blend_colour_table, (H, W),
-                                  [self.blend_table, self.inv_near, self.inv_far, self.pano_distance, *sources],
-                                  [self.rgb, self.points], dev, nb)
+                                  [self.blend_table, self.inv_near, self.inv_far, self.pano_distance, *sources,
+                                   points], [self.rgb, self.points], dev, nb)
                 return
             wp.launch(stitch.clear_accumulator, dim=(H, W), device=dev, outputs=[self.acc])
             for c, cam in enumerate(self.rig.cameras):
@@ -589,7 +600,7 @@ class Stitcher:
                           inputs=[kk, hh, float(kcc.cos_half_fov), c, _mat33(T_c_rig[:3, :3]), _vec3(T_c_rig[:3, 3]),
                                   centre, cfg.max_dist, self.pano_distance, self.sampled, self.masks, self.weights],
                           outputs=[self.acc])
-            bands.launch_rows(stitch.finish_panorama, (H, W), [self.acc, self.pano_distance, centre],
+            bands.launch_rows(stitch.finish_panorama, (H, W), [self.acc, self.pano_distance, centre, points],
                               [self.rgb, self.points], dev, nb)
 
         return [("prepare", prepare), ("match", match), ("aggregate_wta", aggregate_and_select),
@@ -630,7 +641,9 @@ class Stitcher:
                 for _, fn in self.stages(self.frame_buffer):
                     fn()
             self._graph = capture.graph
+            self._graph_points = self._points_in_frame
         wp.capture_launch(self._graph)
+        self._points_in_frame = self._graph_points
         return self._output()
 
     def measured_mask(self) -> np.ndarray:
@@ -656,8 +669,22 @@ class Stitcher:
                   device=self.device)
         return self._measured_mask
 
+    def points_device(self):
+        """The last frame's (H, W) vec3 rig-frame points as a device array (a buffer of the stitcher's that the
+        next frame overwrites; the centre where the distance is unknown): those its blend wrote
+        (``POINTS_IN_FRAME``), else made now from its distances by ``stitch.panorama_points``, after the frame
+        and not part of its graph."""
+        if not self.built:
+            raise Uw360Error("Stitcher.build() must run before the first frame")
+        if not self._points_in_frame:
+            H, W = self.points.shape
+            bands.launch_rows(stitch.panorama_points, (H, W), [self.pano_distance, _vec3(self.centre)], [self.points],
+                              self.device, self.row_bands)
+        return self.points
+
     def _output(self) -> StitchOutput:
-        return StitchOutput(self.rgb, self.pano_distance, self.points, [r["distance"] for r in self.refs], self.march)
+        return StitchOutput(self.rgb, self.pano_distance, self.points if self._points_in_frame else None,
+                            [r["distance"] for r in self.refs], self.march)
 
     def stitch_numpy(self, frames: list) -> dict:
         """Convenience for files and tests: a list of (H, W, 3) uint8 BGR images -> NumPy outputs."""
@@ -667,5 +694,5 @@ class Stitcher:
         self.check_frames(stack)
         out = self(wp.array(stack, dtype=wp.uint8, device=self.device))
         return dict(rgb=out.rgb.numpy()[..., ::-1].copy(), distance=out.distance.numpy().copy(),
-                    points=out.points.numpy().copy(), reference_distance=[d.numpy().copy() for d in out.reference_distance],
+                    points=self.points_device().numpy().copy(), reference_distance=[d.numpy().copy() for d in out.reference_distance],
                     measured=self.measured_mask())

@@ -177,8 +177,9 @@ def _table_accumulate(table: wp.array4d(dtype=wp.vec2), inv_near: float, inv_far
 
 
 def test_one_pass_table_blend_equals_accumulating_then_finishing(stitched):
-    """The table's blend colours and finishes each pixel in one pass (no accumulator): the panorama and
-    points that accumulating the same colours and then ``finish_panorama`` give, to the bit."""
+    """The table's blend colours and finishes each pixel in one pass (no accumulator): the panorama that
+    accumulating the same colours and then ``finish_panorama`` give, to the bit; and the points that
+    ``finish_panorama`` writes are those ``points_device`` makes after a frame that wrote none."""
     st, _ = stitched
     assert st.acc is None  # the table path allocates no accumulator
     H, W = st.pano_distance.shape
@@ -189,10 +190,12 @@ def test_one_pass_table_blend_equals_accumulating_then_finishing(stitched):
     rgb = wp.zeros((H, W, 3), dtype=wp.uint8, device="cpu")
     points = wp.zeros((H, W), dtype=wp.vec3, device="cpu")
     wp.launch(stitch.finish_panorama, dim=(H, W), device="cpu",
-              inputs=[acc, st.pano_distance, wp.vec3(*st.centre.astype(np.float32)), 0], outputs=[rgb, points])
+              inputs=[acc, st.pano_distance, wp.vec3(*st.centre.astype(np.float32)), 1, 0], outputs=[rgb, points])
     assert (acc.numpy()[..., 3] > 0).mean() > 0.7  # most of the panorama is seen
     np.testing.assert_array_equal(st.rgb.numpy(), rgb.numpy())
-    np.testing.assert_array_equal(st.points.numpy(), points.numpy())
+    assert not st._points_in_frame
+    np.testing.assert_array_equal(st.points_device().numpy(), points.numpy())
+    assert np.abs(points.numpy()).max() > 0.5
 
 
 @pytest.fixture(scope="module")
@@ -490,7 +493,8 @@ def test_plan_cache_round_trip(scene, stitched, tmp_path, monkeypatch):
 
 def test_fused_passes_give_the_same_frame(scene, stitched):
     """The frame's fused passes (the guides' colours in the matching by cell, the panorama vertices in the
-    selection, the inpainting with the blend), each turned off in turn and all together: the same distances,
+    selection, the inpainting with the blend, the points in the blend), each turned off in turn and all
+    together: the same distances,
     colours, points, reference distances and measured mask, to the bit; and the matching by cell gives the
     frame of the matching by candidate."""
     from pipeline.stitching import stitcher as stitcher_mod
@@ -499,10 +503,11 @@ def test_fused_passes_give_the_same_frame(scene, stitched):
     rig, frames, _ = scene
     _, want = stitched
     st = Stitcher(rig, _config(matching_order="cells"), "cpu").build()
-    switches = [(sweep, "GUIDES_IN_MATCHING"), (depth, "VERTICES_IN_SELECTION"), (stitcher_mod, "INPAINT_WITH_BLEND")]
+    switches = [(sweep, "GUIDES_IN_MATCHING"), (depth, "VERTICES_IN_SELECTION"), (stitcher_mod, "INPAINT_WITH_BLEND"),
+                (stitcher_mod, "POINTS_IN_FRAME")]
     saved = [getattr(m, n) for m, n in switches]
     try:
-        for off in [(0,), (1,), (2,), (0, 1, 2), ()]:
+        for off in [(0,), (1,), (2,), (3,), (0, 1, 2, 3), ()]:
             for i, (m, n) in enumerate(switches):
                 setattr(m, n, 0 if i in off else 1)
             got = st.stitch_numpy(frames)

@@ -678,17 +678,16 @@ def tile_reach(d: int, tile: int, col: int, row: int, height: int):
     return m + 1
 
 
-@wp.kernel(enable_backward=False)
-def march_map(run: wp.array2d(dtype=wp.uint8), cap: int, tile: int, depth: wp.array2d(dtype=wp.float32),
-              occupied: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32)):
-    """One thread per tile: its Chebyshev distance in tiles (columns wrapping) to the nearest occupied
-    tile, at most ``cap`` (the minimum over the rows within it of max(run, the row distance); ``empty_rows``),
-    then each of its pixels' march value: the distance where the depth buffer holds one the march takes
-    (positive, below FAR_SENTINEL), else -1 - its ``tile_reach`` (0 on an occupied tile). The march map is
-    all the inpainting reads of the depth buffer, so the kernel consumes it: each pixel it reads goes back to
-    FAR_SENTINEL and its tile's occupancy to 0, as ``clear_depth`` leaves them, for the next frame's
-    rasterisation (no clear of their own a frame)."""
-    ty, tx = wp.tid()
+# 1: for tiles of 4 pixels the march map runs ``march_map_rows`` (a tile's rows as 16-byte vectors), 0: the scalar
+# ``march_map``. The same values. On an H200 the scalar kernel took 35 µs with the clear of the depth buffer
+# (18.5 without it; profiling/results/2026-12-24-h200-consume); the vector rows are not yet timed on a GPU.
+MARCH_MAP_ROWS = 1
+
+
+@wp.func
+def _tile_distance(run: wp.array2d(dtype=wp.uint8), cap: int, ty: int, tx: int):
+    """Tile (ty, tx)'s Chebyshev distance in tiles (columns wrapping) to the nearest occupied tile, at most
+    ``cap``: the minimum over the rows within it of max(run, the row distance) (``empty_rows``)."""
     tiles_y = run.shape[0]
     d = int(run[ty, tx])
     for dy in range(1, cap):
@@ -698,6 +697,31 @@ def march_map(run: wp.array2d(dtype=wp.uint8), cap: int, tile: int, depth: wp.ar
             d = wp.min(d, wp.max(int(run[ty - dy, tx]), dy))
         if ty + dy < tiles_y:
             d = wp.min(d, wp.max(int(run[ty + dy, tx]), dy))
+    return d
+
+
+@wp.func
+def _march_value(v: float, d: int, tile: int, col: int, row: int, height: int):
+    """The march map's value of pixel (col, row) whose depth is v, in a tile d tiles from the nearest occupied
+    one: v where it is a distance the march takes (positive, below FAR_SENTINEL), else -1 - its
+    ``tile_reach`` (0 on an occupied tile)."""
+    if v > 0.0 and v < FAR_SENTINEL:
+        return v
+    reach = int(0)
+    if d > 0:
+        reach = tile_reach(d, tile, col, row, height)
+    return -1.0 - float(reach)
+
+
+@wp.kernel(enable_backward=False)
+def march_map(run: wp.array2d(dtype=wp.uint8), cap: int, tile: int, depth: wp.array2d(dtype=wp.float32),
+              occupied: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.float32)):
+    """One thread per tile: its distance to the nearest occupied tile (``_tile_distance``), then each of its
+    pixels' march value (``_march_value``). The march map is all the inpainting reads of the depth buffer, so
+    the kernel consumes it: each pixel it reads goes back to FAR_SENTINEL and its tile's occupancy to 0, as
+    ``clear_depth`` leaves them, for the next frame's rasterisation (no clear of their own a frame)."""
+    ty, tx = wp.tid()
+    d = _tile_distance(run, cap, ty, tx)
     height = depth.shape[0]
     for i in range(tile):
         row = ty * tile + i
@@ -706,14 +730,52 @@ def march_map(run: wp.array2d(dtype=wp.uint8), cap: int, tile: int, depth: wp.ar
                 col = tx * tile + j
                 v = depth[row, col]
                 depth[row, col] = FAR_SENTINEL
-                if v > 0.0 and v < FAR_SENTINEL:
-                    march[row, col] = v
-                else:
-                    reach = int(0)
-                    if d > 0:
-                        reach = tile_reach(d, tile, col, row, height)
-                    march[row, col] = -1.0 - float(reach)
+                march[row, col] = _march_value(v, d, tile, col, row, height)
     occupied[ty, tx] = wp.uint8(0)
+
+
+@wp.kernel(enable_backward=False)
+def march_map_rows(run: wp.array2d(dtype=wp.uint8), cap: int, depth: wp.array2d(dtype=wp.vec4),
+                   occupied: wp.array2d(dtype=wp.uint8), march: wp.array2d(dtype=wp.vec4)):
+    """``march_map`` for tiles of 4 pixels, the depth buffer and the march map seen as (H, W / 4) vec4
+    (``quad_rows``): each row of a tile one 16-byte load and two stores, where ``march_map``'s scalar
+    accesses left neighbouring threads 16 bytes apart (an H200 took 35 µs for it at the published setting,
+    the clear included). The same values."""
+    ty, tx = wp.tid()
+    d = _tile_distance(run, cap, ty, tx)
+    height = depth.shape[0]
+    far = wp.vec4(FAR_SENTINEL, FAR_SENTINEL, FAR_SENTINEL, FAR_SENTINEL)
+    for i in range(4):
+        row = ty * 4 + i
+        if row < height:
+            v = depth[row, tx]
+            depth[row, tx] = far
+            col = tx * 4
+            march[row, tx] = wp.vec4(_march_value(v[0], d, 4, col, row, height),
+                                     _march_value(v[1], d, 4, col + 1, row, height),
+                                     _march_value(v[2], d, 4, col + 2, row, height),
+                                     _march_value(v[3], d, 4, col + 3, row, height))
+    occupied[ty, tx] = wp.uint8(0)
+
+
+def quad_rows(a: wp.array) -> wp.array:
+    """An (H, W) float32 array (W a multiple of 4, contiguous) seen as (H, W / 4) vec4: the same memory."""
+    h, w = a.shape
+    if w % 4 or not a.is_contiguous:
+        raise ValueError(f"a quad-row view needs a contiguous array of a width divisible by 4, got {a.shape}")
+    return wp.array(ptr=a.ptr, shape=(h, w // 4), dtype=wp.vec4, device=a.device)
+
+
+def launch_march_map(run: wp.array, cap: int, tile: int, depth: wp.array, occupied: wp.array, march: wp.array,
+                     device) -> None:
+    """The frame's march map (``march_map_rows`` for tiles of 4 pixels where MARCH_MAP_ROWS, else
+    ``march_map``), consuming the depth buffer and the occupancy."""
+    if tile == 4 and MARCH_MAP_ROWS:
+        wp.launch(march_map_rows, dim=occupied.shape, device=device, inputs=[run, cap],
+                  outputs=[quad_rows(depth), occupied, quad_rows(march)])
+    else:
+        wp.launch(march_map, dim=occupied.shape, device=device, inputs=[run, cap, tile],
+                  outputs=[depth, occupied, march])
 
 
 @wp.func

@@ -61,7 +61,7 @@ def _march_map(dep, device):
     run = wp.full(TILES, 77, dtype=wp.uint8, device=device)
     march = wp.full((H, W), 77.0, dtype=wp.float32, device=device)
     wp.launch(stitch.empty_rows, dim=TILES, device=device, inputs=[occ, CAP], outputs=[run])
-    wp.launch(stitch.march_map, dim=TILES, device=device, inputs=[run, CAP, TILE], outputs=[dep, occ, march])
+    stitch.launch_march_map(run, CAP, TILE, dep, occ, march, device)  # by rows of 4 pixels (TILE 4)
     assert (occ.numpy() == 0).all() and (dep.numpy() == far).all()
     return marked, march
 
@@ -303,6 +303,40 @@ def test_march_map_against_reference(device, rng, fill):
     _check_march_map(dep, occ, march, rng)
     if 0 < fill < 1:
         assert len(np.unique(march[march < 0])) > 4
+
+
+@pytest.mark.parametrize("rows", (H, H - 2))
+def test_march_map_by_rows_equals_the_scalar_march_map(device, rng, rows):
+    """``march_map_rows`` (a tile's rows as 16-byte vectors) gives ``march_map``'s values to the bit, and both
+    leave the depth buffer at FAR_SENTINEL and the occupancy at 0: random blocks with NaN, zeros and +inf, a
+    height that is not a multiple of the tile (its last tiles cut short)."""
+    assert TILE == 4
+    tiles = ((rows + TILE - 1) // TILE, W // TILE)
+    dep = _depth(rng, 0.1, block=4)[:rows].copy()
+    for value, share in ((np.nan, 0.03), (0.0, 0.01), (np.inf, 0.01)):
+        dep[rng.random(dep.shape) < share] = value
+    occ = wp.zeros(tiles, dtype=wp.uint8, device=device)
+    wp.launch(stitch.mark_occupancy, dim=(rows, W // TILE), device=device,
+              inputs=[wp.array(dep, dtype=wp.float32, device=device), TILE], outputs=[occ])
+    run = wp.empty(tiles, dtype=wp.uint8, device=device)
+    wp.launch(stitch.empty_rows, dim=tiles, device=device, inputs=[occ, CAP], outputs=[run])
+    marked = occ.numpy()
+    got = []
+    for rows_kernel in (False, True):
+        d = wp.array(dep, dtype=wp.float32, device=device)
+        o = wp.array(marked, dtype=wp.uint8, device=device)
+        march = wp.full(dep.shape, 77.0, dtype=wp.float32, device=device)
+        if rows_kernel:
+            wp.launch(stitch.march_map_rows, dim=tiles, device=device, inputs=[run, CAP],
+                      outputs=[stitch.quad_rows(d), o, stitch.quad_rows(march)])
+        else:
+            wp.launch(stitch.march_map, dim=tiles, device=device, inputs=[run, CAP, TILE], outputs=[d, o, march])
+        assert (d.numpy() == np.float32(stitch.FAR_SENTINEL)).all() and not o.numpy().any()
+        got.append(march.numpy())
+    assert (got[0] < -1.0).any() and (got[0] > 0).any()
+    np.testing.assert_array_equal(got[0].view(np.uint32), got[1].view(np.uint32))
+    with pytest.raises(ValueError, match="width divisible by 4"):
+        stitch.quad_rows(wp.zeros((4, 6), dtype=wp.float32, device=device))
 
 
 def test_march_map_across_the_seam_and_at_the_poles(device, rng):

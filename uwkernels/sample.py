@@ -212,11 +212,12 @@ def inverse_gains(gains) -> np.ndarray:
     return (1.0 / np.asarray(gains, dtype=np.float64)).astype(np.float32)
 
 
-# 1: where a frame's rows hold a whole number of 4-byte words (width a multiple of 4, contiguous, aligned), the
-# preparation runs one thread per four pixels, their twelve bytes in three word loads (``frame_words``,
-# ``prepare_images_quads``, ``prepare_textures_quads``): the thread's index arithmetic and the launch's
-# division of the thread index into (camera, row, column) are shared by four pixels. 0: a thread per pixel,
-# three byte loads. The same texels to the bit.
+# 1: on the CPU, where a frame's rows hold a whole number of 4-byte words (width a multiple of 4, contiguous,
+# aligned), the preparation runs one thread per four pixels, their twelve bytes in three word loads
+# (``frame_words``, ``prepare_images_quads``): 0.46 to 0.54 of the per-pixel kernel's time there (2-core EPYC,
+# four 608x608 frames). 0: a thread per pixel, three byte loads, as on CUDA always: on an H200 the same layout
+# into the textures took 0.101 against 0.047 ms at the published setting (each thread's four surface stores
+# left the warp's stores four texels apart; profiling/results/2026-12-24-h200-consume). The same texels.
 PREPARE_QUADS = 1
 
 
@@ -275,9 +276,9 @@ def _quad_colours(words: wp.array3d(dtype=wp.uint32), inv_gain: wp.array(dtype=w
 def frame_words(frames: wp.array):
     """The (ncam, H, W, 3) uint8 frames as (ncam, H, 3 W / 4) uint32 words, four pixels to three words, a view
     of the same memory (valid while ``frames`` lives), or None where the layout does not allow it: the width
-    not a multiple of 4, the array not contiguous or not 4-byte aligned, or PREPARE_QUADS off."""
+    not a multiple of 4, the array not contiguous or not 4-byte aligned, on CUDA, or PREPARE_QUADS off."""
     n, h, w, _ = frames.shape
-    if not PREPARE_QUADS or w % 4 or not frames.is_contiguous or frames.ptr % 4:
+    if not PREPARE_QUADS or frames.device.is_cuda or w % 4 or not frames.is_contiguous or frames.ptr % 4:
         return None
     return wp.array(ptr=frames.ptr, shape=(n, h, 3 * w // 4), dtype=wp.uint32, device=frames.device)
 
@@ -330,37 +331,16 @@ def prepare_images_quads(words: wp.array3d(dtype=wp.uint32), inv_gain: wp.array(
     store_texel(out, c, y, x + 3, e)
 
 
-@wp.kernel(enable_backward=False)
-def prepare_textures_quads(words: wp.array3d(dtype=wp.uint32), inv_gain: wp.array(dtype=wp.vec3),
-                           vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int,
-                           surfaces: wp.array(dtype=wp.uint64)):
-    """``prepare_textures`` one thread per four pixels of a row, from the frames' words (``frame_words``),
-    launched (ncam, H, W / 4): the same texels."""
-    c, y, q = wp.tid()
-    if c < surfaces.shape[0]:
-        a, b, d, e = _quad_colours(words, inv_gain, vignetting, use_vignetting, c, y, q)
-        s = surfaces[c]
-        x = 4 * q
-        _surface_store(s, x, y, half_texel(a))
-        _surface_store(s, x + 1, y, half_texel(b))
-        _surface_store(s, x + 2, y, half_texel(d))
-        _surface_store(s, x + 3, y, half_texel(e))
-
-
 def launch_prepare(frames: wp.array, inv_gain: wp.array, vignetting: wp.array, use_vignetting: int, device,
                    images: wp.array | None = None, surfaces: wp.array | None = None) -> None:
-    """The frames prepared into ``images`` (``prepare_images``) or, given ``surfaces``, into the textures
-    behind them (``prepare_textures``), a thread per four pixels where ``frame_words`` allows it, else per
-    pixel."""
+    """The frames prepared into ``images`` (``prepare_images``; a thread per four pixels where ``frame_words``
+    allows it) or, given ``surfaces``, into the textures behind them (``prepare_textures``)."""
     inputs = [inv_gain, vignetting, use_vignetting]
     n, h, w, _ = frames.shape
-    words = frame_words(frames)
     if surfaces is not None:
-        if words is not None:
-            wp.launch(prepare_textures_quads, dim=(n, h, w // 4), device=device, inputs=[words, *inputs, surfaces])
-        else:
-            wp.launch(prepare_textures, dim=(n, h, w), device=device, inputs=[frames, *inputs, surfaces])
+        wp.launch(prepare_textures, dim=(n, h, w), device=device, inputs=[frames, *inputs, surfaces])
         return
+    words = frame_words(frames)
     if words is not None:
         wp.launch(prepare_images_quads, dim=(n, h, w // 4), device=device, inputs=[words, *inputs], outputs=[images])
     else:

@@ -173,16 +173,17 @@ DEVICE_SWEEP_NODES = {"cpu": 0, "cuda": 0}
 
 # 1: where the blend reads the blend table, the inpainting and the blend are one pass (``stitch.inpaint_and_blend``,
 # in the blend stage: one launch and one read of the panorama's distances fewer); 0: the inpainting's kernel in
-# the rasterisation stage, then the blend's. The same panorama (to the bit on the CPU). Not yet timed on a GPU:
-# off until it is (``bench_stitch --set pipeline.stitching.stitcher.INPAINT_WITH_BLEND=1``). sm_90: 56
-# registers, a 48-byte frame (the inpainting alone 56 and 32, the blend 48 and 32).
-INPAINT_WITH_BLEND = 0
+# the rasterisation stage, then the blend's. The same panorama (to the bit on the CPU). On an H200 (published
+# frame, graph replay, two runs each; profiling/results/2026-12-24-h200-consume): 1.1066 and 1.1095 ms against
+# 1.1261 and 1.1260 with the two passes.
+INPAINT_WITH_BLEND = 1
 
 # 1: the blend writes every pixel's 3-D point each frame (``StitchOutput.points``); 0: the frame makes none, and
 # ``Stitcher.points_device`` makes the last frame's from its distances when asked (``stitch.panorama_points``,
 # outside the frame's graph: the same points, to the bit): most frames of a live run are shown or saved
 # without their point cloud, whose 24 MB at the published setting the blend would write and the trigonometry
-# of whose directions it would evaluate every frame.
+# of whose directions it would evaluate every frame. On an H200 (published frame, two runs each; same results):
+# 1.1261 and 1.1260 ms against 1.1395 and 1.1382 with the points in the frame.
 POINTS_IN_FRAME = 0
 
 # The configuration fields the plan depends on (the others only change the per-frame kernels).
@@ -574,9 +575,8 @@ class Stitcher:
                       inputs=[self.depth_buffer, self.tile], outputs=[self.occupied])
             wp.launch(stitch.empty_rows, dim=self.occupied.shape, device=dev, inputs=[self.occupied, self.skip_cap],
                       outputs=[self.empty_run])
-            wp.launch(stitch.march_map, dim=self.occupied.shape, device=dev,  # the depth buffer consumed
-                      inputs=[self.empty_run, self.skip_cap, self.tile],
-                      outputs=[self.depth_buffer, self.occupied, self.march])
+            stitch.launch_march_map(self.empty_run, self.skip_cap, self.tile, self.depth_buffer, self.occupied,
+                                    self.march, dev)  # the depth buffer and the occupancy consumed
             self._drawn = False
             if not fused_blend:
                 bands.launch_rows(stitch.inpaint_parallax_planned, (H, W), inpainting, [self.pano_distance], dev, nb)

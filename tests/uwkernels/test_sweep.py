@@ -180,13 +180,17 @@ def test_prepare_by_quads_gives_the_texels_of_a_thread_per_pixel(device, rng, dt
     inv_gain = wp.array(sample.inverse_gains(rng.uniform(0.5, 2.0, (ncam, 3))), dtype=wp.vec3, device=device)
     vig = wp.array(_vignetting(rng, ncam, h, w), dtype=wp.float32, device=device)
     words = sample.frame_words(raw)
-    assert words is not None and words.shape == (ncam, h, 27) and words.ptr == raw.ptr
+    if device != "cpu":  # a thread per pixel on CUDA
+        assert words is None
+        words = wp.array(ptr=raw.ptr, shape=(ncam, h, 27), dtype=wp.uint32, device=device)
+    assert words.shape == (ncam, h, 27) and words.ptr == raw.ptr
     for use in (0, 1):
         want = wp.zeros((ncam, h, w), dtype=dtype, device=device)
         got = wp.zeros((ncam, h, w), dtype=dtype, device=device)
         wp.launch(sample.prepare_images, dim=want.shape, inputs=[raw, inv_gain, vig, use], outputs=[want],
                   device=device)
-        sample.launch_prepare(raw, inv_gain, vig, use, device, images=got)
+        wp.launch(sample.prepare_images_quads, dim=(ncam, h, w // 4), inputs=[words, inv_gain, vig, use],
+                  outputs=[got], device=device)
         a, b = want.numpy(), got.numpy()
         assert np.abs(a).max() > 100
         assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), use
@@ -210,8 +214,7 @@ def test_prepare_writes_the_textures_through_their_surfaces(device, rng, w):
     """``prepare_textures`` writes the float16 texels of ``prepare_images`` (gains and vignetting applied)
     into each camera's texture through its surface on CUDA, to the bit, with no image array; on the CPU there
     are no surfaces and the kernel leaves the textures alone: ``fill_textures`` copies prepared images in.
-    ``launch_prepare`` runs it a thread per pixel at a width of 37, and per four pixels
-    (``prepare_textures_quads``) at 36."""
+    ``launch_prepare`` runs it a thread per pixel at either width (37, 36)."""
     ncam, h = 3, 23
     raw = wp.array(rng.integers(0, 256, (ncam, h, w, 3)).astype(np.uint8), dtype=wp.uint8, device=device)
     inv_gain = wp.array(sample.inverse_gains(rng.uniform(0.7, 1.3, (ncam, 3))), dtype=wp.vec3, device=device)
@@ -222,7 +225,6 @@ def test_prepare_writes_the_textures_through_their_surfaces(device, rng, w):
     sample.fill_textures(textures, wp.zeros((ncam, h, w), dtype=wp.vec4h, device=device))
     surfaces = sample.texture_surfaces(textures)
     assert surfaces.shape == ((ncam,) if device != "cpu" else (0,))
-    assert (sample.frame_words(raw) is not None) == (w % 4 == 0)
     sample.launch_prepare(raw, inv_gain, vig, 1, device, surfaces=surfaces)
     texels = want.numpy()
     assert np.abs(texels).max() > 100

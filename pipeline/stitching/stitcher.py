@@ -196,9 +196,9 @@ class StitchOutput:
     """Per-frame results on the device (views into the stitcher's buffers: copy before the next call).
 
     rgb (H, W, 3) uint8 equirectangular panorama; distance (H, W) float32 metres from the panorama centre
-    (0 = unknown); points (H, W) vec3 rig-frame points; reference_distance[r] (M, M) float32 distance along
-    each reference grid cell's water ray (0 = unknown), points None where the frame made none
-    (``POINTS_IN_FRAME`` 0: ``Stitcher.points_device`` makes them); measured (H, W) float32 the distances the references
+    (0 = unknown); points (H, W) vec3 rig-frame points where the frame's blend wrote them (``POINTS_IN_FRAME``),
+    else None (``Stitcher.points_device`` makes them); reference_distance[r] (M, M) float32 distance along each
+    reference grid cell's water ray (0 = unknown); measured (H, W) float32 the distances the references
     measured, before the inpainting filled the holes, where positive (zero or negative where none: ``distance``
     there is inpainted or unknown; the inpainting's march map, ``stitch.march_map``)."""
 
@@ -547,7 +547,7 @@ class Stitcher:
         points = int(POINTS_IN_FRAME != 0)
         self._points_in_frame = bool(points)
 
-        def prepare():  # a thread per four pixels where the frames' rows allow it (sample.frame_words)
+        def prepare():  # on the CPU a thread per four pixels where the frames' rows allow it (sample.frame_words)
             inputs = [frames, self.inv_gains, self.vignetting, 1 if cfg.vignetting is not None else 0]
             if self.images is None:  # CUDA textures: prepared straight into them
                 sample.launch_prepare(*inputs, dev, surfaces=self.surfaces)
@@ -694,5 +694,5 @@ class Stitcher:
         self.check_frames(stack)
         out = self(wp.array(stack, dtype=wp.uint8, device=self.device))
         return dict(rgb=out.rgb.numpy()[..., ::-1].copy(), distance=out.distance.numpy().copy(),
-                    points=self.points_device().numpy().copy(), reference_distance=[d.numpy().copy() for d in out.reference_distance],
-                    measured=self.measured_mask())
+                    points=self.points_device().numpy().copy(),
+                    reference_distance=[d.numpy().copy() for d in out.reference_distance], measured=self.measured_mask())

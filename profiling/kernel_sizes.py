@@ -94,8 +94,8 @@ def exercise(sweep_nodes: int = 0) -> None:
                       cost_precision=coststore.CUDA_PRECISION)
     bench_stitch.run("cpu", "tiny", **cuda_frame)
     saved = stitcher.INPAINT_WITH_BLEND
-    try:  # and the inpainting with the blend, which no default runs yet
-        stitcher.INPAINT_WITH_BLEND = 1
+    try:  # and the other of the inpainting's two layouts (in the blend's pass, or a pass of its own)
+        stitcher.INPAINT_WITH_BLEND = 0 if saved else 1
         bench_stitch.run("cpu", "tiny", **cuda_frame)
     finally:
         stitcher.INPAINT_WITH_BLEND = saved

@@ -759,10 +759,12 @@ def march_map_rows(run: wp.array2d(dtype=wp.uint8), cap: int, depth: wp.array2d(
 
 
 def quad_rows(a: wp.array) -> wp.array:
-    """An (H, W) float32 array (W a multiple of 4, contiguous) seen as (H, W / 4) vec4: the same memory."""
+    """An (H, W) float32 array (W a multiple of 4, contiguous, 16-byte aligned) seen as (H, W / 4) vec4: the same
+    memory."""
     h, w = a.shape
-    if w % 4 or not a.is_contiguous:
-        raise ValueError(f"a quad-row view needs a contiguous array of a width divisible by 4, got {a.shape}")
+    if w % 4 or not a.is_contiguous or a.ptr % 16:
+        raise ValueError(f"a quad-row view needs a contiguous, 16-byte aligned array of a width divisible by 4, "
+                         f"got {a.shape} at {a.ptr:#x}")
     return wp.array(ptr=a.ptr, shape=(h, w // 4), dtype=wp.vec4, device=a.device)
 
 

@@ -337,6 +337,11 @@ def test_march_map_by_rows_equals_the_scalar_march_map(device, rng, rows):
     np.testing.assert_array_equal(got[0].view(np.uint32), got[1].view(np.uint32))
     with pytest.raises(ValueError, match="width divisible by 4"):
         stitch.quad_rows(wp.zeros((4, 6), dtype=wp.float32, device=device))
+    with pytest.raises(ValueError, match="16-byte aligned"):  # a view one float in
+        stitch.quad_rows(wp.zeros((4, 9), dtype=wp.float32, device=device)[:, 1:])
+    with pytest.raises(ValueError, match="16-byte aligned"):
+        flat = wp.zeros(33, dtype=wp.float32, device=device)
+        stitch.quad_rows(wp.array(ptr=flat.ptr + 4, shape=(4, 8), dtype=wp.float32, device=device))
 
 
 def test_march_map_across_the_seam_and_at_the_poles(device, rng):

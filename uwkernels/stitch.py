@@ -679,8 +679,8 @@ def tile_reach(d: int, tile: int, col: int, row: int, height: int):
 
 
 # 1: for tiles of 4 pixels the march map runs ``march_map_rows`` (a tile's rows as 16-byte vectors), 0: the scalar
-# ``march_map``. The same values. On an H200 the scalar kernel took 35 µs with the clear of the depth buffer
-# (18.5 without it; profiling/results/2026-12-24-h200-consume); the vector rows are not yet timed on a GPU.
+# ``march_map``. The same values. On an H200, published frame: 20.8 µs by rows against 35.4 for the scalar kernel,
+# the frame 1.036 ms against 1.048 and 1.052 (profiling/results/2026-12-24-h200-landed).
 MARCH_MAP_ROWS = 1
 
 

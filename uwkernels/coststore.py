@@ -356,10 +356,11 @@ def encode(values: np.ndarray, precision: str) -> np.ndarray:
     if precision in PACKED:
         return pack(encode(v, PACKED[precision]))
     if precision == "fixed16":
-        return np.clip(np.floor(v * np.float32(FIXED_STEPS) + np.float32(0.5)), 0, _FIXED_MAX).astype(np.uint16)
+        code = np.floor(v * np.float32(FIXED_STEPS) + np.float32(0.5))
+        return np.clip(np.where(np.isnan(code), 0, code), 0, _FIXED_MAX).astype(np.uint16)  # NaN: 0, as the kernels
     if precision == "sqrt8":
-        code = np.sqrt(np.maximum(v, np.float32(0))) * np.float32(SQRT_STEPS) + np.float32(0.5)
-        return np.clip(np.floor(code), 0, _SQRT_MAX).astype(np.uint8)
+        code = np.floor(np.sqrt(np.maximum(v, np.float32(0))) * np.float32(SQRT_STEPS) + np.float32(0.5))
+        return np.clip(np.where(np.isnan(code), 0, code), 0, _SQRT_MAX).astype(np.uint8)
     return v.astype(np.float16 if precision == "half" else np.float32)  # astype copies
 
 

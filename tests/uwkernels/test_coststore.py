@@ -82,6 +82,52 @@ def test_store_and_load_match_numpy(device, rng, precision):
         assert err[big].mean() < 0.5 * half_err.mean()
 
 
+@pytest.mark.parametrize("precision", ["fixed16", "sqrt8", "fixed16x4", "sqrt8x4"])
+def test_every_code_boundary_stores_as_numpy(device, rng, precision):
+    """Every code's rounding boundary, exactly and one float either side (a cost whose code is rounded half up:
+    (k - 1/2) / 256, or ((k - 1/2) / 16)^2 in the root), NaN, both infinities, zeros of either sign and the
+    smallest subnormal store as ``encode`` gives them (the clamped y = root * steps + 1/2 truncated; NaN clamps
+    to 0 on every device): k at a boundary and above it; below it k - 1, or k where
+    y rounds up to k in float32 (float64 reference); NaN and below zero 0, above the range the top code."""
+    codes = np.arange(1, 65536 if precision.startswith("fixed16") else 256, dtype=np.float64)
+    if precision.startswith("fixed16"):
+        ties = ((codes - 0.5) / coststore.FIXED_STEPS).astype(np.float32)
+    else:
+        ties = (((codes - 0.5) / coststore.SQRT_STEPS) ** 2).astype(np.float32)
+    exact = (codes - 0.5) / coststore.FIXED_STEPS if precision.startswith("fixed16") else \
+        ((codes - 0.5) / coststore.SQRT_STEPS) ** 2
+    assert np.array_equal(ties.astype(np.float64), exact)  # the boundaries are exact in float32
+    below = np.nextafter(ties, np.float32(-np.inf))
+    above = np.nextafter(ties, np.float32(np.inf))
+    edges = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 1e-45, -1e-45, 1e30, -1e30], dtype=np.float32)
+    v = np.concatenate([ties, below, above, edges])
+    v = np.concatenate([v, np.zeros((-len(v)) % 64, np.float32)])
+    v = rng.permutation(v).reshape(4, 16, -1)
+    dtype = coststore.dtype_of(precision)
+    stored = coststore.empty(v.shape[0], *v.shape[1:], dtype, device)
+    back = wp.zeros(v.shape, dtype=wp.float32, device=device)
+    wp.launch(_round_trip, dim=stored.shape, inputs=[wp.array(v, device=device)], outputs=[stored, back],
+              device=device)
+    enc = coststore.encode(v, precision)
+    np.testing.assert_array_equal(stored.numpy(), enc)
+    flat = coststore.unpack(enc) if precision.endswith("x4") else enc
+    top = 65535 if precision.startswith("fixed16") else 255
+    by_value = {float(c): int(k) for c, k in zip(v.reshape(-1), flat.reshape(-1)) if not np.isnan(c)}
+    steps = coststore.FIXED_STEPS if precision.startswith("fixed16") else coststore.SQRT_STEPS
+    root = below if precision.startswith("fixed16") else np.sqrt(below)  # float32's correctly rounded root
+    rounds_up = (root.astype(np.float64) * steps + 0.5).astype(np.float32) >= codes
+    # the float32 sum reaches the code only for the smallest fixed16 codes, and for about 2 in 5 sqrt8 codes, whose
+    # root halves the one float's step below the boundary
+    assert rounds_up.mean() < (0.01 if precision.startswith("fixed16") else 0.5)
+    assert all(by_value[float(t)] == int(k) and by_value[float(a)] == int(k) and by_value[float(b)] == int(k) - 1 + u
+               for t, a, b, k, u in zip(ties, above, below, codes, rounds_up))
+    nan_codes = flat.reshape(-1)[np.isnan(v.reshape(-1))]
+    assert nan_codes.size == 1 and nan_codes[0] == 0
+    big = float(np.float32(1e30))
+    assert by_value[np.inf] == top and by_value[big] == top and by_value[-np.inf] == 0 and by_value[-big] == 0
+    assert by_value[0.0] == 0 and by_value[float(np.float32(1e-45))] == 0
+
+
 def test_every_fixed16_code_decodes_exactly(device, rng):
     """All 65536 fixed16 codes, alone (uint16) and in each of a fixed16x4 word's four places (shuffled, so
     that every place holds every code once), load as code / 256 exactly (float64 reference), over the whole

@@ -228,12 +228,24 @@ def prepared_colour(b: float, g: float, r: float, inv_gain: wp.array(dtype=wp.ve
     """The prepared RGB (``prepare_images``) of camera c's pixel (x, y) of BGR levels (b, g, r) in an h x w
     frame: gain and vignetting divided out (times the camera's inverse gains and one reciprocal of the
     vignetting: no division per channel)."""
-    rgb = wp.cw_mul(wp.vec3(r, g, b), inv_gain[c])
+    k = wp.vec3(0.0)
+    centre = wp.vec2(0.0)
     if use_vignetting != 0:
-        dx = float(x) - vignetting[c, 3]
-        dy = float(y) - vignetting[c, 4]
+        k = wp.vec3(vignetting[c, 0], vignetting[c, 1], vignetting[c, 2])
+        centre = wp.vec2(vignetting[c, 3], vignetting[c, 4])
+    return _corrected(b, g, r, inv_gain[c], use_vignetting, k, centre, y, x, h, w)
+
+
+@wp.func
+def _corrected(b: float, g: float, r: float, inv_gain: wp.vec3, use_vignetting: int, k: wp.vec3, centre: wp.vec2,
+               y: int, x: int, h: float, w: float):
+    """``prepared_colour`` with the camera's inverse gains, vignetting coefficients k and centre loaded."""
+    rgb = wp.cw_mul(wp.vec3(r, g, b), inv_gain)
+    if use_vignetting != 0:
+        dx = float(x) - centre[0]
+        dy = float(y) - centre[1]
         r2 = (dx * dx + dy * dy) / (0.25 * (w * w + h * h))
-        v = 1.0 + r2 * (vignetting[c, 0] + r2 * (vignetting[c, 1] + r2 * vignetting[c, 2]))
+        v = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * k[2]))
         rgb = rgb * (1.0 / wp.max(v, 1.0e-3))
     return rgb
 
@@ -317,6 +329,60 @@ def prepare_textures(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=w
         _surface_store(surfaces[c], x, y, half_texel(_prepared(raw, inv_gain, vignetting, use_vignetting, c, y, x)))
 
 
+# 4: on CUDA, the preparation into the textures runs a thread per four pixels of a column (``prepare_textures_rows``);
+# 1: a thread per pixel (``prepare_textures``). A thread per pixel spends most of its instructions on its own launch
+# index (three 64-bit divisions by the launch's extents) and on loading the camera's corrections; a warp stores
+# 32 neighbouring texels of one row either way. Not yet timed on a GPU.
+PREPARE_ROWS = 4
+
+
+@wp.func
+def _column_bgr(raw: wp.array4d(dtype=wp.uint8), c: int, y: int, x: int):
+    """Camera c's BGR levels at (x, y), row y clamped into the frame (its store is the caller's to skip)."""
+    row = wp.min(y, raw.shape[1] - 1)
+    return wp.vec3(float(raw[c, row, x, 0]), float(raw[c, row, x, 1]), float(raw[c, row, x, 2]))
+
+
+@wp.func
+def _column_texel(bgr: wp.vec3, inv_gain: wp.vec3, use_vignetting: int, k: wp.vec3, centre: wp.vec2, y: int, x: int,
+                  h: float, w: float):
+    return half_texel(_corrected(bgr[0], bgr[1], bgr[2], inv_gain, use_vignetting, k, centre, y, x, h, w))
+
+
+@wp.kernel(enable_backward=False)
+def prepare_textures_rows(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=wp.vec3),
+                          vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int,
+                          surfaces: wp.array(dtype=wp.uint64)):
+    """``prepare_textures`` a thread per four pixels of a column, launched (ncam, ceil(H / 4), W): pixels
+    (x, 4 b + i), i < 4, of camera c, the camera's corrections loaded once and the four pixels' twelve bytes
+    loaded together, before the first branch or store (a surface store is an ordering point the loads after it
+    cannot pass). The same texels; on the CPU, as ``prepare_textures``, nothing."""
+    c, b, x = wp.tid()
+    if c < surfaces.shape[0]:
+        gain = inv_gain[c]
+        k = wp.vec3(0.0)
+        centre = wp.vec2(0.0)
+        if use_vignetting != 0:
+            k = wp.vec3(vignetting[c, 0], vignetting[c, 1], vignetting[c, 2])
+            centre = wp.vec2(vignetting[c, 3], vignetting[c, 4])
+        y = 4 * b
+        p0 = _column_bgr(raw, c, y, x)  # the twelve bytes loaded together, before any branch or store
+        p1 = _column_bgr(raw, c, y + 1, x)
+        p2 = _column_bgr(raw, c, y + 2, x)
+        p3 = _column_bgr(raw, c, y + 3, x)
+        surface = surfaces[c]
+        h = raw.shape[1]
+        fh = float(h)
+        fw = float(raw.shape[2])
+        _surface_store(surface, x, y, _column_texel(p0, gain, use_vignetting, k, centre, y, x, fh, fw))
+        if y + 1 < h:
+            _surface_store(surface, x, y + 1, _column_texel(p1, gain, use_vignetting, k, centre, y + 1, x, fh, fw))
+        if y + 2 < h:
+            _surface_store(surface, x, y + 2, _column_texel(p2, gain, use_vignetting, k, centre, y + 2, x, fh, fw))
+        if y + 3 < h:
+            _surface_store(surface, x, y + 3, _column_texel(p3, gain, use_vignetting, k, centre, y + 3, x, fh, fw))
+
+
 @wp.kernel(enable_backward=False)
 def prepare_images_quads(words: wp.array3d(dtype=wp.uint32), inv_gain: wp.array(dtype=wp.vec3),
                          vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int, out: wp.array3d(dtype=Any)):
@@ -332,13 +398,20 @@ def prepare_images_quads(words: wp.array3d(dtype=wp.uint32), inv_gain: wp.array(
 
 
 def launch_prepare(frames: wp.array, inv_gain: wp.array, vignetting: wp.array, use_vignetting: int, device,
-                   images: wp.array | None = None, surfaces: wp.array | None = None) -> None:
+                   images: wp.array | None = None, surfaces: wp.array | None = None, rows: int | None = None) -> None:
     """The frames prepared into ``images`` (``prepare_images``; a thread per four pixels where ``frame_words``
-    allows it) or, given ``surfaces``, into the textures behind them (``prepare_textures``)."""
+    allows it) or, given ``surfaces``, into the textures behind them (``prepare_textures``, or
+    ``prepare_textures_rows`` where ``rows`` (default PREPARE_ROWS) is 4)."""
     inputs = [inv_gain, vignetting, use_vignetting]
     n, h, w, _ = frames.shape
     if surfaces is not None:
-        wp.launch(prepare_textures, dim=(n, h, w), device=device, inputs=[frames, *inputs, surfaces])
+        rows = PREPARE_ROWS if rows is None else int(rows)
+        if rows not in (1, 4):
+            raise ValueError(f"the preparation into the textures takes 1 or 4 rows a thread, got {rows}")
+        if rows == 4:
+            wp.launch(prepare_textures_rows, dim=(n, -(-h // 4), w), device=device, inputs=[frames, *inputs, surfaces])
+        else:
+            wp.launch(prepare_textures, dim=(n, h, w), device=device, inputs=[frames, *inputs, surfaces])
         return
     words = frame_words(frames)
     if words is not None:

@@ -209,12 +209,13 @@ def test_prepare_by_quads_gives_the_texels_of_a_thread_per_pixel(device, rng, dt
     assert np.array_equal(want.numpy().view(np.uint8), got.numpy().view(np.uint8))
 
 
-@pytest.mark.parametrize("w", (37, 36))
-def test_prepare_writes_the_textures_through_their_surfaces(device, rng, w):
+@pytest.mark.parametrize("w,rows", ((37, 1), (36, 1), (37, 4), (36, 4)))
+def test_prepare_writes_the_textures_through_their_surfaces(device, rng, w, rows):
     """``prepare_textures`` writes the float16 texels of ``prepare_images`` (gains and vignetting applied)
     into each camera's texture through its surface on CUDA, to the bit, with no image array; on the CPU there
     are no surfaces and the kernel leaves the textures alone: ``fill_textures`` copies prepared images in.
-    ``launch_prepare`` runs it a thread per pixel at either width (37, 36)."""
+    ``launch_prepare`` runs it a thread per pixel at either width (37, 36), or a thread per four pixels of a
+    column (``prepare_textures_rows``, rows 4; 23 rows, not a multiple of 4)."""
     ncam, h = 3, 23
     raw = wp.array(rng.integers(0, 256, (ncam, h, w, 3)).astype(np.uint8), dtype=wp.uint8, device=device)
     inv_gain = wp.array(sample.inverse_gains(rng.uniform(0.7, 1.3, (ncam, 3))), dtype=wp.vec3, device=device)
@@ -225,7 +226,7 @@ def test_prepare_writes_the_textures_through_their_surfaces(device, rng, w):
     sample.fill_textures(textures, wp.zeros((ncam, h, w), dtype=wp.vec4h, device=device))
     surfaces = sample.texture_surfaces(textures)
     assert surfaces.shape == ((ncam,) if device != "cpu" else (0,))
-    sample.launch_prepare(raw, inv_gain, vig, 1, device, surfaces=surfaces)
+    sample.launch_prepare(raw, inv_gain, vig, 1, device, surfaces=surfaces, rows=rows)
     texels = want.numpy()
     assert np.abs(texels).max() > 100
     back = wp.zeros((h, w, 4), dtype=wp.float16, device=device)

@@ -26,6 +26,12 @@ def _signature(kernel, args, dev) -> tuple:
     return (id(kernel), dev.alias, tuple(getattr(a, "dtype", type(a)) for a in args))
 
 
+# Threads per block of the row-band launches on CUDA (Warp's default: 256). A block's resources are freed when its
+# last warp ends, so where the threads' work varies (the marches of the inpainting, the matching's unseen cells)
+# smaller blocks leave fewer warps' places idle. Not yet timed on a GPU.
+CUDA_BLOCK_DIM = 256
+
+
 def default_bands(device) -> int:
     """The CPU count on the CPU, 1 on CUDA."""
     return 1 if wp.get_device(device).is_cuda else (os.cpu_count() or 1)
@@ -45,7 +51,8 @@ def launch_rows(kernel, dim, inputs, outputs, device, bands: int, row_axis: int 
     # One launch on CUDA, and while a graph is captured (a CPU capture records the calling thread's launches).
     n = 1 if dev.is_cuda or dev.is_capturing else max(1, min(int(bands), rows))
     if n == 1:
-        wp.launch(kernel, dim=dim, inputs=[*inputs, 0], outputs=outputs, device=dev)
+        block = {"block_dim": int(CUDA_BLOCK_DIM)} if dev.is_cuda else {}
+        wp.launch(kernel, dim=dim, inputs=[*inputs, 0], outputs=outputs, device=dev, **block)
         return
     edges = np.linspace(0, rows, n + 1).round().astype(int)
 

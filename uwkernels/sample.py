@@ -332,7 +332,9 @@ def prepare_textures(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=w
 # 4: on CUDA, the preparation into the textures runs a thread per four pixels of a column (``prepare_textures_rows``);
 # 1: a thread per pixel (``prepare_textures``). A thread per pixel spends most of its instructions on its own launch
 # index (three 64-bit divisions by the launch's extents) and on loading the camera's corrections; a warp stores
-# 32 neighbouring texels of one row either way. Not yet timed on a GPU.
+# 32 neighbouring texels of one row either way. H200 (profiling/results/2026-12-24-h200-rows): published frame
+# 1.0282 and 1.0279 ms against 1.0415 and 1.0423 a thread per pixel, full 1.3741 against 1.4006; the kernel
+# 42.6 against 51.3 µs.
 PREPARE_ROWS = 4
 
 

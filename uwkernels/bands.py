@@ -26,10 +26,13 @@ def _signature(kernel, args, dev) -> tuple:
     return (id(kernel), dev.alias, tuple(getattr(a, "dtype", type(a)) for a in args))
 
 
-# Threads per block of the row-band launches on CUDA (Warp's default: 256). A block's resources are freed when its
-# last warp ends, so where the threads' work varies (the marches of the inpainting, the matching's unseen cells)
-# smaller blocks leave fewer warps' places idle. Not yet timed on a GPU.
-CUDA_BLOCK_DIM = 256
+# Threads per block of the row-band launches on CUDA (Warp's default: 256): the matching, the pyramid's levels, the
+# selection, the inpainting and the blend. A block's resources are freed when its last warp ends, so where the
+# threads' work varies (the marches of the inpainting, the matching's unseen cells) smaller blocks leave fewer
+# warps' places idle. H200, published frame (profiling/results/2026-12-24-h200-blocks): 0.979 ms in blocks of
+# 128, 0.988 of 64, 1.025 of 256; full setting 1.312 against 1.366 ms. By kernel (128 against 256): the inpainting
+# and blend 218 against 240 µs, the selection 118 against 123, the matching 148 against 151.
+CUDA_BLOCK_DIM = 128
 
 
 def default_bands(device) -> int:

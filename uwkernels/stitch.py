@@ -345,6 +345,12 @@ LARGE_QUAD_PX = 0
 # The number of rasterise_deferred's groups of RASTER_LANES threads by device kind (on the CPU the launch is
 # one serial loop: a few suffice).
 DEFERRED_GROUPS = {"cuda": 2048, "cpu": 4}
+# Threads per block of ``rasterise_reference`` on CUDA (0: Warp's 256). Its quads draw from none to many pixels
+# each, so its warps end at very different times (Nsight Compute, H200, published frame: 32 % of the warps'
+# places occupied where its registers allow 50 %). H200, with the row-band launches in blocks of 128
+# (profiling/results/2026-12-24-h200-final): published frame 0.9767 and 0.9757 ms against 0.9827 and 0.9798 at
+# 256, full setting 1.3105 against 1.3139.
+RASTER_BLOCK_DIM = 128
 
 
 def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_bits: wp.array,
@@ -361,8 +367,9 @@ def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_
     device = wp.get_device(device)
     vertex = as_planes(vertex)
     if large_px <= 0:
+        block = {"block_dim": RASTER_BLOCK_DIM} if device.is_cuda and RASTER_BLOCK_DIM > 0 else {}
         wp.launch(rasterise_reference, dim=vertex.shape, device=device, inputs=[vertex, max_ratio, max_span],
-                  outputs=[depth_bits])
+                  outputs=[depth_bits], **block)
         return
     counts.zero_()
     height, width = depth_bits.shape

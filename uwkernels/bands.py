@@ -2,8 +2,9 @@
 
 Warp runs each CPU launch on one core (and releases the GIL while it runs), so a kernel over an image is
 split into bands of rows launched from threads, one per core. The kernel takes the band's first row as
-its last input (``row0``) and adds it to its row index; on CUDA it is one launch with row0 = 0. Only for
-kernels whose threads write their own cells (no scatter, no atomics across rows).
+its last input (``row0``) and adds it to its row index; on CUDA it is one launch with row0 = 0, in blocks of
+``CUDA_BLOCK_DIM`` threads. Only for kernels whose threads write their own cells (no scatter, no atomics across
+rows).
 """
 
 from __future__ import annotations

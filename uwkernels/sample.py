@@ -222,24 +222,23 @@ PREPARE_QUADS = 1
 
 
 @wp.func
-def prepared_colour(b: float, g: float, r: float, inv_gain: wp.array(dtype=wp.vec3),
-                    vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int, c: int, y: int, x: int,
-                    h: float, w: float):
-    """The prepared RGB (``prepare_images``) of camera c's pixel (x, y) of BGR levels (b, g, r) in an h x w
-    frame: gain and vignetting divided out (times the camera's inverse gains and one reciprocal of the
-    vignetting: no division per channel)."""
+def _corrections(inv_gain: wp.array(dtype=wp.vec3), vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int,
+                 c: int):
+    """Camera c's inverse gains, vignetting coefficients and vignetting centre (zeros where use_vignetting is 0)."""
     k = wp.vec3(0.0)
     centre = wp.vec2(0.0)
     if use_vignetting != 0:
         k = wp.vec3(vignetting[c, 0], vignetting[c, 1], vignetting[c, 2])
         centre = wp.vec2(vignetting[c, 3], vignetting[c, 4])
-    return _corrected(b, g, r, inv_gain[c], use_vignetting, k, centre, y, x, h, w)
+    return inv_gain[c], k, centre
 
 
 @wp.func
-def _corrected(b: float, g: float, r: float, inv_gain: wp.vec3, use_vignetting: int, k: wp.vec3, centre: wp.vec2,
-               y: int, x: int, h: float, w: float):
-    """``prepared_colour`` with the camera's inverse gains, vignetting coefficients k and centre loaded."""
+def prepared_colour(b: float, g: float, r: float, inv_gain: wp.vec3, use_vignetting: int, k: wp.vec3,
+                    centre: wp.vec2, y: int, x: int, h: float, w: float):
+    """The prepared RGB (``prepare_images``) of a camera's pixel (x, y) of BGR levels (b, g, r) in an h x w
+    frame, with the camera's ``_corrections``: gain and vignetting divided out (times the inverse gains and one
+    reciprocal of the vignetting: no division per channel)."""
     rgb = wp.cw_mul(wp.vec3(r, g, b), inv_gain)
     if use_vignetting != 0:
         dx = float(x) - centre[0]
@@ -254,8 +253,9 @@ def _corrected(b: float, g: float, r: float, inv_gain: wp.vec3, use_vignetting: 
 def _prepared(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dtype=wp.vec3),
               vignetting: wp.array2d(dtype=wp.float32), use_vignetting: int, c: int, y: int, x: int):
     """Texel (x, y) of camera c prepared (``prepared_colour``), its three bytes loaded one by one."""
-    return prepared_colour(float(raw[c, y, x, 0]), float(raw[c, y, x, 1]), float(raw[c, y, x, 2]), inv_gain,
-                           vignetting, use_vignetting, c, y, x, float(raw.shape[1]), float(raw.shape[2]))
+    gain, k, centre = _corrections(inv_gain, vignetting, use_vignetting, c)
+    return prepared_colour(float(raw[c, y, x, 0]), float(raw[c, y, x, 1]), float(raw[c, y, x, 2]), gain,
+                           use_vignetting, k, centre, y, x, float(raw.shape[1]), float(raw.shape[2]))
 
 
 @wp.func
@@ -275,14 +275,11 @@ def _quad_colours(words: wp.array3d(dtype=wp.uint32), inv_gain: wp.array(dtype=w
     h = float(words.shape[1])
     w = float(words.shape[2] / 3 * 4)
     x = 4 * q
-    return (prepared_colour(_byte(w0, 0), _byte(w0, 1), _byte(w0, 2), inv_gain, vignetting, use_vignetting, c, y,
-                            x, h, w),
-            prepared_colour(_byte(w0, 3), _byte(w1, 0), _byte(w1, 1), inv_gain, vignetting, use_vignetting, c, y,
-                            x + 1, h, w),
-            prepared_colour(_byte(w1, 2), _byte(w1, 3), _byte(w2, 0), inv_gain, vignetting, use_vignetting, c, y,
-                            x + 2, h, w),
-            prepared_colour(_byte(w2, 1), _byte(w2, 2), _byte(w2, 3), inv_gain, vignetting, use_vignetting, c, y,
-                            x + 3, h, w))
+    gain, k, centre = _corrections(inv_gain, vignetting, use_vignetting, c)
+    return (prepared_colour(_byte(w0, 0), _byte(w0, 1), _byte(w0, 2), gain, use_vignetting, k, centre, y, x, h, w),
+            prepared_colour(_byte(w0, 3), _byte(w1, 0), _byte(w1, 1), gain, use_vignetting, k, centre, y, x + 1, h, w),
+            prepared_colour(_byte(w1, 2), _byte(w1, 3), _byte(w2, 0), gain, use_vignetting, k, centre, y, x + 2, h, w),
+            prepared_colour(_byte(w2, 1), _byte(w2, 2), _byte(w2, 3), gain, use_vignetting, k, centre, y, x + 3, h, w))
 
 
 def frame_words(frames: wp.array):
@@ -348,7 +345,7 @@ def _column_bgr(raw: wp.array4d(dtype=wp.uint8), c: int, y: int, x: int):
 @wp.func
 def _column_texel(bgr: wp.vec3, inv_gain: wp.vec3, use_vignetting: int, k: wp.vec3, centre: wp.vec2, y: int, x: int,
                   h: float, w: float):
-    return half_texel(_corrected(bgr[0], bgr[1], bgr[2], inv_gain, use_vignetting, k, centre, y, x, h, w))
+    return half_texel(prepared_colour(bgr[0], bgr[1], bgr[2], inv_gain, use_vignetting, k, centre, y, x, h, w))
 
 
 @wp.kernel(enable_backward=False)
@@ -361,12 +358,7 @@ def prepare_textures_rows(raw: wp.array4d(dtype=wp.uint8), inv_gain: wp.array(dt
     cannot pass). The same texels; on the CPU, as ``prepare_textures``, nothing."""
     c, b, x = wp.tid()
     if c < surfaces.shape[0]:
-        gain = inv_gain[c]
-        k = wp.vec3(0.0)
-        centre = wp.vec2(0.0)
-        if use_vignetting != 0:
-            k = wp.vec3(vignetting[c, 0], vignetting[c, 1], vignetting[c, 2])
-            centre = wp.vec2(vignetting[c, 3], vignetting[c, 4])
+        gain, k, centre = _corrections(inv_gain, vignetting, use_vignetting, c)
         y = 4 * b
         p0 = _column_bgr(raw, c, y, x)  # the twelve bytes loaded together, before any branch or store
         p1 = _column_bgr(raw, c, y + 1, x)

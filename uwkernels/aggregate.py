@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 import warp as wp
 
-from .bands import as_planes, launch_rows
+from .bands import as_planes, cuda_block, launch_rows
 from . import coststore
 from .coststore import (element_address, element_bytes, load_element, load_element_at, offset_address, plane_bytes,
                         store_element, store_element_at)
@@ -583,12 +583,12 @@ class Pyramid:
             top = self.first_small - 1
             f = self.first_small
             elements = self.costs[0].shape[0]
-            block = {"block_dim": self.small_threads} if wp.get_device(self.device).is_cuda else {}
             wp.launch(small_levels[self.direct_for(f - 1)], dim=elements * self.small_threads, device=self.device,
-                      **block, inputs=[self.costs[f - 1], self.guides[f - 1], self.inv_i, self.inv_s,
-                                       self.small_geometry, self.small_threads, self.costs[f],
-                                       wp.uint64(self._small_costs.ptr), wp.uint64(self._small_guides.ptr),
-                                       wp.uint64(self._small_mixed.ptr)])
+                      **cuda_block(self.device, self.small_threads),
+                      inputs=[self.costs[f - 1], self.guides[f - 1], self.inv_i, self.inv_s,
+                              self.small_geometry, self.small_threads, self.costs[f],
+                              wp.uint64(self._small_costs.ptr), wp.uint64(self._small_guides.ptr),
+                              wp.uint64(self._small_mixed.ptr)])
             if f < last:
                 upper = self.mixed[f]
         for l in range(top, 0, -1):

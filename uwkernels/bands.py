@@ -36,6 +36,12 @@ def _signature(kernel, args, dev) -> tuple:
 CUDA_BLOCK_DIM = 128
 
 
+def cuda_block(device, threads: int) -> dict:
+    """``wp.launch``'s block size option: ``threads`` a block on a CUDA device where positive, else none (Warp's
+    default of 256 on CUDA; the CPU has no blocks)."""
+    return {"block_dim": int(threads)} if wp.get_device(device).is_cuda and threads > 0 else {}
+
+
 def default_bands(device) -> int:
     """The CPU count on the CPU, 1 on CUDA."""
     return 1 if wp.get_device(device).is_cuda else (os.cpu_count() or 1)
@@ -55,8 +61,7 @@ def launch_rows(kernel, dim, inputs, outputs, device, bands: int, row_axis: int 
     # One launch on CUDA, and while a graph is captured (a CPU capture records the calling thread's launches).
     n = 1 if dev.is_cuda or dev.is_capturing else max(1, min(int(bands), rows))
     if n == 1:
-        block = {"block_dim": int(CUDA_BLOCK_DIM)} if dev.is_cuda else {}
-        wp.launch(kernel, dim=dim, inputs=[*inputs, 0], outputs=outputs, device=dev, **block)
+        wp.launch(kernel, dim=dim, inputs=[*inputs, 0], outputs=outputs, device=dev, **cuda_block(dev, CUDA_BLOCK_DIM))
         return
     edges = np.linspace(0, rows, n + 1).round().astype(int)
 

@@ -24,7 +24,7 @@ from typing import Any
 import warp as wp
 
 from . import camera as camera_mod
-from .bands import as_planes
+from .bands import as_planes, cuda_block
 from .equirect import dir_to_pixel, pixel_to_dir
 from .mathutil import catmull_rom
 from .sample import bilinear
@@ -367,9 +367,8 @@ def launch_rasterise(vertex: wp.array, max_ratio: float, max_span: float, depth_
     device = wp.get_device(device)
     vertex = as_planes(vertex)
     if large_px <= 0:
-        block = {"block_dim": RASTER_BLOCK_DIM} if device.is_cuda and RASTER_BLOCK_DIM > 0 else {}
         wp.launch(rasterise_reference, dim=vertex.shape, device=device, inputs=[vertex, max_ratio, max_span],
-                  outputs=[depth_bits], **block)
+                  outputs=[depth_bits], **cuda_block(device, RASTER_BLOCK_DIM))
         return
     counts.zero_()
     height, width = depth_bits.shape
